@@ -1,0 +1,152 @@
+"""The analytical model evaluated at a scenario (what ``cosim bounds`` reports).
+
+Bridges :mod:`cosim.scenario` and :mod:`cosim.theory`: builds the
+:class:`~cosim.theory.NetworkModel` of a scenario and the allocation in
+force before the first P1 solve (closed loop) or throughout (open loop).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from cosim.scenario import Scenario
+from cosim.theory import (
+    Allocation,
+    LinkModel,
+    NetworkModel,
+    fallback_allocation,
+    knee,
+    log_loop_loss,
+    network_stage,
+)
+
+
+def link_model(sc: Scenario, link: str) -> LinkModel:
+    """The :class:`LinkModel` of ``link`` ("uplink" or "downlink")."""
+    net, ln = sc["network"], sc["network"][link]
+    return LinkModel(
+        snr=float(ln["snr"]),
+        blocklength=float(net["blocklength"]),
+        error_prob=float(ln["decoding_error"]),
+        theta=float(ln["theta"]),
+        fading=net["fading"],
+        nakagami_m=float(net["nakagami_m"]),
+        rate_model=net["rate_model"],
+    )
+
+
+def network_model(sc: Scenario, ks: int | None = None) -> NetworkModel:
+    """The network stage's model of the scenario (optionally at another k_s)."""
+    s, c, n = sc["sensing"], sc["control"], sc["network"]
+    return NetworkModel(
+        uplink=link_model(sc, "uplink"),
+        downlink=link_model(sc, "downlink"),
+        ks=int(s["ks"] if ks is None else ks),
+        beta=float(s["packet_bits"]),
+        gamma=float(c["command_bits"]),
+        horizon=int(c["horizon"]),
+        period=float(s["period"]),
+        bandwidth_total=float(n["bandwidth_total"]),
+        cycle_deadline=float(n["cycle_deadline"]),
+        eps_max=float(n["eps_max"]),
+        departure_model=n["departure_model"],
+        frame_aware=bool(n["frame_aware"]),
+    )
+
+
+def design_allocation(sc: Scenario, net: NetworkModel | None = None) -> tuple[Allocation, str]:
+    """The allocation before the first solve and its status.
+
+    Closed loop: the network-stage optimum ("optimal"), or the fallback of
+    DESIGN.md section 2 ("infeasible_fallback"). Open loop: the fixed
+    allocation of ``[network.uplink]`` / ``[network.downlink]`` ("fixed"),
+    each missing part taken from the network stage.
+    """
+    net = net or network_model(sc)
+    best = network_stage(net)
+    if sc["run"]["mode"] == "open-loop":
+        return _fixed_allocation(sc, net, best), "fixed"
+    if best.feasible:
+        return best, "optimal"
+    return fallback_allocation(net), "infeasible_fallback"
+
+
+def _fixed_allocation(sc: Scenario, net: NetworkModel, best: Allocation) -> Allocation:
+    ups, dns = sc["network"]["uplink"], sc["network"]["downlink"]
+    w_u = ups["bandwidth"] if ups["bandwidth"] is not None else best.W_u
+    w_d = dns["bandwidth"] if dns["bandwidth"] is not None else best.W_d
+    lam_d = net.lambda_d(w_u)
+    out: dict[str, Any] = {}
+    for name, spec, model, w, d_best in (
+        ("u", ups, net.uplink, w_u, best.D_u_max),
+        ("d", dns, net.downlink, w_d, best.D_d_max),
+    ):
+        cap = model.design_capacity(w)
+        a = model.theta * cap
+        if spec["eps"] is not None:
+            l = -math.log(spec["eps"])
+            d = l / a
+        elif spec["deadline"] is not None:
+            d = spec["deadline"]
+            l = a * d
+        else:  # the network stage's deadline at this bandwidth
+            d = d_best if math.isfinite(d_best) else sc["network"]["cycle_deadline"] / 2
+            l = a * d
+        out[name] = (cap, l, d)
+    (c_u, l_u, d_u), (c_d, l_d, d_d) = out["u"], out["d"]
+    lg = float(log_loop_loss(l_u, l_d))
+    ok = c_u >= net.lambda_u and c_d >= lam_d
+    return Allocation(ok, "" if ok else "capacity", w_u, w_d, math.exp(-l_u), math.exp(-l_d),
+                      math.exp(lg), lg / math.log(10), d_u, d_d, d_u + d_d, c_u, c_d,
+                      net.lambda_u, lam_d, l_u, l_d)
+
+
+def bounds_report(sc: Scenario) -> dict[str, Any]:
+    """Everything ``cosim bounds --json`` prints (SI units, see DESIGN.md section 4)."""
+    net = network_model(sc)
+    alloc, status = design_allocation(sc, net)
+    best = network_stage(net)
+    up, dn = net.uplink, net.downlink
+    c_u = up.design_capacity(alloc.W_u) / alloc.W_u
+    c_d = dn.design_capacity(alloc.W_d) / alloc.W_d if alloc.W_d > 0 else math.nan
+    lam_d = net.lambda_d(alloc.W_u)
+    t_fu, t_fd = up.frame_time(alloc.W_u), dn.frame_time(alloc.W_d)
+    batch = net.ks * net.beta / alloc.C_u + t_fu if alloc.C_u > 0 else math.inf
+    rep: dict[str, Any] = {
+        "mode": sc["run"]["mode"],
+        "rate_model": sc["network"]["rate_model"],
+        "ks": net.ks,
+        "lambda_u": net.lambda_u,
+        "lambda_d": lam_d,
+        "c_u": c_u,
+        "c_d": c_d,
+        "theta_u": up.theta,
+        "theta_d": dn.theta,
+        "theta_star_u": up.decay_rate(net.lambda_u, alloc.W_u),
+        "W_u_min": up.min_bandwidth(net.lambda_u),
+        "W_d_min": dn.min_bandwidth(lam_d),
+        "ks_knee": knee(net),
+        "feasible": bool(best.feasible),
+        "allocation": status,
+        "reason": best.reason,
+        "W_u": alloc.W_u,
+        "W_d": alloc.W_d,
+        "eps_u": alloc.eps_u,
+        "eps_d": alloc.eps_d,
+        "eps_c": alloc.eps_c,
+        "log10_eps_c": alloc.log10_eps_c,
+        "D_u_max": alloc.D_u_max,
+        "D_d_max": alloc.D_d_max,
+        "D_c_max": alloc.D_c_max,
+        "D_0": net.cycle_deadline,
+        "W_0": net.bandwidth_total,
+        "C_u": alloc.C_u,
+        "C_d": alloc.C_d,
+        "frame_u": t_fu,
+        "frame_d": t_fd,
+        "batch_clearance_u": batch,
+        "uplink_deadline_below_batch": bool(alloc.D_u_max < batch),
+        "downlink_deadline_below_frame": bool(alloc.D_d_max < t_fd),
+    }
+    return rep

@@ -1,0 +1,471 @@
+"""Scenarios: TOML files, defaults, validation and dotted overrides.
+
+Every key has a documented default (Table I of the paper where it gives one),
+so a file lists only what it changes. ``load(path, overrides)`` returns a
+:class:`Scenario` whose ``data`` is the fully resolved nested dict; it
+serialises to JSON (``to_json``) with infinity written as the string "inf".
+Any problem raises :class:`ScenarioError` whose message starts with the
+dotted key at fault.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import tomllib
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+class ScenarioError(ValueError):
+    """Bad scenario input; ``str(err)`` is one line naming the dotted key."""
+
+
+@dataclass(frozen=True)
+class Key:
+    """One scenario key: kind, default, unit and meaning (shown by ``cosim keys``)."""
+
+    kind: str  # float | int | bool | choice | str | vector | matrix | matrix_or_dare
+    default: Any
+    unit: str
+    doc: str
+    choices: tuple[str, ...] = ()
+    check: Callable[[Any], str | None] | None = None
+    optional: bool = False  # default None means "not given"
+    allow_inf: bool = False
+    allow_measured: bool = False
+
+
+def _gt0(v):
+    return None if v > 0 else "must be > 0"
+
+
+def _ge0(v):
+    return None if v >= 0 else "must be >= 0"
+
+
+def _ge1(v):
+    return None if v >= 1 else "must be >= 1"
+
+
+def _prob_open(v):
+    return None if 0 < v < 1 else "must be a probability in (0, 1)"
+
+
+def _link_keys(snr: float, e: float, theta: float) -> dict[str, Key]:
+    return {
+        "snr": Key("float", snr, "linear", "mean SNR (linear; Table I)", check=_gt0),
+        "snr_db": Key("float", None, "dB", "mean SNR in dB (instead of snr, never both)",
+                      optional=True),
+        "decoding_error": Key("float", e, "1", "decoding error probability e per frame",
+                              check=_prob_open),
+        "theta": Key("float", theta, "1/bit", "QoS exponent theta of the design", check=_gt0),
+        "service": Key("choice", "fading", "", "frame service, or a verification model",
+                       choices=("fading", "exponential", "deterministic")),
+        "mu": Key("float", None, "packet/s", "exponential service rate (service = exponential)",
+                  check=_gt0, optional=True),
+        "rate": Key("float", None, "bit/s", "constant bit rate (service = deterministic)",
+                    check=_gt0, optional=True),
+        "bandwidth": Key("float", None, "Hz", "fixed bandwidth in open-loop mode "
+                         "(default: the network-stage allocation)", check=_gt0, optional=True),
+        "eps": Key("float", None, "1", "fixed loss target in open-loop mode (sets D_max)",
+                   check=_prob_open, optional=True),
+        "deadline": Key("float", None, "s", "relative packet deadline overriding D_max "
+                        "(inf: none)", check=_gt0, optional=True, allow_inf=True),
+    }
+
+
+_MATRIX_DOC = "a 3x3 list of lists or a flat list of the diagonal"
+
+SCHEMA: dict[str, dict[str, Key]] = {
+    "run": {
+        "duration": Key("float", 20.0, "s", "simulated time", check=_gt0),
+        "seed": Key("int", 1, "", "root seed of every random stream", check=_ge0),
+        "mode": Key("choice", "closed-loop", "", "closed loop with P1, or fixed allocation",
+                    choices=("closed-loop", "open-loop")),
+    },
+    "plant": {
+        "x0": Key("vector", [100.0, 0.0, 0.0], "m, m/s, m/s^2", "initial state X_ini"),
+        "varsigma": Key("float", 0.125, "s", "engine constant (Table I)", check=_gt0),
+        "dt": Key("float", 0.05, "s", "plant step T_d (Table I)", check=_gt0),
+        "discretization": Key("choice", "euler", "", "Euler as eq. (20), or zero-order hold",
+                              choices=("euler", "zoh")),
+    },
+    "sensing": {
+        "ks": Key("int", 10, "", "number of sensors k_s", check=_ge1),
+        "sigma": Key("float", 1.5, "state units", "sensing noise standard deviation (Table I)",
+                     check=_ge0),
+        "period": Key("float", 0.05, "s", "sensing period T_s (Table I)", check=_gt0),
+        "packet_bits": Key("float", 1000.0, "bit", "sensing packet beta (Table I)", check=_gt0),
+        "phase": Key("choice", "synchronous", "", "all sensors at t_j, or spread over T_s",
+                     choices=("synchronous", "staggered")),
+        "arrivals": Key("choice", "periodic", "", "periodic rounds, or Poisson (verification)",
+                        choices=("periodic", "poisson")),
+        "estimator": Key("choice", "ml", "", "fusion: mean of samples, or Kalman",
+                         choices=("ml", "kalman")),
+    },
+    "control": {
+        "horizon": Key("int", 10, "", "commands per packet N (Table I)", check=_ge1),
+        "command_bits": Key("float", 20.0, "bit", "one command gamma (Table I)", check=_gt0),
+        "P": Key("matrix", [1.0, 1.0, 0.1], "", "state weight, " + _MATRIX_DOC),
+        "R": Key("matrix1", 0.01, "", "command weight (scalar or [[r]])"),
+        "S": Key("matrix_or_dare", "dare", "", "terminal weight: 'dare' (infinite-horizon "
+                 "LQR cost) or " + _MATRIX_DOC),
+        "lyapunov": Key("matrix_or_dare", "dare", "", "Lyapunov matrix P_L of Theorem 3: "
+                        "'dare' or " + _MATRIX_DOC),
+        "p1": Key("choice", "two-stage", "", "how P1 is solved", choices=("two-stage", "joint")),
+        "stability_constraint": Key("bool", True, "", "impose Theorem 3 as a penalised slack"),
+        "slack_penalty": Key("float", 1.0, "J", "weight of the stability slack", check=_ge0),
+        "x_floor": Key("float", 1.0, "state units", "floor of |X_hat| in the minimum-norm gain",
+                       check=_gt0),
+        "actuator": Key("choice", "fresh-only", "", "command selection at the device",
+                        choices=("fresh-only", "buffer")),
+        "compute_delay": Key("float", 0.0, "s", "simulated solve time: a constant, or "
+                             "'measured'", check=_ge0, allow_measured=True),
+    },
+    "network": {
+        "bandwidth_total": Key("float", 1.5e6, "Hz", "total bandwidth W_0", check=_gt0),
+        "cycle_deadline": Key("float", 0.15, "s", "cycle-time threshold D_0", check=_gt0),
+        "eps_max": Key("float", 0.1, "1", "cap on the loop loss eps_c", check=_prob_open),
+        "blocklength": Key("int", 200, "channel uses", "frame length n (Table I's L)",
+                           check=_ge1),
+        "fading": Key("choice", "rayleigh", "", "block fading of the power gain",
+                      choices=("rayleigh", "awgn", "nakagami")),
+        "nakagami_m": Key("float", 1.0, "", "Nakagami shape m (fading = nakagami)", check=_gt0),
+        "rate_model": Key("choice", "fbl", "", "service rate formula",
+                          choices=("fbl", "shannon", "paper")),
+        "departure_model": Key("choice", "chang", "", "downlink arrival model of Theorem 2",
+                               choices=("chang", "paper")),
+        "frame_aware": Key("bool", False, "", "add frame and batch limits to the network stage"),
+        "ideal": Key("bool", False, "", "lossless zero-delay network (control oracle)"),
+    },
+    "network.uplink": _link_keys(20.0, 1e-3, 1e-3),
+    "network.downlink": _link_keys(30.0, 2e-3, 2e-3),
+    "sweep": {
+        "parameter": Key("str", None, "", "dotted key swept (e.g. 'sensing.ks')", optional=True),
+        "values": Key("list", None, "", "values of the swept key", optional=True),
+        "label": Key("str", None, "", "label of the sweep in figures", optional=True),
+    },
+}
+
+
+def _fmt(v: Any) -> str:
+    return json.dumps(v) if not isinstance(v, float) else repr(v)
+
+
+def _number(key: str, v: Any, spec: Key) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        if spec.allow_inf and isinstance(v, str) and v.strip().lower() in ("inf", "+inf"):
+            return math.inf
+        raise ScenarioError(f"{key}: expected a number, got {_fmt(v)}")
+    x = float(v)
+    if math.isnan(x) or (math.isinf(x) and not spec.allow_inf):
+        raise ScenarioError(f"{key}: must be finite, got {_fmt(v)}")
+    return x
+
+
+def _matrix(key: str, v: Any, size: int = 3) -> list[list[float]]:
+    def num(x):
+        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+            raise ScenarioError(f"{key}: entries must be finite numbers, got {_fmt(x)}")
+        return float(x)
+
+    if isinstance(v, (int, float)) and not isinstance(v, bool) and size == 1:
+        m = [[num(v)]]
+    elif isinstance(v, list) and v and all(not isinstance(r, list) for r in v):
+        if len(v) != size:
+            raise ScenarioError(f"{key}: a flat list must give the {size} diagonal entries, "
+                                f"got {len(v)}")
+        m = [[num(v[i]) if i == j else 0.0 for j in range(size)] for i in range(size)]
+    elif isinstance(v, list) and len(v) == size and all(
+            isinstance(r, list) and len(r) == size for r in v):
+        m = [[num(x) for x in r] for r in v]
+    else:
+        raise ScenarioError(f"{key}: expected {_MATRIX_DOC if size == 3 else 'a number'}")
+    a = np.array(m)
+    if not np.allclose(a, a.T, rtol=0, atol=1e-12):
+        raise ScenarioError(f"{key}: must be symmetric")
+    if np.min(np.linalg.eigvalsh(a)) < -1e-12:
+        raise ScenarioError(f"{key}: must be positive semidefinite")
+    return m
+
+
+def _value(key: str, v: Any, spec: Key) -> Any:
+    """Validate and normalise one value of ``spec``."""
+    k = spec.kind
+    if v is None and spec.optional:
+        return None
+    if k == "float":
+        if spec.allow_measured and v == "measured":
+            return "measured"
+        x = _number(key, v, spec)
+    elif k == "int":
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or (
+                isinstance(v, float) and not v.is_integer()):
+            raise ScenarioError(f"{key}: expected an integer, got {_fmt(v)}")
+        x = int(v)
+    elif k == "bool":
+        if not isinstance(v, bool):
+            raise ScenarioError(f"{key}: expected true or false, got {_fmt(v)}")
+        return v
+    elif k == "choice":
+        if v not in spec.choices:
+            raise ScenarioError(f"{key}: must be one of {', '.join(map(repr, spec.choices))}, "
+                                f"got {_fmt(v)}")
+        return v
+    elif k == "str":
+        if not isinstance(v, str):
+            raise ScenarioError(f"{key}: expected a string, got {_fmt(v)}")
+        return v
+    elif k == "list":
+        if not isinstance(v, list) or not v:
+            raise ScenarioError(f"{key}: expected a non-empty list")
+        return v
+    elif k == "vector":
+        if not (isinstance(v, list) and len(v) == 3):
+            raise ScenarioError(f"{key}: expected a list of 3 numbers")
+        return [_number(key, x, spec) for x in v]
+    elif k == "matrix":
+        return _matrix(key, v)
+    elif k == "matrix1":
+        m = _matrix(key, v, size=1)
+        if m[0][0] <= 0:
+            raise ScenarioError(f"{key}: must be > 0")
+        return m[0][0]
+    elif k == "matrix_or_dare":
+        if v == "dare":
+            return v
+        if isinstance(v, str):
+            raise ScenarioError(f"{key}: must be 'dare' or a matrix, got {_fmt(v)}")
+        return _matrix(key, v)
+    else:  # pragma: no cover - schema bug
+        raise AssertionError(k)
+    if spec.check is not None and not (isinstance(x, float) and math.isinf(x)):
+        msg = spec.check(x)
+        if msg:
+            raise ScenarioError(f"{key}: {msg}, got {_fmt(v)}")
+    return x
+
+
+def keys() -> Iterable[tuple[str, Key]]:
+    """All (dotted key, spec) pairs of the schema."""
+    for section, fields in SCHEMA.items():
+        for name, spec in fields.items():
+            yield f"{section}.{name}", spec
+
+
+KEYS: dict[str, Key] = dict(keys())
+
+
+def _flatten(raw: dict, prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in raw.items():
+        dotted = f"{prefix}{k}"
+        if isinstance(v, dict):
+            if dotted not in SCHEMA:
+                raise ScenarioError(f"{dotted}: unknown section")
+            out.update(_flatten(v, dotted + "."))
+        else:
+            if dotted in SCHEMA:
+                raise ScenarioError(f"{dotted}: expected a table")
+            if dotted not in KEYS:
+                raise ScenarioError(f"{dotted}: unknown key")
+            out[dotted] = v
+    return out
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``dotted.key=value`` with the value parsed as TOML (bare words as strings)."""
+    if "=" not in text:
+        raise ScenarioError(f"--set: expected dotted.key=value, got {text!r}")
+    key, raw = (s.strip() for s in text.split("=", 1))
+    if key not in KEYS:
+        raise ScenarioError(f"{key}: unknown key (in --set {text!r})")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        if raw and all(c.isalnum() or c in "-_." for c in raw):
+            value = raw
+        else:
+            raise ScenarioError(f"{key}: cannot parse value {raw!r} (use TOML syntax)") from None
+    return key, value
+
+
+class Scenario:
+    """A resolved scenario: ``data`` is the nested dict with every key filled in."""
+
+    def __init__(self, data: dict[str, Any], source: str = "") -> None:
+        self.data = data
+        self.source = source
+
+    def __getitem__(self, section: str) -> dict[str, Any]:
+        node: Any = self.data
+        for part in section.split("."):
+            node = node[part]
+        return node
+
+    def get(self, dotted: str) -> Any:
+        """The value of a dotted key."""
+        section, name = dotted.rsplit(".", 1)
+        return self[section][name]
+
+    def to_json(self) -> str:
+        """Canonical JSON (sorted keys, infinity as "inf")."""
+        return json.dumps(_jsonable(self.data), sort_keys=True, separators=(",", ":"))
+
+    def digest(self) -> str:
+        """SHA-256 of the canonical JSON (identifies the scenario in stores)."""
+        return hashlib.sha256(self.to_json().encode()).hexdigest()
+
+    def with_overrides(self, overrides: dict[str, Any]) -> Scenario:
+        """A new scenario with dotted overrides applied and validated."""
+        flat = _flatten_resolved(self.data)
+        for link in ("uplink", "downlink"):
+            p = f"network.{link}."
+            if p + "snr" in overrides:
+                flat.pop(p + "snr_db", None)
+            if p + "snr_db" in overrides:
+                flat.pop(p + "snr", None)
+        flat.update(overrides)
+        return resolve(flat, self.source)
+
+    def sweep_points(self) -> list[dict[str, Any]]:
+        """Override dicts of the sweep table ([{}] when there is none)."""
+        sw = self.data["sweep"]
+        if not sw["parameter"]:
+            return [{}]
+        return [{sw["parameter"]: v} for v in sw["values"]]
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, float) and math.isinf(x):
+        return "inf" if x > 0 else "-inf"
+    return x
+
+
+def _flatten_resolved(data: dict) -> dict[str, Any]:
+    """Dotted values of a resolved scenario, as given (snr_db wins over its derived snr)."""
+    flat = {key: data_get(data, key) for key in KEYS}
+    for link in ("uplink", "downlink"):
+        if flat[f"network.{link}.snr_db"] is not None:
+            del flat[f"network.{link}.snr"]
+    return {k: v for k, v in flat.items() if v is not None}
+
+
+def data_get(data: dict, dotted: str) -> Any:
+    """Value of a dotted key in a nested dict."""
+    node = data
+    for part in dotted.split("."):
+        node = node[part]
+    return node
+
+
+def resolve(flat: dict[str, Any], source: str = "") -> Scenario:
+    """Validate flat dotted values, fill defaults and check cross-key rules."""
+    values: dict[str, Any] = {}
+    for key, spec in KEYS.items():
+        v = flat.get(key, spec.default)
+        values[key] = _value(key, v, spec) if v is not None else None
+    _cross_checks(values, flat)
+    data: dict[str, Any] = {}
+    for key, v in values.items():
+        section, name = key.rsplit(".", 1)
+        node = data
+        for part in section.split("."):
+            node = node.setdefault(part, {})
+        node[name] = v
+    return Scenario(data, source)
+
+
+def _cross_checks(v: dict[str, Any], given: dict[str, Any]) -> None:
+    ratio = v["sensing.period"] / v["plant.dt"]
+    if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
+        raise ScenarioError(f"sensing.period: T_s / T_d must be a positive integer, got "
+                            f"{v['sensing.period']!r} / {v['plant.dt']!r} = {ratio:g}")
+    closed = v["run.mode"] == "closed-loop"
+    if v["sensing.arrivals"] == "poisson":
+        if closed:
+            raise ScenarioError("sensing.arrivals: 'poisson' is a verification mode and needs "
+                                "run.mode = 'open-loop'")
+        if v["sensing.ks"] != 1:
+            raise ScenarioError("sensing.arrivals: 'poisson' requires sensing.ks = 1")
+    for link in ("uplink", "downlink"):
+        p = f"network.{link}."
+        if given.get(p + "snr") is not None and given.get(p + "snr_db") is not None:
+            raise ScenarioError(f"{p}snr_db: give snr or snr_db, not both")
+        if v[p + "snr_db"] is not None:
+            v[p + "snr"] = 10.0 ** (v[p + "snr_db"] / 10.0)
+        service = v[p + "service"]
+        if service != "fading" and closed:
+            raise ScenarioError(f"{p}service: {service!r} is a verification mode and needs "
+                                "run.mode = 'open-loop'")
+        if service == "exponential" and v[p + "mu"] is None:
+            raise ScenarioError(f"{p}mu: required when {p}service = 'exponential'")
+        if service == "deterministic" and v[p + "rate"] is None:
+            raise ScenarioError(f"{p}rate: required when {p}service = 'deterministic'")
+        if v[p + "eps"] is not None and v[p + "deadline"] is not None:
+            raise ScenarioError(f"{p}eps: give eps or deadline, not both")
+    if v["run.duration"] < v["plant.dt"]:
+        raise ScenarioError("run.duration: must be at least one plant step plant.dt")
+    param = v["sweep.parameter"]
+    if param is not None:
+        if param not in KEYS or param.startswith("sweep."):
+            raise ScenarioError(f"sweep.parameter: unknown key {param!r}")
+        if v["sweep.values"] is None:
+            raise ScenarioError("sweep.values: required with sweep.parameter")
+        for i, x in enumerate(v["sweep.values"]):
+            try:
+                _value(param, x, KEYS[param])
+            except ScenarioError as exc:
+                raise ScenarioError(f"sweep.values[{i}]: {exc}") from None
+    elif v["sweep.values"] is not None:
+        raise ScenarioError("sweep.parameter: required with sweep.values")
+
+
+def load(path: str | Path, overrides: Iterable[str] = ()) -> Scenario:
+    """Read a TOML scenario and apply ``--set`` style overrides."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot read scenario ({exc.strerror or exc})") from None
+    except UnicodeDecodeError:
+        raise ScenarioError(f"{path}: not a UTF-8 text file") from None
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: invalid TOML ({exc})") from None
+    return resolve(_apply_overrides(_flatten(raw), overrides), str(p))
+
+
+def from_dict(raw: dict[str, Any], overrides: Iterable[str] = ()) -> Scenario:
+    """A scenario from a nested dict (as TOML would give), for tests and the API."""
+    return resolve(_apply_overrides(_flatten(raw), overrides))
+
+
+def _apply_overrides(flat: dict[str, Any], overrides: Iterable[str]) -> dict[str, Any]:
+    """Apply ``--set`` strings; an override of snr (snr_db) replaces a given snr_db (snr)."""
+    for text_override in overrides:
+        key, value = parse_override(text_override)
+        for link in ("uplink", "downlink"):
+            p = f"network.{link}."
+            if key == p + "snr_db":
+                flat.pop(p + "snr", None)
+            elif key == p + "snr":
+                flat.pop(p + "snr_db", None)
+        flat[key] = value
+    return flat
+
+
+def from_json(text: str) -> Scenario:
+    """Inverse of :meth:`Scenario.to_json` (used by replay --verify and the store)."""
+    return resolve(_flatten_resolved(json.loads(text)))

@@ -1,0 +1,40 @@
+"""The analytical model: pure functions, numpy broadcasting, SI units.
+
+Rates in bit per channel use (fbl) or bit/s (capacities), theta in 1/bit,
+bandwidth in Hz, delays in s. See DESIGN.md section 2.
+"""
+
+from cosim.theory.allocation import (
+    Allocation,
+    LinkModel,
+    NetworkModel,
+    fallback_allocation,
+    knee,
+    network_stage,
+)
+from cosim.theory.bounds import (
+    decay_rate,
+    delay_bound,
+    downlink_arrival_rate,
+    log_loop_loss,
+    loop_loss,
+    uplink_departure_rate,
+    violation_probability,
+)
+from cosim.theory.capacity import capacity_per_hz, effective_capacity, mean_frame_bits
+from cosim.theory.fbl import dispersion, fbl_rate, paper_rate, qinv, shannon_rate
+from cosim.theory.stability import (
+    agv_continuous,
+    agv_discrete,
+    dare_lyapunov,
+    lqr_gain,
+    stability_terms,
+)
+
+__all__ = [
+    "Allocation", "LinkModel", "NetworkModel", "agv_continuous", "agv_discrete",
+    "capacity_per_hz", "dare_lyapunov", "decay_rate", "delay_bound", "dispersion",
+    "downlink_arrival_rate", "effective_capacity", "fallback_allocation", "fbl_rate", "knee",
+    "log_loop_loss", "loop_loss", "lqr_gain", "mean_frame_bits", "network_stage", "paper_rate",
+    "qinv", "shannon_rate", "stability_terms", "uplink_departure_rate", "violation_probability",
+]

@@ -1,0 +1,311 @@
+"""The network stage of P1: the bandwidth and loss split that minimises eps_c.
+
+Decision variables: W_u, W_d [Hz] and l_i = -ln eps_i (no upper cap, so eps_i
+far below 1e-308 stays representable). Constraints: C_u >= lambda_u,
+C_d >= lambda_d, D_u + D_d <= D_0 with D_i = l_i / (theta_i C_i) [s],
+W_u + W_d <= W_0 and eps_c <= eps_max; with ``frame_aware`` also
+D_d >= T_f,d and D_u >= T_f,u + k_s beta / C_u (a deadline shorter than a
+frame, or than one batch's clearance, delivers nothing).
+
+Both eps_i fall as W_i grows, so the optimum uses all of W_0; for a given
+split, ln(1 - eps_c) = ln(1 - e^-l_u) + ln(1 - e^-l_d) is concave in D_u, so
+the deadline split is the root of a monotone function. The outer search over
+W_u is a grid scan refined by bounded Brent. Infeasibility is decided
+analytically (bandwidth) before any search.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+from scipy.optimize import brentq, minimize_scalar
+
+from cosim.theory.bounds import decay_rate, downlink_arrival_rate, log_loop_loss
+from cosim.theory.capacity import effective_capacity
+from cosim.theory.fbl import qinv
+
+
+@dataclass(frozen=True)
+class LinkModel:
+    """Physical model of one link: the service its frames give.
+
+    snr: mean SNR (linear); blocklength: channel uses per frame; error_prob:
+    decoding error e; theta: QoS exponent of the design [1/bit].
+    """
+
+    snr: float
+    blocklength: float
+    error_prob: float
+    theta: float
+    fading: str = "rayleigh"
+    nakagami_m: float = 1.0
+    rate_model: str = "fbl"
+    _cache: dict = field(default_factory=dict, compare=False, repr=False, hash=False)
+
+    def capacity(self, theta: float, bandwidth: float) -> float:
+        """C(theta) [bit/s] at bandwidth [Hz]."""
+        if self.rate_model != "paper":
+            key = float(theta)
+            c = self._cache.get(key)
+            if c is None:
+                c = self._cache[key] = float(self._c(theta, 1.0))
+            return c * bandwidth
+        return float(self._c(theta, bandwidth))
+
+    def _c(self, theta: float, bandwidth: float) -> float:
+        return effective_capacity(theta, bandwidth, self.snr, self.blocklength,
+                                  self.error_prob, self.fading, self.nakagami_m, self.rate_model)
+
+    def design_capacity(self, bandwidth: float) -> float:
+        """C(theta_i) [bit/s] at the design exponent."""
+        return self.capacity(self.theta, bandwidth)
+
+    def min_bandwidth(self, rate: float) -> float:
+        """Smallest W [Hz] with C(theta_i, W) >= rate [bit/s]."""
+        if self.rate_model != "paper":
+            return rate / self.capacity(self.theta, 1.0)
+        # the paper's R = W log2(1+snr) - sqrt(V/L) Qinv(e) is affine in W
+        v = 1.0 - 1.0 / (1.0 + self.snr) ** 2
+        offset = math.sqrt(v / self.blocklength) * float(qinv(self.error_prob))
+        return (rate + offset) / math.log2(1.0 + self.snr)
+
+    def frame_time(self, bandwidth: float) -> float:
+        """Frame duration T_f = n / W [s]."""
+        return self.blocklength / bandwidth
+
+    def decay_rate(self, arrival_rate: float, bandwidth: float) -> float:
+        """theta* [1/bit] with C(theta*, W) = arrival_rate; NaN if unstable."""
+        if self.rate_model == "paper":
+            return math.inf if arrival_rate < self.capacity(self.theta, bandwidth) else math.nan
+        return float(decay_rate(arrival_rate, lambda th: self.capacity(th, bandwidth)))
+
+
+@dataclass(frozen=True)
+class NetworkModel:
+    """The two links, the traffic and the limits of the network stage.
+
+    ks: sensors; beta: sensing packet [bit]; gamma: one command [bit];
+    horizon: commands per packet N; period: T_s [s]; bandwidth_total: W_0
+    [Hz]; cycle_deadline: D_0 [s]; eps_max: cap on eps_c.
+    """
+
+    uplink: LinkModel
+    downlink: LinkModel
+    ks: int
+    beta: float
+    gamma: float
+    horizon: int
+    period: float
+    bandwidth_total: float
+    cycle_deadline: float
+    eps_max: float = 0.1
+    departure_model: str = "chang"
+    frame_aware: bool = False
+
+    @property
+    def lambda_u(self) -> float:
+        """Uplink arrival rate beta k_s / T_s [bit/s] (eq. 4)."""
+        return self.beta * self.ks / self.period
+
+    @property
+    def scale(self) -> float:
+        """Downlink bits per uplink bit, N gamma / (beta k_s)."""
+        return self.horizon * self.gamma / (self.beta * self.ks)
+
+    def lambda_d(self, w_u: float) -> float:
+        """Downlink arrival rate [bit/s] at uplink bandwidth w_u [Hz] (Theorem 2)."""
+        up = self.uplink
+        if self.departure_model == "paper":
+            theta, theta_q = self.downlink.theta, up.theta
+        else:
+            theta = self.scale * self.downlink.theta
+            # theta*_u >= theta iff C_u(theta) >= lambda_u: no root finding needed then
+            if up.capacity(theta, w_u) >= self.lambda_u:
+                return self.scale * self.lambda_u
+            theta_q = up.decay_rate(self.lambda_u, w_u)
+        return downlink_arrival_rate(self.lambda_u, self.scale, theta, theta_q,
+                                     lambda x: up.capacity(x, w_u))
+
+    def with_ks(self, ks: int) -> NetworkModel:
+        """The same network with another number of sensors."""
+        return replace(self, ks=int(ks))
+
+
+@dataclass
+class Allocation:
+    """A network-stage solution; deadlines in s, bandwidths in Hz, rates in bit/s."""
+
+    feasible: bool
+    reason: str
+    W_u: float
+    W_d: float
+    eps_u: float
+    eps_d: float
+    eps_c: float
+    log10_eps_c: float
+    D_u_max: float
+    D_d_max: float
+    D_c_max: float
+    C_u: float
+    C_d: float
+    lambda_u: float
+    lambda_d: float
+    l_u: float = math.nan
+    l_d: float = math.nan
+
+    def as_dict(self) -> dict:
+        """Plain dict (for JSON)."""
+        return asdict(self)
+
+
+def _log_expm1(x: float) -> float:
+    """ln(e^x - 1), stable for large x."""
+    return x + math.log1p(-math.exp(-x)) if x > 30 else math.log(math.expm1(x))
+
+
+def _split_deadline(a_u: float, a_d: float, d0: float, lo_u: float, lo_d: float) -> float:
+    """Uplink deadline D_u [s] maximising (1-e^-a_u D_u)(1-e^-a_d (D_0-D_u))."""
+    lo, hi = lo_u, d0 - lo_d
+    if hi <= lo:
+        return lo
+
+    def phi(du: float) -> float:  # d/dD_u of ln(1-eps_c), as a difference of logs
+        return (math.log(a_u) - _log_expm1(max(a_u * du, 1e-300))
+                - math.log(a_d) + _log_expm1(max(a_d * (d0 - du), 1e-300)))
+
+    f_lo, f_hi = phi(max(lo, 1e-15 * d0)), phi(min(hi, d0 * (1 - 1e-15)))
+    if f_lo <= 0:
+        return lo
+    if f_hi >= 0:
+        return hi
+    return brentq(phi, max(lo, 1e-15 * d0), min(hi, d0 * (1 - 1e-15)), xtol=1e-16, rtol=1e-15)
+
+
+class _Stage:
+    """Evaluates the best eps_c for a given uplink bandwidth."""
+
+    def __init__(self, net: NetworkModel) -> None:
+        self.net = net
+
+    def evaluate(self, w_u: float) -> Allocation:
+        net = self.net
+        up, dn = net.uplink, net.downlink
+        w_d = net.bandwidth_total - w_u
+        lam_u = net.lambda_u
+        lam_d = net.lambda_d(w_u)
+        c_u = up.design_capacity(w_u)
+        c_d = dn.design_capacity(w_d) if w_d > 0 else 0.0
+        bad = Allocation(False, "capacity", w_u, w_d, 1.0, 1.0, 1.0, 0.0, math.nan, math.nan,
+                         math.nan, c_u, c_d, lam_u, lam_d)
+        if c_u < lam_u * (1 - 1e-12) or c_d < lam_d * (1 - 1e-12) or c_d <= 0:
+            return bad
+        a_u, a_d = up.theta * c_u, dn.theta * c_d
+        lo_u = lo_d = 0.0
+        if net.frame_aware:
+            lo_u = up.frame_time(w_u) + net.ks * net.beta / c_u
+            lo_d = dn.frame_time(w_d)
+        d0 = net.cycle_deadline
+        if lo_u + lo_d > d0:
+            bad.reason = "frames"
+            return bad
+        du = _split_deadline(a_u, a_d, d0, lo_u, lo_d)
+        dd = d0 - du
+        l_u, l_d = a_u * du, a_d * dd
+        lg = float(log_loop_loss(l_u, l_d))
+        return Allocation(True, "", w_u, w_d, math.exp(-l_u), math.exp(-l_d), math.exp(lg),
+                          lg / math.log(10), du, dd, du + dd, c_u, c_d, lam_u, lam_d, l_u, l_d)
+
+
+def network_stage(net: NetworkModel, grid: int = 33) -> Allocation:
+    """The allocation minimising eps_c under the network constraints of P1.
+
+    Returns ``feasible = False`` with ``reason`` "bandwidth" (lambda_u/c_u +
+    lambda_d/c_d > W_0), "frames" (frame-aware deadlines do not fit in D_0)
+    or "eps_max" (the best eps_c exceeds eps_max); the fields then describe
+    the closest point that was examined.
+    """
+    up, dn = net.uplink, net.downlink
+    w0 = net.bandwidth_total
+    w_u_min = up.min_bandwidth(net.lambda_u)
+    stage = _Stage(net)
+    if not w_u_min < w0:
+        a = stage.evaluate(min(w_u_min, w0))
+        a.feasible, a.reason = False, "bandwidth"
+        return a
+    w_hi = w0 - dn.min_bandwidth(net.lambda_d(w0))  # lambda_d can only fall as W_u grows
+    if w_u_min + dn.min_bandwidth(net.lambda_d(w_hi)) > w0 * (1 + 1e-12) or w_hi <= w_u_min:
+        a = stage.evaluate(w_u_min)
+        a.feasible, a.reason = False, "bandwidth"
+        return a
+    lo, hi = w_u_min, w_hi
+    xs = np.linspace(lo, hi, grid)
+    best_x, best = None, None
+    for x in xs:
+        a = stage.evaluate(float(x))
+        if a.feasible and (best is None or a.log10_eps_c < best.log10_eps_c):
+            best_x, best = float(x), a
+    if best is None:
+        a = stage.evaluate(float(xs[len(xs) // 2]))
+        a.feasible = False
+        return a
+    step = (hi - lo) / (grid - 1)
+    a_lo, a_hi = max(lo, best_x - step), min(hi, best_x + step)
+
+    def objective(x: float) -> float:
+        r = stage.evaluate(x)
+        return r.log10_eps_c if r.feasible else 0.0
+
+    if a_hi > a_lo:
+        res = minimize_scalar(objective, bounds=(a_lo, a_hi), method="bounded",
+                              options={"xatol": 1e-9 * w0})
+        cand = stage.evaluate(float(res.x))
+        if cand.feasible and cand.log10_eps_c <= best.log10_eps_c:
+            best = cand
+    if best.eps_c > net.eps_max:
+        best.feasible, best.reason = False, "eps_max"
+    return best
+
+
+def knee(net: NetworkModel, ks_max: int = 1_000_000) -> int:
+    """k_s*: the largest number of sensors for which the network stage is feasible (0: none)."""
+
+    def ok(ks: int) -> bool:
+        return network_stage(net.with_ks(ks)).feasible
+
+    if not ok(1):
+        return 0
+    lo, hi = 1, 2
+    while hi <= ks_max and ok(hi):
+        lo, hi = hi, hi * 2
+    hi = min(hi, ks_max + 1)
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if ok(mid):
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+def fallback_allocation(net: NetworkModel) -> Allocation:
+    """Allocation used when the network stage is infeasible (status infeasible_fallback).
+
+    The downlink bandwidth and deadline of the network-stage solution at
+    k_s = k_s* (the knee); the rest of W_0 to the uplink with deadline
+    D_0 - D_d; eps_c of that solution. Returns the infeasible point as is
+    when no k_s is feasible.
+    """
+    ks_star = knee(net)
+    if ks_star == 0:
+        a = network_stage(net)
+        return a
+    ref = network_stage(net.with_ks(ks_star))
+    w_d = ref.W_d
+    w_u = net.bandwidth_total - w_d
+    c_u = net.uplink.design_capacity(w_u)
+    d_u = net.cycle_deadline - ref.D_d_max
+    return Allocation(False, "infeasible_fallback", w_u, w_d, ref.eps_u, ref.eps_d, ref.eps_c,
+                      ref.log10_eps_c, d_u, ref.D_d_max, net.cycle_deadline, c_u, ref.C_d,
+                      net.lambda_u, net.lambda_d(w_u), ref.l_u, ref.l_d)
