@@ -47,9 +47,72 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", action="store_true", help="print one JSON object (SI units)")
     b.set_defaults(func=cmd_bounds)
 
+    r = sub.add_parser("run", help="simulate a scenario at packet level and log it to MCAP")
+    _scenario_args(r)
+    r.add_argument("--seed", type=int, default=None, help="root seed (default: run.seed)")
+    r.add_argument("--out", default=None, metavar="RUN.mcap",
+                   help="MCAP log to write (default: runs/<scenario>-seed<N>.mcap)")
+    r.add_argument("--no-log", action="store_true", help="write no log")
+    r.add_argument("--engine", choices=("simpy",), default="simpy",
+                   help="simulation engine (default: simpy)")
+    r.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    r.set_defaults(func=cmd_run)
+
     k = sub.add_parser("keys", help="list every scenario key with its default and unit")
     k.set_defaults(func=cmd_keys)
     return p
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """``cosim run``: one packet-level simulation."""
+    from cosim import scenario
+    from cosim.runner import Interrupted, Progress, default_log_path, run_scenario
+
+    sc = scenario.load(args.scenario, args.overrides)
+    seed = int(sc["run"]["seed"] if args.seed is None else args.seed)
+    if args.seed is not None and args.seed < 0:
+        raise UsageError("--seed: must be >= 0")
+    out = None if args.no_log else (args.out or str(default_log_path(sc, seed)))
+    if out is not None and not out.endswith(".mcap"):
+        raise UsageError(f"--out: the log file must end in .mcap, got {out!r}")
+    progress = Progress(float(sc["run"]["duration"]))
+    try:
+        summary = run_scenario(sc, seed=seed, out=out, progress=progress, handle_signals=True)
+    except Interrupted as exc:
+        progress.close()
+        where = f"; log finished at {out}" if out else ""
+        print(f"cosim: interrupted{where}", file=sys.stderr)
+        return exc.status
+    progress.close()
+    if args.json:
+        print_json(summary)
+    else:
+        _print_run(summary)
+    if out is not None and not args.json:
+        print(f"log written to {out}")
+    elif out is not None:
+        print(f"cosim: log written to {out}", file=sys.stderr)
+    return 0
+
+
+def _print_run(s: dict[str, Any]) -> None:
+    def f(x: Any, unit: str = "s") -> str:
+        return _si(x, unit) if isinstance(x, (int, float)) else "n/a"
+
+    print(f"cosim run: {s['mode']}, seed {s['seed']}, {s['duration']:g} s simulated in "
+          f"{s['wall_seconds']:.2f} s wall")
+    print(f"  rounds {s['rounds']}, lost {s['rounds_lost']} (loss rate {s['loss_rate']:.4g}); "
+          f"cycle time p50 {f(s['cycle_time_p50'])}, p99 {f(s['cycle_time_p99'])}")
+    for name, ln in s["links"].items():
+        print(f"  {name:<8} {ln['arrived']} packets, {ln['delivered']} delivered, "
+              f"{ln['dropped']} dropped (rate {ln['drop_rate']:.4g}); delay mean "
+              f"{f(ln['delay_mean'])}, p50 {f(ln['delay_p50'])}, p99 {f(ln['delay_p99'])}, "
+              f"p99.9 {f(ln['delay_p999'])}")
+    x = s["final_state"]
+    print(f"  final state: position {x[0]:.4g} m, velocity {x[1]:.4g} m/s, "
+          f"acceleration {x[2]:.4g} m/s^2")
+    if s["p1_status"]:
+        print("  P1 status: " + ", ".join(f"{k} {v}" for k, v in s["p1_status"].items()))
 
 
 def cmd_keys(args: argparse.Namespace) -> int:

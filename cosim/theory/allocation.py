@@ -17,7 +17,8 @@ analytically (bandwidth) before any search.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
+from functools import lru_cache
 
 import numpy as np
 from scipy.optimize import brentq, minimize_scalar
@@ -42,16 +43,11 @@ class LinkModel:
     fading: str = "rayleigh"
     nakagami_m: float = 1.0
     rate_model: str = "fbl"
-    _cache: dict = field(default_factory=dict, compare=False, repr=False, hash=False)
 
     def capacity(self, theta: float, bandwidth: float) -> float:
         """C(theta) [bit/s] at bandwidth [Hz]."""
         if self.rate_model != "paper":
-            key = float(theta)
-            c = self._cache.get(key)
-            if c is None:
-                c = self._cache[key] = float(self._c(theta, 1.0))
-            return c * bandwidth
+            return _per_hz(self, float(theta)) * bandwidth
         return float(self._c(theta, bandwidth))
 
     def _c(self, theta: float, bandwidth: float) -> float:
@@ -80,6 +76,12 @@ class LinkModel:
         if self.rate_model == "paper":
             return math.inf if arrival_rate < self.capacity(self.theta, bandwidth) else math.nan
         return float(decay_rate(arrival_rate, lambda th: self.capacity(th, bandwidth)))
+
+
+@lru_cache(maxsize=4096)
+def _per_hz(link: LinkModel, theta: float) -> float:
+    """C(theta)/W [bit/s/Hz] of a linear-in-W link (cached per link and theta)."""
+    return float(link._c(theta, 1.0))
 
 
 @dataclass(frozen=True)

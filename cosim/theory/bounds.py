@@ -48,7 +48,8 @@ def loop_loss(eps_u, eps_d) -> np.ndarray:
     for name, v in (("eps_u", eu), ("eps_d", ed)):
         if np.any(~((v >= 0) & (v <= 1))):
             raise ValueError(f"{name} must be a probability in [0, 1]")
-    return -np.expm1(np.log1p(-eu) + np.log1p(-ed))
+    with np.errstate(divide="ignore"):  # eps = 1 gives log1p(-1) = -inf: eps_c = 1
+        return -np.expm1(np.log1p(-eu) + np.log1p(-ed))
 
 
 def log_loop_loss(l_u, l_d) -> np.ndarray:
@@ -56,8 +57,10 @@ def log_loop_loss(l_u, l_d) -> np.ndarray:
     a = -as_float(l_u, "l_u")
     b = -as_float(l_d, "l_d")
     s = np.logaddexp(a, b)
-    # eps_c = e^a + e^b - e^(a+b) = e^s (1 - e^(a+b-s))
-    return s + np.log1p(-np.exp(a + b - s))
+    # eps_c = e^a + e^b - e^(a+b) = e^s (1 - e^(a+b-s)); both l infinite: eps_c = 0
+    with np.errstate(invalid="ignore"):
+        corr = np.where(np.isneginf(s), 0.0, np.log1p(-np.exp(a + b - s)))
+    return s + corr
 
 
 def decay_rate(arrival_rate, capacity_at: Callable[[float], float]) -> np.ndarray:

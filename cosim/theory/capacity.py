@@ -125,19 +125,36 @@ def _check_model(fading: str, nakagami_m, rate_model: str) -> float:
 def _log_mgf_per_frame(
     theta: np.ndarray, snr: float, n: float, e: float, fading: str, m: float, rate_model: str
 ) -> np.ndarray:
-    """``ln E[exp(-theta S)]`` of the bits S served by one frame (vector over theta)."""
+    """``ln E[exp(-theta S)]`` of the bits S served by one frame (vector over theta).
+
+    Near theta = 0 the mean of ``e + (1-e) exp(-theta S)`` is close to 1 and is
+    formed as ``log1p((1-e) E[expm1(-theta S)])`` (no cancellation); where it
+    falls below 1/2 it is formed as a log-sum-exp of the quadrature terms
+    (no underflow, no loss of the small terms).
+    """
     err = 0.0 if rate_model == "shannon" else e
     if fading == "awgn":
         if rate_model == "fbl":
-            s = float(n * fbl_rate(snr, n, e))
+            bits = np.array([float(n * fbl_rate(snr, n, e))])
         else:
-            s = float(n * np.log2(1.0 + snr))
-        em1 = np.expm1(-theta * s)
-        return np.log1p((1.0 - err) * em1)
-    bits, w, _p0 = _fading_nodes(snr, n, e, fading, m, rate_model)
-    # E[expm1(-theta S)] over the support where S > 0 (S = 0 contributes 0)
-    em1 = np.expm1(-np.multiply.outer(theta, bits)) @ w
-    return np.log1p((1.0 - err) * em1)
+            bits = np.array([float(n * np.log2(1.0 + snr))])
+        w, p0 = np.ones(1), 0.0
+    else:
+        bits, w, p0 = _fading_nodes(snr, n, e, fading, m, rate_model)
+    x = -np.multiply.outer(theta, bits)
+    lin = (1.0 - err) * (np.expm1(x) @ w)  # E[...] - 1; S = 0 contributes exactly 0
+    with np.errstate(divide="ignore"):
+        out = np.log1p(np.maximum(lin, -1.0))
+    far = lin < -0.5
+    if np.any(far):
+        with np.errstate(divide="ignore"):
+            logs = [np.full(int(far.sum()), np.log(err) if err > 0 else -np.inf)]
+            if p0 > 0:
+                logs.append(np.full(int(far.sum()), np.log1p(-err) + np.log(p0)))
+            terms = np.log1p(-err) + np.log(w)[None, :] + x[far]
+            logs.append(np.logaddexp.reduce(terms, axis=1))
+        out[far] = np.logaddexp.reduce(np.stack(logs), axis=0)
+    return out
 
 
 def mean_frame_bits(

@@ -1,0 +1,1 @@
+"""Control side of the loop: the control stage of P1 and its LQR references."""

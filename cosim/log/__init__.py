@@ -1,0 +1,25 @@
+"""MCAP logging of simulation runs (DESIGN.md section 4, "MCAP log").
+
+- :class:`LogWriter` writes JSON messages with ``jsonschema`` schemas, one
+  channel per topic, log time = simulated time [ns].
+- :class:`LogReader`, :func:`read_metadata`, :func:`iter_messages` read them
+  back (also from a truncated file); :class:`LogError` reports bad files.
+- :data:`TOPIC_SCHEMAS` is the topic -> JSON Schema table.
+"""
+
+from .reader import LogError, LogReader, iter_messages, read_metadata
+from .schemas import P1_STATUSES, TOPIC_SCHEMAS
+from .writer import LogWriter, encode_message, package_versions, sanitize
+
+__all__ = [
+    "P1_STATUSES",
+    "TOPIC_SCHEMAS",
+    "LogError",
+    "LogReader",
+    "LogWriter",
+    "encode_message",
+    "iter_messages",
+    "package_versions",
+    "read_metadata",
+    "sanitize",
+]

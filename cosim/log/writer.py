@@ -1,0 +1,354 @@
+"""MCAP log writer: JSON messages with ``jsonschema`` schemas, one per topic.
+
+The log is written to ``<path>.part`` and renamed to ``path`` by
+:meth:`LogWriter.close`, so a file under the final name is always complete.
+:meth:`LogWriter.flush` closes the chunk in progress and fsyncs, so a crashed
+run leaves a ``.part`` file that :class:`cosim.log.reader.LogReader` reads up
+to the last flushed (or full) chunk.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+from collections.abc import Callable, Mapping
+from importlib.metadata import PackageNotFoundError
+from importlib.metadata import version as _dist_version
+from types import TracebackType
+from typing import IO, Any
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+
+from .schemas import TOPIC_SCHEMAS, schema_bytes, schema_name
+
+__all__ = ["LogWriter", "PART_SUFFIX", "encode_message", "package_versions", "sanitize"]
+
+#: Suffix of the file being written; renamed away on close.
+PART_SUFFIX = ".part"
+
+_PACKAGES = ("numpy", "scipy", "simpy", "casadi", "mcap")
+
+_COMPRESSION = {
+    "zstd": CompressionType.ZSTD,
+    "lz4": CompressionType.LZ4,
+    "none": CompressionType.NONE,
+    "": CompressionType.NONE,
+}
+
+
+def package_versions() -> dict[str, str]:
+    """Versions of python and of the numerical packages; missing ones are omitted."""
+    out = {"python": platform.python_version()}
+    for name in _PACKAGES:
+        try:
+            out[name] = _dist_version(name)
+        except PackageNotFoundError:
+            pass
+    return out
+
+
+# --- JSON encoding (hot path) ---------------------------------------------------
+
+
+def _default(obj: Any) -> Any:
+    """``json`` fallback for numpy arrays and scalars (returns plain Python)."""
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, tuple | set | frozenset):
+        return list(obj)
+    raise TypeError(f"cannot log a value of type {type(obj).__name__}")
+
+
+def _make_strict_encoder() -> Callable[[Any], str]:
+    """Compact JSON encoder that raises ``ValueError`` on NaN/inf.
+
+    Uses the C encoder built once (``JSONEncoder.encode`` rebuilds it on every
+    call); falls back to ``JSONEncoder.encode`` if the C API differs.
+    """
+    slow = json.JSONEncoder(allow_nan=False, separators=(",", ":"), default=_default).encode
+    try:
+        from json.encoder import c_make_encoder, encode_basestring_ascii
+
+        it = c_make_encoder(  # markers, default, encoder, indent, separators, sort, skip, nan
+            None, _default, encode_basestring_ascii, None, ":", ",", False, False, False
+        )
+
+        def fast(obj: Any) -> str:
+            return "".join(it(obj, 0))
+
+        probe = {"a": [1.5, True, None, "\u00e9", np.int64(2)]}
+        if fast(probe) != slow(probe):
+            return slow
+        try:
+            fast({"a": math.nan})
+        except ValueError:
+            return fast
+    except Exception:
+        pass
+    return slow
+
+
+_strict_encode = _make_strict_encoder()
+_LENIENT = json.JSONEncoder(allow_nan=True, separators=(",", ":"), default=_default)
+
+
+_PLAIN = frozenset({int, str, bool, type(None)})
+
+
+def sanitize(obj: Any) -> Any:
+    """A copy of ``obj`` with NaN/+-inf replaced by ``None`` and numpy made plain.
+
+    Walks dicts, lists and tuples (tuples become lists); numpy arrays are
+    converted with ``.tolist()`` and numpy scalars with ``.item()`` first.
+    Flat containers of plain scalars are handled without recursion.
+    """
+    tp = type(obj)
+    if tp is float:
+        return obj if obj - obj == 0.0 else None  # inf - inf and nan - nan are nan
+    if tp is dict:
+        out = {}
+        for key, v in obj.items():
+            tv = type(v)
+            if tv is float:
+                out[key] = v if v - v == 0.0 else None
+            elif tv in _PLAIN:
+                out[key] = v
+            else:
+                out[key] = sanitize(v)
+        return out
+    if tp is list or tp is tuple:
+        return [
+            (v if v - v == 0.0 else None)
+            if type(v) is float
+            else (v if type(v) in _PLAIN else sanitize(v))
+            for v in obj
+        ]
+    if tp in _PLAIN:
+        return obj
+    if isinstance(obj, np.ndarray):
+        return sanitize(obj.tolist())
+    if isinstance(obj, np.generic):
+        return sanitize(obj.item())
+    if isinstance(obj, float):  # other float subclasses
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, Mapping):
+        return sanitize(dict(obj))
+    if isinstance(obj, list | tuple | set | frozenset):
+        return sanitize(list(obj))
+    return obj
+
+
+def encode_message(msg: Mapping[str, Any]) -> bytes:
+    """Serialise ``msg`` to compact strict JSON (NaN/inf as null), UTF-8.
+
+    Fast path: one strict ``json`` encode (numpy handled by the ``default``
+    hook); only if that fails on a non-finite float is the message sanitised
+    and encoded again.
+    """
+    try:
+        return _strict_encode(msg).encode()
+    except ValueError:
+        return _strict_encode(sanitize(msg)).encode()
+
+
+#: After a message of a channel needed sanitising, the next this many messages of
+#: that channel are sanitised directly (skipping the failing fast attempt).
+_DIRTY_RUN = 64
+
+
+# --- writer ---------------------------------------------------------------------
+
+
+class LogWriter:
+    """Write one simulation run as an MCAP file (context manager).
+
+    :param path: final file name (e.g. ``RUN.mcap``); data go to ``path + ".part"``
+        until :meth:`close`.
+    :param scenario: the resolved scenario (JSON-serialisable; numpy allowed).
+    :param seed: the run's seed.
+    :param cosim_version: version of cosim that produced the run.
+    :param chunk_size: uncompressed chunk size [byte] at which a chunk is closed.
+    :param compression: ``"zstd"`` (default), ``"lz4"`` or ``"none"``.
+
+    Leaving the ``with`` block normally calls :meth:`close`; leaving it with an
+    exception calls :meth:`abort` (no file is left behind).
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        *,
+        scenario: Mapping[str, Any],
+        seed: int,
+        cosim_version: str,
+        chunk_size: int = 1 << 20,
+        compression: str = "zstd",
+    ) -> None:
+        try:
+            ctype = _COMPRESSION[compression.lower() if compression else ""]
+        except KeyError:
+            raise ValueError(
+                f"compression must be 'zstd', 'lz4' or 'none', not {compression!r}"
+            ) from None
+        self.path: str = os.fspath(path)
+        self.part_path: str = self.path + PART_SUFFIX
+        self._channels: dict[str, int] = {}
+        self._seq: dict[int, int] = {}
+        self._dirty: dict[int, int] = {}  # channel -> messages left to sanitise directly
+        self._closed = False
+        self._file: IO[bytes] = open(self.part_path, "wb")
+        try:
+            self._writer = Writer(self._file, chunk_size=chunk_size, compression=ctype)
+            self._writer.start(profile="", library=f"cosim {cosim_version}")
+            self._writer.add_metadata(
+                "scenario",
+                {
+                    # Python JSON (inf as Infinity) so that the scenario round-trips.
+                    "scenario": _LENIENT.encode(dict(scenario)),
+                    "seed": str(int(seed)),
+                    "cosim_version": str(cosim_version),
+                    "versions": json.dumps(package_versions()),
+                },
+            )
+            self._file.flush()  # a .part file always starts with header and metadata
+        except BaseException:
+            self._file.close()
+            _remove(self.part_path)
+            raise
+
+    # -- context manager -------------------------------------------------------
+
+    def __enter__(self) -> LogWriter:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+    # -- writing ---------------------------------------------------------------
+
+    @property
+    def closed(self) -> bool:
+        """True after :meth:`close` or :meth:`abort`."""
+        return self._closed
+
+    def _channel(self, topic: str) -> int:
+        if self._closed:
+            raise ValueError(f"log {self.path} is closed")
+        if topic not in TOPIC_SCHEMAS:
+            raise KeyError(f"no schema for log topic {topic!r}")
+        sid = self._writer.register_schema(
+            name=schema_name(topic), encoding="jsonschema", data=schema_bytes(topic)
+        )
+        cid = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+        self._channels[topic] = cid
+        self._seq[cid] = 0
+        self._dirty[cid] = 0
+        return cid
+
+    def write(self, topic: str, t: float, msg: Mapping[str, Any]) -> None:
+        """Log ``msg`` on ``topic`` at simulated time ``t`` [s].
+
+        Log time and publish time are ``round(t * 1e9)`` [ns]; ``msg`` should
+        contain ``t`` itself (the schema requires it). NaN and +-inf become
+        null; numpy arrays/scalars are converted to plain JSON.
+        """
+        cid = self._channels.get(topic)
+        if cid is None:
+            cid = self._channel(topic)
+        dirty = self._dirty[cid]
+        if dirty:
+            self._dirty[cid] = dirty - 1
+            data = _strict_encode(sanitize(msg)).encode()
+        else:
+            try:
+                data = _strict_encode(msg).encode()
+            except ValueError:
+                self._dirty[cid] = _DIRTY_RUN
+                data = _strict_encode(sanitize(msg)).encode()
+        ns = round(t * 1e9)
+        if ns < 0:
+            raise ValueError(f"log time must be >= 0 s, got t = {t!r} on {topic}")
+        seq = self._seq[cid]
+        self._seq[cid] = (seq + 1) & 0xFFFFFFFF
+        self._writer.add_message(
+            channel_id=cid, log_time=ns, data=data, publish_time=ns, sequence=seq
+        )
+
+    def flush(self) -> None:
+        """Close the chunk in progress, write it and fsync the ``.part`` file.
+
+        After this returns, every message written so far survives a crash
+        (it can be read back from the ``.part`` file). Each call ends a
+        chunk, so flushing very often lowers compression.
+        """
+        if self._closed:
+            return
+        end_chunk = getattr(self._writer, "flush", None)
+        if end_chunk is not None:
+            end_chunk()  # mcap >= 1.6: finalises the chunk, writes it, flushes the stream
+        # (older mcap has no public way to end a chunk: only full chunks reach the file)
+        self._file.flush()
+        os.fsync(self._file.fileno())
+
+    def close(self) -> None:
+        """Write the summary and footer, fsync, and rename to the final path."""
+        if self._closed:
+            return
+        self._closed = True
+        self._channels = {}  # a later write() goes through _channel(), which refuses
+        try:
+            self._writer.finish()
+            self._file.flush()
+            os.fsync(self._file.fileno())
+        except BaseException:
+            self._file.close()
+            _remove(self.part_path)
+            raise
+        self._file.close()
+        os.replace(self.part_path, self.path)
+        _fsync_dir(os.path.dirname(os.path.abspath(self.path)))
+
+    def abort(self) -> None:
+        """Stop writing and delete the partial file; nothing is left behind."""
+        if self._closed:
+            return
+        self._closed = True
+        self._channels = {}  # a later write() goes through _channel(), which refuses
+        try:
+            self._file.close()
+        finally:
+            _remove(self.part_path)
+
+
+def _remove(path: str) -> None:
+    try:
+        os.remove(path)
+    except FileNotFoundError:
+        pass
+
+
+def _fsync_dir(directory: str) -> None:
+    """Make a rename durable (POSIX); silently skipped where unsupported."""
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)

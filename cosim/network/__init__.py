@@ -1,0 +1,1 @@
+"""Network side of the co-simulator: frame service draws and SimPy links."""

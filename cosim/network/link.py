@@ -1,0 +1,636 @@
+"""One link: a FIFO bit queue served frame by frame (SimPy), and verification servers.
+
+Units: time in s, data in bit, bandwidth in Hz, deadlines in s.
+
+Semantics of :class:`FrameLink` (DESIGN.md section 3). Frames run back to back
+on the link's own clock from t = 0; frame ``k`` starts at ``t_e + (k - k_e)
+T_f`` where ``(t_e, k_e)`` is the start of the current bandwidth epoch and
+``T_f = n / W``. At each frame start, packets put at or before that instant are
+queued; every queued packet whose deadline is earlier than that frame's end is
+dropped (drop time = the frame start) and its bits leave the queue; then the
+frame serves its bits FIFO. A packet departs at the end of the frame that
+serves its last bit; leftover bits of a frame go to the next packet that was
+queued at the frame start; a decoding-error frame serves 0 bits.
+
+Cost grows with packets, not frames: one SimPy event per departure, drop or
+change of plan. The frame in which the head finishes is found by bisection
+over cumulative frame bits (:meth:`FrameService.finish_frame`); drops are
+ordered by deadline in a heap, each packet's drop time fixed arithmetically
+from the frame grid when it is put (and recomputed if the bandwidth changes).
+
+All link events are scheduled with priority ``URGENT`` by default, so at one
+instant deliveries and drops come before ordinary timeouts (DESIGN.md section
+3, "Events at one instant"); at an instant, deliveries come before drops.
+``on_depart(packet, t_depart, dropped)`` is called with ``env.now ==
+t_depart`` after the link's state is updated, so it may call :meth:`put`,
+:meth:`set_bandwidth` or :meth:`set_deadline` on any link.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Callable
+from heapq import heappop, heappush
+from typing import Any
+
+import numpy as np
+import simpy
+from simpy.events import URGENT, Event
+
+from cosim.network.service import (
+    BIT_TOL,
+    DEFAULT_BLOCK,
+    NEVER,
+    CounterStream,
+    FrameService,
+    as_seed_sequence,
+)
+
+INF = math.inf
+SERVICES = ("fading", "exponential", "deterministic")
+
+__all__ = ["Packet", "Link", "FrameLink", "ServerLink", "make_link", "SERVICES"]
+
+
+class Packet:
+    """One packet. The caller sets ``bits`` (> 0) and ``meta``; :meth:`Link.put` sets the rest.
+
+    ``seq``: per-link counter from 0; ``t_enqueue``, ``t_depart``: s;
+    ``deadline``: absolute time (s) by which it must be delivered (inf = none);
+    ``dropped``: set when it leaves. ``meta`` is opaque (round, sensor, ...).
+    """
+
+    __slots__ = ("bits", "meta", "seq", "t_enqueue", "deadline", "t_depart", "dropped",
+                 "_ka", "_td", "_gone")
+
+    def __init__(self, bits: float, meta: Any = None) -> None:
+        if not bits > 0:
+            raise ValueError(f"packet bits must be > 0, got {bits!r}")
+        self.bits = bits
+        self.meta = meta
+        self.seq = -1
+        self.t_enqueue = math.nan
+        self.deadline = INF
+        self.t_depart = math.nan
+        self.dropped = False
+        self._ka = 0  # FrameLink: first frame at whose start the packet is queued
+        self._td = INF  # FrameLink: drop time under the current frame grid
+        self._gone = False
+
+    @property
+    def delay(self) -> float:
+        """``t_depart - t_enqueue`` [s] (nan while queued)."""
+        return self.t_depart - self.t_enqueue
+
+    def __repr__(self) -> str:
+        return (f"Packet(seq={self.seq}, bits={self.bits}, t_enqueue={self.t_enqueue}, "
+                f"deadline={self.deadline}, t_depart={self.t_depart}, dropped={self.dropped}, "
+                f"meta={self.meta!r})")
+
+
+OnDepart = Callable[[Packet, float, bool], Any]
+
+
+def _check_deadline(d: float) -> float:
+    d = float(d)
+    if not d >= 0:
+        raise ValueError(f"deadline must be >= 0 s or inf, got {d!r}")
+    return d
+
+
+class Link:
+    """Common part of a link: counters, deadlines, the callback and one pending wake-up.
+
+    Subclasses implement ``_enqueue(packet, now)``, ``_advance(now)`` and
+    :meth:`set_bandwidth`.
+    """
+
+    def __init__(
+        self,
+        env: simpy.Environment,
+        name: str,
+        *,
+        bandwidth: float | None,
+        deadline: float = INF,
+        on_depart: OnDepart | None = None,
+        priority: int = URGENT,
+    ) -> None:
+        self.env = env
+        self.name = name
+        self.on_depart = on_depart
+        self.bandwidth = bandwidth
+        self._rel_deadline = _check_deadline(deadline)
+        self._priority = priority
+        self._seq = 0
+        self.arrived = 0
+        self.delivered = 0
+        self.dropped = 0
+        self.arrived_bits = 0.0
+        self.delivered_bits = 0.0
+        self.dropped_bits = 0.0
+        self._q: deque[Packet] = deque()
+        self._timer: Event | None = None
+        self._timer_at = INF
+
+    # -- public API ------------------------------------------------------------------------
+
+    @property
+    def deadline(self) -> float:
+        """Relative deadline [s] given to packets put from now on (inf = none)."""
+        return self._rel_deadline
+
+    def set_deadline(self, deadline: float) -> None:
+        """Relative deadline [s] for packets put from now on: ``deadline = t_enqueue + D``."""
+        self._rel_deadline = _check_deadline(deadline)
+
+    def set_bandwidth(self, bandwidth: float) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def put(self, packet: Packet) -> Packet:
+        """Enqueue ``packet`` now (its arrival): sets seq, t_enqueue and deadline; returns it."""
+        now = self.env.now
+        packet.seq = self._seq
+        self._seq += 1
+        packet.t_enqueue = now
+        packet.deadline = now + self._rel_deadline
+        self.arrived += 1
+        self.arrived_bits += packet.bits
+        self._enqueue(packet, now)
+        return packet
+
+    def queued(self) -> list[Packet]:
+        """Packets still queued (FIFO order), e.g. to report them at the end of a run."""
+        return [p for p in self._q if not p._gone]
+
+    @property
+    def queued_packets(self) -> int:
+        """Number of packets still queued."""
+        return self.arrived - self.delivered - self.dropped
+
+    @property
+    def queued_bits(self) -> float:
+        """Bits of the packets still queued (whole packets, served part included)."""
+        return float(sum(p.bits for p in self._q if not p._gone))
+
+    def stats(self) -> dict[str, float]:
+        """Counters: arrived / delivered / dropped / queued, in packets and in bits."""
+        return {
+            "arrived": self.arrived,
+            "delivered": self.delivered,
+            "dropped": self.dropped,
+            "queued_packets": self.queued_packets,
+            "arrived_bits": self.arrived_bits,
+            "delivered_bits": self.delivered_bits,
+            "dropped_bits": self.dropped_bits,
+            "queued_bits": self.queued_bits,
+        }
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}({self.name!r}, arrived={self.arrived}, "
+                f"delivered={self.delivered}, dropped={self.dropped})")
+
+    # -- machinery ---------------------------------------------------------------------------
+
+    def _enqueue(self, packet: Packet, now: float) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _advance(self, now: float) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _finish(self, p: Packet, t: float, dropped: bool) -> None:
+        """Record that ``p`` left at ``t`` (== env.now) and call ``on_depart``."""
+        p.t_depart = t
+        p.dropped = dropped
+        p._gone = True
+        if dropped:
+            self.dropped += 1
+            self.dropped_bits += p.bits
+        else:
+            self.delivered += 1
+            self.delivered_bits += p.bits
+        cb = self.on_depart
+        if cb is not None:
+            cb(p, t, dropped)
+
+    def _wake_at(self, t: float) -> None:
+        """Make sure ``_advance`` runs at exactly ``t`` (unless a wake-up is due earlier)."""
+        if t >= self._timer_at:
+            return
+        env = self.env
+        now = env.now
+        delay = t - now
+        if now + delay != t:  # SimPy stores now + delay: make it exactly t
+            while now + delay < t:
+                delay = math.nextafter(delay, INF)
+            while now + delay > t:
+                delay = math.nextafter(delay, -INF)
+        ev = Event(env)
+        ev._ok = True
+        ev._value = None
+        ev.callbacks.append(self._on_wake)
+        env.schedule(ev, self._priority, delay)
+        self._timer = ev
+        self._timer_at = t
+
+    def _on_wake(self, ev: Event) -> None:
+        if ev is not self._timer:
+            return  # superseded by an earlier wake-up
+        self._timer = None
+        self._timer_at = INF
+        self._advance(self.env.now)
+
+
+class FrameLink(Link):
+    """FIFO bit queue served by the frames of a :class:`FrameService` (``service = "fading"``).
+
+    ``frames`` gives the bits of frame k; ``bandwidth`` W (Hz) sets ``T_f =
+    n / W``; ``deadline`` is the relative deadline (s) of packets put from now
+    on. See the module docstring for the semantics.
+    """
+
+    def __init__(
+        self,
+        env: simpy.Environment,
+        name: str,
+        *,
+        frames: FrameService,
+        bandwidth: float,
+        deadline: float = INF,
+        on_depart: OnDepart | None = None,
+        priority: int = URGENT,
+    ) -> None:
+        bandwidth = _check_bandwidth(bandwidth)
+        super().__init__(env, name, bandwidth=bandwidth, deadline=deadline,
+                         on_depart=on_depart, priority=priority)
+        if env.now != 0:
+            raise ValueError("a FrameLink's frames start at t = 0: create it before running")
+        self.frames = frames
+        self.blocklength = frames.blocklength
+        self._n = float(frames.blocklength)
+        self._paper = frames.bandwidth_dependent
+        # Frame grid: start(k) = te + (k - ke) * Tf for k >= ke; start(ke - 1) = prev_start.
+        self._tf = self._n / bandwidth
+        self._te = 0.0
+        self._ke = 0
+        self._prev_start = -INF
+        self._s_before = 0.0  # paper: bits of frame ke - 1
+        # Service position: frame kc with `left` unused bits (for packets queued at its start).
+        self._kc = -1
+        self._left = 0.0
+        # Head: finishing frame, bits left in it after the head, departure time.
+        self._head: Packet | None = None
+        self._kf = NEVER
+        self._hleft = 0.0
+        self._tdep = INF
+        self._h_ks = 0  # paper re-planning: the head's search started at frame _h_ks ...
+        self._h_need = 0.0  # ... needing _h_need bits from there
+        self._heap: list[tuple[float, int, Packet]] = []
+
+    # -- frame grid --------------------------------------------------------------------------
+
+    @property
+    def frame_duration(self) -> float:
+        """Duration T_f = n / W [s] of frames from the current epoch on."""
+        return self._tf
+
+    def frame_start(self, k: int) -> float:
+        """Start time [s] of frame ``k`` (frames of the current epoch and the one before it)."""
+        if k < self._ke - 1:
+            raise ValueError(f"frame {k} precedes the current bandwidth epoch")
+        if k == self._ke - 1:
+            return self._prev_start
+        return self._te + (k - self._ke) * self._tf
+
+    def frame_at(self, t: float) -> int:
+        """Index of the frame containing ``t`` (start <= t < end); t must not precede frame ke-1."""
+        te, ke, tf = self._te, self._ke, self._tf
+        if t < te:
+            return ke - 1
+        k = ke + int((t - te) / tf)
+        while te + (k + 1 - ke) * tf <= t:
+            k += 1
+        while k > ke and te + (k - ke) * tf > t:
+            k -= 1
+        return k
+
+    def _first_start_at_or_after(self, t: float) -> int:
+        te, ke, tf = self._te, self._ke, self._tf
+        if t <= te:
+            return ke - 1 if t <= self._prev_start else ke
+        k = ke + math.ceil((t - te) / tf)
+        while k > ke and te + (k - 1 - ke) * tf >= t:
+            k -= 1
+        while te + (k - ke) * tf < t:
+            k += 1
+        return k
+
+    def _drop_time(self, p: Packet) -> float:
+        """Start of the first frame >= p's first frame whose end is later than its deadline."""
+        te, ke, tf = self._te, self._ke, self._tf
+        dl = p.deadline
+        if dl < te:
+            k = ke - 1
+        else:
+            k = ke + int((dl - te) / tf)
+            while te + (k + 1 - ke) * tf <= dl:
+                k += 1
+            while k >= ke and te + (k - ke) * tf > dl:
+                k -= 1
+        if p._ka > k:
+            k = p._ka
+        return self._prev_start if k == ke - 1 else te + (k - ke) * tf
+
+    # -- bandwidth -----------------------------------------------------------------------------
+
+    def set_bandwidth(self, bandwidth: float) -> None:
+        """New bandwidth W [Hz]; it takes effect at the next frame boundary after now.
+
+        Frames from that boundary on last ``n / W``. Frame bits are indexed by
+        frame (they do not depend on W, except for ``rate_model = "paper"``,
+        whose head-of-line packet is re-planned).
+        """
+        bandwidth = _check_bandwidth(bandwidth)
+        now = self.env.now
+        k_now = self.frame_at(now)
+        new_epoch = k_now + 1 != self._ke
+        remaining = 0.0
+        replan = (self._paper and self._head is not None
+                  and (self._kf == NEVER or self._kf > k_now))
+        if replan:  # bits the head receives in frames _h_ks..k_now, at the old bit rates
+            ks, served = self._h_ks, 0.0
+            if ks <= k_now:
+                if ks == self._ke - 1:
+                    served += self._s_before
+                    ks += 1
+                if k_now >= ks:
+                    served += (k_now - ks + 1) * self.frames.paper_frame_bits(self.bandwidth)
+            remaining = self._h_need - served
+        if new_epoch:
+            if self._paper:
+                self._s_before = self.frames.paper_frame_bits(self.bandwidth)
+            self._prev_start = self._te + (k_now - self._ke) * self._tf
+            self._te = self._te + (k_now + 1 - self._ke) * self._tf
+            self._ke = k_now + 1
+        self.bandwidth = bandwidth
+        self._tf = self._n / bandwidth
+        if replan:
+            self._h_ks = self._ke
+            self._h_need = remaining
+            self._kf, self._hleft = self._search(self._ke, remaining)
+        if self._head is not None:
+            kf = self._kf
+            self._tdep = INF if kf == NEVER else self.frame_start(kf + 1)
+        heap = self._heap
+        for _, _, p in heap:
+            if not p._gone:
+                p._td = self._drop_time(p)
+        t = self._tdep
+        while heap and heap[0][2]._gone:
+            heappop(heap)
+        if heap and heap[0][2]._td < t:
+            t = heap[0][2]._td
+        if t < INF:
+            self._wake_at(t)
+
+    # -- queue -----------------------------------------------------------------------------------
+
+    def _search(self, k_start: int, need: float) -> tuple[int, float]:
+        """``frames.finish_frame``, with the paper model's bits of frame ke - 1 accounted for."""
+        if self._paper and k_start < self._ke:
+            s = self._s_before
+            if need <= s + BIT_TOL:
+                left = s - need
+                return k_start, (left if left > 0.0 else 0.0)
+            need -= s
+            k_start = self._ke
+        return self.frames.finish_frame(k_start, need, self.bandwidth)
+
+    def _enqueue(self, p: Packet, now: float) -> None:
+        p._ka = self._first_start_at_or_after(now)
+        self._q.append(p)
+        t = INF
+        if p.deadline < INF:
+            p._td = td = self._drop_time(p)
+            heappush(self._heap, (p.deadline, p.seq, p))
+            if self._heap[0][2] is p:
+                t = td
+        if self._head is None:
+            self._start_head()
+            if self._tdep < t:
+                t = self._tdep
+        if t < INF:
+            self._wake_at(t)
+
+    def _start_head(self) -> None:
+        """Make the first live queued packet the head and find the frame that completes it."""
+        q = self._q
+        while q and q[0]._gone:
+            q.popleft()
+        if not q:
+            self._head = None
+            self._tdep = INF
+            return
+        p = q[0]
+        self._head = p
+        kc = self._kc
+        if p._ka <= kc and self._left > 0.0:  # queued at the start of frame kc: use its leftover
+            left = self._left
+            if p.bits <= left + BIT_TOL:
+                kf, hleft = kc, left - p.bits
+                if hleft < 0.0:
+                    hleft = 0.0
+            else:
+                self._h_ks, self._h_need = kc + 1, p.bits - left
+                kf, hleft = self._search(kc + 1, p.bits - left)
+        else:
+            ks = kc + 1 if p._ka <= kc else p._ka
+            self._h_ks, self._h_need = ks, p.bits
+            kf, hleft = self._search(ks, p.bits)
+        self._kf = kf
+        self._hleft = hleft
+        if kf == NEVER:
+            self._tdep = INF
+        else:
+            k = kf + 1
+            self._tdep = (self._prev_start if k == self._ke - 1
+                          else self._te + (k - self._ke) * self._tf)
+
+    def _advance(self, now: float) -> None:
+        heap = self._heap
+        while True:
+            while heap and heap[0][2]._gone:
+                heappop(heap)
+            tx = heap[0][2]._td if heap else INF
+            td = self._tdep
+            if td <= tx:
+                if td > now:
+                    break
+                p = self._head
+                self._q.popleft()
+                self._kc = self._kf
+                self._left = self._hleft
+                p._gone = True
+                self._start_head()
+                self._finish(p, td, False)
+            else:
+                if tx > now:
+                    break
+                p = heappop(heap)[2]
+                p._gone = True
+                if p is self._head:
+                    self._q.popleft()
+                    self._kc = self.frame_at(tx) - 1  # frames before the drop went to p
+                    self._left = 0.0
+                    self._start_head()
+                self._finish(p, tx, True)
+        t = td if td < tx else tx
+        if t < INF:
+            self._wake_at(t)
+
+
+class ServerLink(Link):
+    """Single FIFO server for verification (``service = "exponential"`` or ``"deterministic"``).
+
+    ``"exponential"``: service times i.i.d. Exp(``mu``) [mu in packets/s], the
+    draw of packet ``seq`` being index ``seq`` of a :class:`CounterStream` on
+    ``seed``. ``"deterministic"``: fluid service at ``rate`` bit/s, service
+    time ``bits / rate`` (departures in a busy period are computed as its start
+    plus cumulative bits / rate). Deadline rule: when a packet reaches the head
+    of the line, it is dropped then if its deadline is earlier than its
+    completion time. ``bandwidth`` is recorded only (it does not change the
+    service).
+    """
+
+    def __init__(
+        self,
+        env: simpy.Environment,
+        name: str,
+        *,
+        kind: str,
+        mu: float | None = None,
+        rate: float | None = None,
+        seed: np.random.SeedSequence | int | None = None,
+        bandwidth: float | None = None,
+        deadline: float = INF,
+        on_depart: OnDepart | None = None,
+        priority: int = URGENT,
+        block_size: int = DEFAULT_BLOCK,
+    ) -> None:
+        super().__init__(env, name, bandwidth=bandwidth, deadline=deadline,
+                         on_depart=on_depart, priority=priority)
+        if kind == "exponential":
+            if mu is None or not (mu > 0 and math.isfinite(mu)):
+                raise ValueError("service 'exponential' needs mu > 0 (packets/s)")
+            self._stream: CounterStream | None = CounterStream(
+                as_seed_sequence(seed, "seed"), lambda rng, n: rng.standard_exponential(n),
+                block_size)
+        elif kind == "deterministic":
+            if rate is None or not (rate > 0 and math.isfinite(rate)):
+                raise ValueError("service 'deterministic' needs rate > 0 (bit/s)")
+            self._stream = None
+        else:
+            raise ValueError(
+                f"ServerLink kind must be 'exponential' or 'deterministic', got {kind!r}")
+        self.kind = kind
+        self.mu = mu
+        self.rate = rate
+        self._exp = kind == "exponential"
+        self._t_evt = INF  # time of the head's departure or drop
+        self._evt_drop = False
+        self._busy_t0 = 0.0  # deterministic: start of the busy period ...
+        self._busy_bits = 0.0  # ... and bits served in it so far
+
+    def set_bandwidth(self, bandwidth: float) -> None:
+        """Record a bandwidth [Hz]; verification servers ignore it."""
+        self.bandwidth = _check_bandwidth(bandwidth)
+
+    def _enqueue(self, p: Packet, now: float) -> None:
+        self._q.append(p)
+        if len(self._q) == 1:
+            self._busy_t0 = now
+            self._busy_bits = 0.0
+            self._start_head(now)
+            self._wake_at(self._t_evt)
+
+    def _start_head(self, now: float) -> None:
+        q = self._q
+        if not q:
+            self._t_evt = INF
+            return
+        p = q[0]
+        if self._exp:
+            c = now + self._stream.value(p.seq) / self.mu
+        else:
+            c = self._busy_t0 + (self._busy_bits + p.bits) / self.rate
+        if p.deadline < c:
+            self._t_evt, self._evt_drop = now, True
+        else:
+            self._t_evt, self._evt_drop = c, False
+
+    def _advance(self, now: float) -> None:
+        q = self._q
+        while q and self._t_evt <= now:
+            t = self._t_evt
+            dropped = self._evt_drop
+            p = q.popleft()
+            if not dropped:
+                self._busy_bits += p.bits
+            self._start_head(t)
+            self._finish(p, t, dropped)
+        if q:
+            self._wake_at(self._t_evt)
+
+
+def _check_bandwidth(w: float) -> float:
+    w = float(w)
+    if not (w > 0 and math.isfinite(w)):
+        raise ValueError(f"bandwidth must be a finite bandwidth > 0 Hz, got {w!r}")
+    return w
+
+
+def make_link(
+    env: simpy.Environment,
+    name: str,
+    *,
+    service: str | FrameService = "fading",
+    bandwidth: float,
+    blocklength: int | None = None,
+    deadline: float = INF,
+    on_depart: OnDepart | None = None,
+    snr: float | None = None,
+    error_prob: float = 1e-3,
+    fading: str = "rayleigh",
+    nakagami_m: float = 1.0,
+    rate_model: str = "fbl",
+    mu: float | None = None,
+    rate: float | None = None,
+    fading_seed: np.random.SeedSequence | int | None = None,
+    error_seed: np.random.SeedSequence | int | None = None,
+    service_seed: np.random.SeedSequence | int | None = None,
+    block_size: int = DEFAULT_BLOCK,
+    priority: int = URGENT,
+) -> Link:
+    """Build the link for a scenario's per-link ``service``.
+
+    ``"fading"`` (or a ready :class:`FrameService`): a :class:`FrameLink`
+    (needs ``snr``, ``blocklength``; seeds ``fading_seed`` unless awgn,
+    ``error_seed`` for fbl). ``"exponential"`` (``mu``, ``service_seed``) and
+    ``"deterministic"`` (``rate``): a :class:`ServerLink`.
+    """
+    if isinstance(service, FrameService):
+        return FrameLink(env, name, frames=service, bandwidth=bandwidth, deadline=deadline,
+                         on_depart=on_depart, priority=priority)
+    if service == "fading":
+        if snr is None or blocklength is None:
+            raise ValueError("service 'fading' needs snr and blocklength")
+        frames = FrameService(snr, blocklength, error_prob, fading=fading, nakagami_m=nakagami_m,
+                              rate_model=rate_model, fading_seed=fading_seed,
+                              error_seed=error_seed, block_size=block_size)
+        return FrameLink(env, name, frames=frames, bandwidth=bandwidth, deadline=deadline,
+                         on_depart=on_depart, priority=priority)
+    if service in ("exponential", "deterministic"):
+        return ServerLink(env, name, kind=service, mu=mu, rate=rate, seed=service_seed,
+                          bandwidth=bandwidth, deadline=deadline, on_depart=on_depart,
+                          priority=priority, block_size=block_size)
+    raise ValueError(f"service must be one of {SERVICES}, got {service!r}")

@@ -1,0 +1,61 @@
+"""Run summaries: per-link delay statistics, loop loss and cycle times.
+
+Shared by ``cosim run`` (from the simulation's own counters) and ``cosim
+replay`` (from the messages of a log), so both report the same figures.
+Times in s.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+
+import numpy as np
+
+
+def quantile(values: Sequence[float] | np.ndarray, q: float) -> float:
+    """Empirical quantile (numpy's default, linear interpolation); NaN when empty."""
+    if len(values) == 0:
+        return math.nan
+    return float(np.quantile(np.asarray(values, dtype=float), q))
+
+
+def link_summary(delays: Iterable[float], arrived: int, delivered: int, dropped: int,
+                 queued: int) -> dict[str, float | int]:
+    """Counts, drop rate (dropped / (delivered + dropped)) and delay quantiles of one link."""
+    d = np.asarray(list(delays) if not isinstance(delays, np.ndarray) else delays, dtype=float)
+    left = delivered + dropped
+    return {
+        "arrived": int(arrived),
+        "delivered": int(delivered),
+        "dropped": int(dropped),
+        "queued": int(queued),
+        "drop_rate": dropped / left if left else math.nan,
+        "delay_mean": float(d.mean()) if d.size else math.nan,
+        "delay_p50": quantile(d, 0.5),
+        "delay_p99": quantile(d, 0.99),
+        "delay_p999": quantile(d, 0.999),
+        "delay_max": float(d.max()) if d.size else math.nan,
+    }
+
+
+def loop_summary(cycle_times: Iterable[float | None], lost: Iterable[bool],
+                 any_drop: Iterable[bool] | None = None) -> dict[str, float | int]:
+    """Round loss rate and cycle-time quantiles over the rounds that were resolved."""
+    ct = np.asarray([c for c in cycle_times if c is not None and math.isfinite(c)], dtype=float)
+    lost_l = list(lost)
+    n = len(lost_l)
+    n_lost = int(sum(bool(x) for x in lost_l))
+    out: dict[str, float | int] = {
+        "rounds": n,
+        "rounds_lost": n_lost,
+        "loss_rate": n_lost / n if n else math.nan,
+        "cycle_time_mean": float(ct.mean()) if ct.size else math.nan,
+        "cycle_time_p50": quantile(ct, 0.5),
+        "cycle_time_p99": quantile(ct, 0.99),
+        "cycle_time_max": float(ct.max()) if ct.size else math.nan,
+    }
+    if any_drop is not None:
+        ad = list(any_drop)
+        out["round_drop_rate"] = sum(bool(x) for x in ad) / len(ad) if ad else math.nan
+    return out
