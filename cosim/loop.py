@@ -59,13 +59,20 @@ def _none_if_inf(x: float) -> float | None:
 class Loop:
     """A scenario's loop, ready to :meth:`run`.
 
-    ``log``: a :class:`cosim.log.LogWriter` or None; ``progress``: called with
-    the simulated time (s) now and then.
+    ``log``: a :class:`cosim.log.LogWriter` or None, flushed (chunk closed and
+    fsynced) every ``flush_every`` wall-clock seconds so that a killed process
+    loses at most that much; ``progress``: called with the simulated time (s)
+    now and then.
+
+    After :meth:`run`, besides the summary: ``delays[link]`` and
+    ``departures[link]`` (delivered packets' delays and delivery times, s, in
+    delivery order), ``departed_bits[link]``, ``trajectory`` (X_m per plant
+    step, an (M+1, 3) list) and ``commands`` (U_m per step).
     """
 
     def __init__(self, sc: Scenario, *, seed: int | None = None, log: Any = None,
                  progress: Callable[[float], None] | None = None,
-                 flush_every: float = 2.0) -> None:
+                 flush_every: float = 1.0) -> None:
         self.sc = sc
         self.seed = int(sc["run"]["seed"] if seed is None else seed)
         self.log = log
@@ -100,12 +107,16 @@ class Loop:
         self.cycle_lost: list[bool] = []
         self.cycle_any_drop: list[bool] = []
         self.delays: dict[str, list[float]] = {"uplink": [], "downlink": []}
+        self.departures: dict[str, list[float]] = {"uplink": [], "downlink": []}
+        self.departed_bits: dict[str, list[float]] = {"uplink": [], "downlink": []}
+        self.trajectory: list[list[float]] = []
+        self.commands: list[float] = []
         self.delivered_rounds: list[Round] = []  # commands at the device, oldest first
         self.actuator = ctl["actuator"]
         self.p1_status: dict[str, int] = {}
         self.controller: Any = None  # set by the closed-loop controller
         self.on_ready: Callable[[Round], None] = self._release_open_loop
-        self._next_flush = flush_every
+        self._last_flush = time.perf_counter()
         self.wall_seconds = math.nan
 
     # -- construction -----------------------------------------------------------------------
@@ -182,6 +193,8 @@ class Loop:
         else:
             rnd.samples.append(y)
             self.delays["uplink"].append(t - p.t_enqueue)
+            self.departures["uplink"].append(t)
+            self.departed_bits["uplink"].append(p.bits)
         rnd.resolved += 1
         if rnd.resolved == rnd.expected:
             rnd.t_ready = t
@@ -217,6 +230,8 @@ class Loop:
             self.lose(rnd, "downlink drop")
             return
         self.delays["downlink"].append(t - p.t_enqueue)
+        self.departures["downlink"].append(t)
+        self.departed_bits["downlink"].append(p.bits)
         rnd.t_delivered = t
         self.delivered_rounds.append(rnd)
 
@@ -281,11 +296,15 @@ class Loop:
                     self._sample(rnd, i, t)
             yield events.at_phase(env, 0.0, events.ACTUATOR)
             self.u = self._actuate(m)
+            x = self.x.tolist()
+            self.trajectory.append(x)
+            self.commands.append(self.u)
             if log is not None:
-                log.write("/plant/state", t, {"t": t, "x": self.x.tolist(), "u": self.u})
-                if t >= self._next_flush:
+                log.write("/plant/state", t, {"t": t, "x": x, "u": self.u})
+                now = time.perf_counter()
+                if now - self._last_flush >= self.flush_every:
                     log.flush()
-                    self._next_flush += self.flush_every
+                    self._last_flush = now
             if self.progress is not None and m % 20 == 0:
                 self.progress(t)
 
