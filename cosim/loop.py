@@ -19,8 +19,9 @@ import simpy
 
 from cosim import events
 from cosim.budget import design_allocation, network_model
+from cosim.network.ideal import IdealLink
 from cosim.network.link import Packet, make_link
-from cosim.scenario import Scenario
+from cosim.scenario import Scenario, ScenarioError
 from cosim.streams import component_rng, component_seed
 from cosim.summary import link_summary, loop_summary
 from cosim.theory import agv_discrete
@@ -97,10 +98,14 @@ class Loop:
         self.u = 0.0
         self.net_model = network_model(sc)
         self.alloc, self.alloc_status = design_allocation(sc, self.net_model)
-        self.uplink = self._make_link("uplink", self.alloc.W_u, self.alloc.D_u_max,
-                                      self._uplink_depart)
-        self.downlink = self._make_link("downlink", self.alloc.W_d, self.alloc.D_d_max,
-                                        self._downlink_depart)
+        if sc["network"]["ideal"]:
+            self.uplink = IdealLink(self.env, "uplink", on_depart=self._uplink_depart)
+            self.downlink = IdealLink(self.env, "downlink", on_depart=self._downlink_depart)
+        else:
+            self.uplink = self._make_link("uplink", self.alloc.W_u, self.alloc.D_u_max,
+                                          self._uplink_depart)
+            self.downlink = self._make_link("downlink", self.alloc.W_d, self.alloc.D_d_max,
+                                            self._downlink_depart)
         self.sensor_rngs = [component_rng(self.seed, "sensor", i) for i in range(self.ks)]
         self.rounds: dict[int, Round] = {}
         self.cycle_times: list[float | None] = []
@@ -117,6 +122,14 @@ class Loop:
         self.controller: Any = None  # set by the closed-loop controller
         self.on_ready: Callable[[Round], None] = self._release_open_loop
         self._last_flush = time.perf_counter()
+        if self.closed:
+            if ctl["p1"] != "two-stage":
+                raise ScenarioError("control.p1: only 'two-stage' is implemented in this "
+                                    "version ('joint' is planned)")
+            from cosim.control.controller import EdgeController
+
+            self.controller = EdgeController(self)
+            self.on_ready = self.controller.on_ready
         self.wall_seconds = math.nan
 
     # -- construction -----------------------------------------------------------------------

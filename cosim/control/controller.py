@@ -1,0 +1,146 @@
+"""The edge controller of the closed loop: fuse, solve P1, send the command packet.
+
+One solver used in sequence (DESIGN.md section 3): when several rounds are
+ready, the newest is solved and older ones are skipped (lost, ``stale``); a
+round with no delivered sample sends nothing and is lost. The entries k < d
+of a sequence (commands that cannot arrive in time) are fixed to the
+previous sequence's commands for those steps. Times in s.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from cosim import events
+from cosim.control.estimator import KalmanEstimator, MeanEstimator
+from cosim.control.p1 import ControlStage
+
+if TYPE_CHECKING:
+    from cosim.loop import Loop, Round
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+class EdgeController:
+    """Attached to a :class:`~cosim.loop.Loop` in closed-loop mode."""
+
+    def __init__(self, loop: Loop) -> None:
+        self.loop = loop
+        sc = loop.sc
+        ctl = sc["control"]
+        self.stage = ControlStage(
+            loop.at, loop.bt, np.array(ctl["P"]), ctl["R"],
+            s=ctl["S"] if ctl["S"] == "dare" else np.array(ctl["S"]),
+            p_l=None if ctl["lyapunov"] == "dare" else np.array(ctl["lyapunov"]),
+            horizon=loop.horizon, stability_constraint=ctl["stability_constraint"],
+            slack_penalty=ctl["slack_penalty"], x_floor=ctl["x_floor"])
+        if sc["sensing"]["estimator"] == "kalman":
+            self.estimator: MeanEstimator | KalmanEstimator = KalmanEstimator(
+                loop.sigma, loop.at, loop.bt)
+        else:
+            self.estimator = MeanEstimator(loop.sigma)
+        self.ideal = bool(sc["network"]["ideal"])
+        self.eps_c = 0.0 if self.ideal else float(loop.alloc.eps_c)
+        self.compute_delay = ctl["compute_delay"]
+        self.frame_d = 0.0 if self.ideal else loop.net_model.downlink.frame_time(loop.alloc.W_d)
+        self.status = loop.alloc_status  # "optimal" or "infeasible_fallback"
+        self.pending: list[Round] = []
+        self.busy = False
+        self.prev_m: int | None = None
+        self.prev_seq: np.ndarray | None = None
+        self.last_solved_m: int | None = None
+
+    # -- what the controller believes the device applies -------------------------------------
+    def planned(self, m: int) -> float:
+        """The previous sequence's command for plant step ``m`` (0 where it has none)."""
+        if self.prev_seq is None:
+            return 0.0
+        k = m - self.prev_m
+        return float(self.prev_seq[k]) if 0 <= k < len(self.prev_seq) else 0.0
+
+    # -- events ---------------------------------------------------------------------------------
+    def on_ready(self, rnd: Round) -> None:
+        """Round ``rnd`` has all its samples delivered or dropped."""
+        if not rnd.samples:
+            self._log_skipped(rnd)
+            self.loop.lose(rnd, "no samples")
+            return
+        self.pending.append(rnd)
+        if not self.busy:
+            self.busy = True
+            self.loop.env.process(self._serve())
+
+    def _serve(self):
+        env = self.loop.env
+        yield events.at_phase(env, 0.0, events.CONTROLLER)
+        while self.pending:
+            newest = max(self.pending, key=lambda r: r.j)
+            for rnd in self.pending:
+                if rnd is not newest:
+                    self._log_skipped(rnd)
+                    self.loop.lose(rnd, "stale")
+            self.pending = []
+            yield from self._solve(newest)
+        self.busy = False
+
+    def _solve(self, rnd: Round):
+        loop = self.loop
+        env = loop.env
+        xhat, noise_var = self.estimator.update(rnd.samples, rnd.m, self.planned)
+        delay = self.compute_delay
+        # the command leaves after the compute delay; a measured one is known only afterwards
+        known = 0.0 if delay == "measured" else float(delay)
+        d = self._committed(env.now + known, rnd)
+        u_fixed = [self.planned(rnd.m + k) for k in range(d)]
+        shift = 1 if self.last_solved_m is None else max(1, rnd.m - self.last_solved_m)
+        res = self.stage.solve(xhat, self.eps_c, noise_var, d, u_fixed, shift=shift)
+        self.last_solved_m = rnd.m
+        wait = res.wall_solve_ms / 1e3 if delay == "measured" else float(delay)
+        if wait > 0:
+            yield env.timeout(wait)
+        status = res.status
+        if status != "solver_fallback" and self.status == "infeasible_fallback":
+            status = "infeasible_fallback"
+        loop.p1_status[status] = loop.p1_status.get(status, 0) + 1
+        seq = np.asarray(res.u_sequence, dtype=float)
+        self.prev_m, self.prev_seq = rnd.m, seq
+        if loop.log is not None:
+            self._log(rnd, xhat, seq, res, status)
+        loop.send_command(rnd, seq.tolist())
+
+    def _committed(self, t_send: float, rnd: Round) -> int:
+        """d: commands of round ``rnd`` that cannot arrive before their step starts."""
+        if self.ideal:
+            return 0
+        x = (t_send - rnd.t_sense + self.frame_d) / self.loop.dt
+        return min(self.loop.horizon, max(0, math.ceil(x - 1e-9)))
+
+    # -- log ------------------------------------------------------------------------------------
+    def _alloc_fields(self) -> dict:
+        a = self.loop.alloc
+        return {"W_u": a.W_u, "W_d": a.W_d, "eps_u": a.eps_u, "eps_d": a.eps_d,
+                "eps_c": self.eps_c, "D_u_max": _finite(a.D_u_max), "D_d_max": _finite(a.D_d_max),
+                "C_u": a.C_u, "C_d": a.C_d, "lambda_u": a.lambda_u, "lambda_d": a.lambda_d}
+
+    def _log(self, rnd: Round, xhat: np.ndarray, seq: np.ndarray, res, status: str) -> None:
+        t = self.loop.env.now
+        self.loop.log.write("/control/p1", t, {
+            "t": t, "round": rnd.j, "xhat": xhat.tolist(), "n_samples": len(rnd.samples),
+            "u_sequence": seq.tolist(), **self._alloc_fields(), "J": res.J, "slack": res.slack,
+            "status": status, "iterations": res.iterations, "wall_solve_ms": res.wall_solve_ms})
+
+    def _log_skipped(self, rnd: Round) -> None:
+        loop = self.loop
+        loop.p1_status["skipped"] = loop.p1_status.get("skipped", 0) + 1
+        if loop.log is None:
+            return
+        t = loop.env.now
+        loop.log.write("/control/p1", t, {
+            "t": t, "round": rnd.j, "xhat": None, "n_samples": len(rnd.samples),
+            "u_sequence": None, **self._alloc_fields(), "J": None, "slack": None,
+            "status": "skipped", "iterations": None, "wall_solve_ms": None})

@@ -1,0 +1,168 @@
+"""The closed loop against independent truth: LQR by Riccati, the model, the estimator."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from cosim import scenario
+from cosim.control.lqr import finite_horizon_lqr
+from cosim.log import LogReader
+from cosim.loop import Loop, Round
+from cosim.runner import run_scenario
+from cosim.theory import agv_discrete, dare_lyapunov
+
+ROOT = Path(__file__).resolve().parents[1]
+TABLE1 = ROOT / "scenarios" / "paper-table1.toml"
+TOPICS = ("/plant/state", "/sensing/sample", "/net/uplink/packet", "/net/downlink/packet",
+          "/control/p1", "/loop/cycle")
+
+
+def messages(path, topic):
+    return [m for _, _, m in LogReader(path).messages(topic)]
+
+
+@pytest.fixture(scope="module")
+def table1_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("t1") / "table1.mcap"
+    summary = run_scenario(scenario.load(TABLE1), out=out)
+    return summary, out
+
+
+def test_ideal_network_commands_equal_finite_horizon_lqr(tmp_path):
+    sc = scenario.load(TABLE1, ["network.ideal=true", "sensing.sigma=0",
+                                "control.stability_constraint=false", "run.duration=3"])
+    out = tmp_path / "ideal.mcap"
+    run_scenario(sc, out=out)
+    at, bt = agv_discrete(0.125, 0.05)
+    p = np.diag([1.0, 1.0, 0.1])
+    s = dare_lyapunov(at, bt, p, 0.01)
+    p1 = messages(out, "/control/p1")
+    assert len(p1) == 61
+    for m in p1:
+        assert m["eps_c"] == 0.0
+        ref = finite_horizon_lqr(at, bt, p, 0.01, s, 10, np.array(m["xhat"])).u
+        np.testing.assert_allclose(m["u_sequence"], ref, rtol=1e-6, atol=1e-8)
+
+
+def test_perfect_sensing_no_loss_plant_follows_the_prediction(tmp_path):
+    sc = scenario.load(TABLE1, ["network.ideal=true", "sensing.sigma=0", "run.duration=3"])
+    out = tmp_path / "pred.mcap"
+    run_scenario(sc, out=out)
+    at, bt = agv_discrete(0.125, 0.05)
+    states = messages(out, "/plant/state")
+    p1 = {m["round"]: m for m in messages(out, "/control/p1")}
+    for m, st in enumerate(states[:-1]):
+        # the fused estimate is the true state, and the first command is applied at once
+        np.testing.assert_allclose(p1[m]["xhat"], st["x"], atol=1e-12)
+        assert st["u"] == pytest.approx(p1[m]["u_sequence"][0], abs=1e-12)
+        pred = at @ np.array(st["x"]) + bt[:, 0] * st["u"]
+        np.testing.assert_allclose(states[m + 1]["x"], pred, rtol=1e-12, atol=1e-12)
+
+
+def test_estimator_error_variance_is_sigma2_over_ks(tmp_path):
+    ks, sigma = 5, 1.5
+    sc = scenario.load(TABLE1, ["network.ideal=true", f"sensing.ks={ks}",
+                                f"sensing.sigma={sigma}", "run.duration=20"])
+    out = tmp_path / "est.mcap"
+    run_scenario(sc, out=out)
+    x = {round(m["t"] / 0.05): m["x"] for m in messages(out, "/plant/state")}
+    err = np.array([np.array(m["xhat"]) - x[m["round"]] for m in messages(out, "/control/p1")])
+    dof = err.size
+    var = sigma**2 / ks
+    chi2 = float((err**2).sum() / var)
+    # chi-square with dof degrees of freedom, two-sided 99.9 %
+    assert stats.chi2.ppf(0.0005, dof) < chi2 < stats.chi2.ppf(0.9995, dof)
+
+
+def _round(j: int, m: int, t_delivered: float, n: int = 10) -> Round:
+    r = Round(j, j * 0.05, m, 1)
+    r.u_sequence = [100.0 * j + k for k in range(n)]
+    r.t_delivered = t_delivered
+    return r
+
+
+@pytest.mark.parametrize(
+    ("actuator", "t_delivered", "step", "expected"),
+    [
+        ("fresh-only", 0.057, 2, 2.0),   # cycle time 57 ms > T_d: index 2 at step 2
+        ("fresh-only", 0.057, 1, 0.0),   # not yet delivered at step 1: eta = 0
+        ("fresh-only", 0.057, 3, 0.0),   # covers only r = 1 step: U = 0 afterwards
+        ("fresh-only", 0.050, 1, 1.0),   # a delivery at a step's instant counts for it
+        ("buffer", 0.057, 3, 3.0),       # the buffer keeps using the sequence
+        ("buffer", 0.057, 10, 0.0),      # past the horizon: U = 0
+    ],
+)
+def test_actuator_picks_the_command_of_the_cycle_time(actuator, t_delivered, step, expected):
+    sc = scenario.load(TABLE1, [f"control.actuator={actuator}", "run.mode=open-loop"])
+    loop = Loop(sc)
+    loop.delivered_rounds = [_round(0, 0, t_delivered)]
+    # steps before the delivery see nothing (the loop only lists delivered rounds)
+    if step * 0.05 < t_delivered - 1e-12:
+        loop.delivered_rounds = []
+    assert loop._actuate(step) == expected
+
+
+def test_actuator_newest_round_wins():
+    sc = scenario.load(TABLE1, ["control.actuator=buffer", "run.mode=open-loop"])
+    loop = Loop(sc)
+    loop.delivered_rounds = [_round(0, 0, 0.01), _round(1, 1, 0.06)]
+    assert loop._actuate(2) == 101.0
+
+
+def _fresh_only_reference(states, downlink, p1, dt=0.05, horizon=10):
+    """A second implementation of the paper's eta model: each delivered round covers the
+    single step at or after its delivery (T_s = T_d); uncovered steps apply U = 0."""
+    seqs = {m["round"]: m["u_sequence"] for m in p1 if m["u_sequence"] is not None}
+    cover: dict[int, int] = {}
+    for pkt in downlink:
+        if pkt["dropped"]:
+            continue
+        m0 = math.ceil(pkt["t_depart"] / dt - 1e-9)
+        j = pkt["round"]
+        if cover.get(m0, -1) < j:
+            cover[m0] = j
+    out = []
+    for m in range(len(states)):
+        j = cover.get(m)
+        out.append(0.0 if j is None or m - j >= horizon else seqs[j][m - j])
+    return out
+
+
+def test_fresh_only_losses_apply_zero_command(tmp_path):
+    sc = scenario.load(TABLE1, ["network.bandwidth_total=110e3", "sensing.ks=17",
+                                "run.duration=6"])
+    out = tmp_path / "lossy.mcap"
+    run_scenario(sc, out=out)
+    states = messages(out, "/plant/state")
+    ref = _fresh_only_reference(states, messages(out, "/net/downlink/packet"),
+                                messages(out, "/control/p1"))
+    got = [s["u"] for s in states]
+    assert got == pytest.approx(ref, abs=1e-12)
+    assert sum(1 for u in got if u == 0.0) > 0  # some steps had no command (eta = 0)
+
+
+def test_default_scenario_converges_and_logs_every_topic(table1_run):
+    summary, out = table1_run
+    states = messages(out, "/plant/state")
+    late = [abs(s["x"][0]) for s in states if s["t"] >= 10.0]
+    assert max(late) < 3.0
+    assert abs(summary["final_state"][0]) < 1.0
+    topics = {t for t, _, _ in LogReader(out).messages()}
+    assert set(TOPICS) <= topics
+    assert summary["p1_status"].get("optimal", 0) + summary["p1_status"].get("acceptable", 0) \
+        >= 395
+
+
+def test_past_the_knee_runs_with_fallback_and_more_losses():
+    good = run_scenario(scenario.load(TABLE1, ["run.duration=5"]))
+    bad = run_scenario(scenario.load(TABLE1, ["network.bandwidth_total=50e3",
+                                              "run.duration=5"]))
+    assert set(bad["p1_status"]) <= {"infeasible_fallback", "skipped"}
+    assert bad["p1_status"]["infeasible_fallback"] > 90
+    assert bad["links"]["uplink"]["drop_rate"] > 0.2 > good["links"]["uplink"]["drop_rate"]
+    assert bad["cycle_time_p50"] > 5 * good["cycle_time_p50"]
