@@ -54,6 +54,8 @@ class EdgeController:
         self.prev_m: int | None = None
         self.prev_seq: np.ndarray | None = None
         self.last_solved_m: int | None = None
+        #: per solve: (round, slack [J], J, status, wall_solve_ms)
+        self.solves: list[tuple[int, float, float, str, float]] = []
 
     # -- what the controller believes the device applies -------------------------------------
     def planned(self, m: int) -> float:
@@ -107,6 +109,7 @@ class EdgeController:
         if status != "solver_fallback" and self.status == "infeasible_fallback":
             status = "infeasible_fallback"
         loop.p1_status[status] = loop.p1_status.get(status, 0) + 1
+        self.solves.append((rnd.j, res.slack, res.J, status, res.wall_solve_ms))
         seq = np.asarray(res.u_sequence, dtype=float)
         self.prev_m, self.prev_seq = rnd.m, seq
         if loop.log is not None:
