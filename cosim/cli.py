@@ -109,8 +109,15 @@ def _print_run(s: dict[str, Any]) -> None:
               f"{f(ln['delay_mean'])}, p50 {f(ln['delay_p50'])}, p99 {f(ln['delay_p99'])}, "
               f"p99.9 {f(ln['delay_p999'])}")
     x = s["final_state"]
+    settle = s.get("settling_time")
+    settled = (f"; settled (|position| < 5 % of its start) at {settle:.2f} s"
+               if isinstance(settle, float) and math.isfinite(settle) else "")
     print(f"  final state: position {x[0]:.4g} m, velocity {x[1]:.4g} m/s, "
-          f"acceleration {x[2]:.4g} m/s^2")
+          f"acceleration {x[2]:.4g} m/s^2{settled}")
+    p = s["predicted"]
+    print(f"  predicted ({p['allocation']}): W_u {_si(p['W_u'], 'Hz')}, W_d {_si(p['W_d'], 'Hz')},"
+          f" eps_u {p['eps_u']:.3g}, eps_d {p['eps_d']:.3g}, eps_c {p['eps_c']:.3g}, "
+          f"D_u,max {_si(p['D_u_max'], 's')}, D_d,max {_si(p['D_d_max'], 's')}")
     if s["p1_status"]:
         print("  P1 status: " + ", ".join(f"{k} {v}" for k, v in s["p1_status"].items()))
 

@@ -21,9 +21,9 @@ from cosim import events
 from cosim.budget import design_allocation, network_model
 from cosim.network.ideal import IdealLink
 from cosim.network.link import Packet, make_link
-from cosim.scenario import Scenario, ScenarioError
+from cosim.scenario import Scenario
 from cosim.streams import component_rng, component_seed
-from cosim.summary import link_summary, loop_summary
+from cosim.summary import link_summary, loop_summary, settling_time
 from cosim.theory import agv_discrete
 
 INF = math.inf
@@ -123,9 +123,6 @@ class Loop:
         self.on_ready: Callable[[Round], None] = self._release_open_loop
         self._last_flush = time.perf_counter()
         if self.closed:
-            if ctl["p1"] != "two-stage":
-                raise ScenarioError("control.p1: only 'two-stage' is implemented in this "
-                                    "version ('joint' is planned)")
             from cosim.control.controller import EdgeController
 
             self.controller = EdgeController(self)
@@ -353,6 +350,9 @@ class Loop:
             "duration": self.duration,
             **loop,
             "final_state": self.x.tolist(),
+            "settling_time": settling_time([m * self.dt for m in range(len(self.trajectory))],
+                                           [x[0] for x in self.trajectory])
+            if self.closed else math.nan,
             "p1_status": dict(self.p1_status),
             "packets": {k: v["arrived"] for k, v in links.items()},
             "links": links,

@@ -1,8 +1,12 @@
 """Run one scenario: build the loop, log it to MCAP, return the summary.
 
 Used by ``cosim run`` and by the Monte Carlo executors. A run interrupted by
-SIGINT or SIGTERM still finishes its log (summary and footer written);
-:class:`Interrupted` carries the exit status (130 or 143).
+SIGINT or SIGTERM (``handle_signals=True``) still finishes its log (summary
+and footer written): the signal is never acted on in the middle of a log
+write, and a second signal while the log is being finished is ignored;
+:class:`Interrupted` carries the exit status (130 or 143). A SIGKILL-ed run
+leaves ``RUN.mcap.part``, readable up to its last flush (the loop flushes
+every second of wall time).
 """
 
 from __future__ import annotations
@@ -18,13 +22,78 @@ from cosim import __version__
 from cosim.scenario import Scenario
 
 
-class Interrupted(Exception):
-    """The run was stopped by a signal; ``status`` is 128 + the signal number."""
+class Interrupted(BaseException):
+    """The run was stopped by a signal; ``status`` is 128 + the signal number.
+
+    A ``BaseException`` (like ``KeyboardInterrupt``) so that no ``except
+    Exception`` in the simulation swallows it; its ``args`` are
+    ``(status, summary)`` so that copies (SimPy re-creates exceptions it
+    throws into waiting processes) keep the status.
+    """
 
     def __init__(self, status: int, summary: dict[str, Any] | None = None) -> None:
-        super().__init__(f"interrupted (exit status {status})")
+        super().__init__(status, summary)
         self.status = status
         self.summary = summary
+
+    def __str__(self) -> str:
+        return f"interrupted (exit status {self.status})"
+
+
+class _SignalGuard:
+    """SIGINT/SIGTERM -> :class:`Interrupted`, never in the middle of a log write.
+
+    The handler raises at once unless a log write or flush is in progress
+    (``depth > 0``); then the signal is remembered and raised when the write
+    returns. If something swallows the exception, the next log write raises it
+    again. Once ``closing`` is set (the log is being finished), signals are
+    only remembered, so a second Ctrl-C cannot cut the summary and footer.
+    """
+
+    def __init__(self) -> None:
+        self.depth = 0
+        self.signum: int | None = None
+        self.closing = False
+
+    def handler(self, signum: int, frame: Any) -> None:  # noqa: ARG002
+        if self.signum is None:
+            self.signum = signum
+        if self.depth == 0 and not self.closing:
+            raise Interrupted(128 + self.signum)
+
+    def check(self) -> None:
+        """Raise the remembered signal now (called after each write)."""
+        if self.signum is not None and self.depth == 0 and not self.closing:
+            raise Interrupted(128 + self.signum)
+
+
+class _GuardedLog:
+    """A :class:`cosim.log.LogWriter` whose ``write``/``flush`` a signal cannot cut."""
+
+    def __init__(self, writer: Any, guard: _SignalGuard) -> None:
+        self._writer = writer
+        self._guard = guard
+
+    def write(self, topic: str, t: float, msg: Any) -> None:
+        g = self._guard
+        g.depth += 1
+        try:
+            self._writer.write(topic, t, msg)
+        finally:
+            g.depth -= 1
+        g.check()
+
+    def flush(self) -> None:
+        g = self._guard
+        g.depth += 1
+        try:
+            self._writer.flush()
+        finally:
+            g.depth -= 1
+        g.check()
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._writer, name)
 
 
 def default_log_path(sc: Scenario, seed: int) -> Path:
@@ -87,23 +156,32 @@ def run_scenario(
         resolved["run"] = {**resolved["run"], "seed": seed}
         writer = LogWriter(str(out), scenario=resolved, seed=seed, cosim_version=__version__)
     old: dict[int, Any] = {}
+    guard = _SignalGuard()
+    log: Any = writer
     if handle_signals:
-        def _raise(signum, frame):  # noqa: ARG001
-            raise Interrupted(128 + signum)
-
+        if writer is not None:
+            log = _GuardedLog(writer, guard)
         for s in (signal.SIGINT, signal.SIGTERM):
-            old[s] = signal.signal(s, _raise)
+            old[s] = signal.signal(s, guard.handler)
     loop = None
     try:
-        loop = Loop(sc, seed=seed, log=writer, progress=progress)
+        loop = Loop(sc, seed=seed, log=log, progress=progress)
         summary = loop.run()
+        guard.closing = True  # a signal from here on cannot cut the log's summary/footer
+        if writer is not None:
+            writer.close()
     except (Interrupted, KeyboardInterrupt) as exc:
+        guard.closing = True
         status = exc.status if isinstance(exc, Interrupted) else 130
         if writer is not None:
             writer.close()
-        partial = loop.summary() if loop is not None else None
+        try:
+            partial = loop.summary() if loop is not None else None
+        except Exception:  # the loop was stopped at an arbitrary point
+            partial = None
         raise Interrupted(status, partial) from None
     except BaseException:
+        guard.closing = True
         if writer is not None:
             writer.abort()
         raise
@@ -111,7 +189,6 @@ def run_scenario(
         for s, h in old.items():
             signal.signal(s, h)
     if writer is not None:
-        writer.close()
         summary["log"] = str(out)
     return summary
 

@@ -59,3 +59,23 @@ def loop_summary(cycle_times: Iterable[float | None], lost: Iterable[bool],
         ad = list(any_drop)
         out["round_drop_rate"] = sum(bool(x) for x in ad) / len(ad) if ad else math.nan
     return out
+
+
+SETTLING_FRACTION = 0.05
+"""The loop has settled once |position| stays within this share of |x0 position|."""
+
+
+def settling_time(times: Sequence[float], positions: Sequence[float],
+                  fraction: float = SETTLING_FRACTION) -> float:
+    """First time [s] after which |position| stays below ``fraction`` * |initial position|.
+
+    NaN if it never settles (or the initial position is 0).
+    """
+    x = np.abs(np.asarray(positions, dtype=float))
+    if x.size == 0 or x[0] == 0:
+        return math.nan
+    outside = np.nonzero(x > fraction * x[0])[0]
+    if outside.size == 0:
+        return float(times[0])
+    k = int(outside[-1]) + 1
+    return float(times[k]) if k < len(times) else math.nan

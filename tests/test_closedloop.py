@@ -166,3 +166,19 @@ def test_past_the_knee_runs_with_fallback_and_more_losses():
     assert bad["p1_status"]["infeasible_fallback"] > 90
     assert bad["links"]["uplink"]["drop_rate"] > 0.2 > good["links"]["uplink"]["drop_rate"]
     assert bad["cycle_time_p50"] > 5 * good["cycle_time_p50"]
+
+
+def test_joint_p1_is_feasible_but_degenerate(tmp_path):
+    """The paper's single NLP: every cycle's allocation satisfies the network constraints,
+    but eps_c is far above the two-stage optimum (J is flat in W and l)."""
+    out = tmp_path / "joint.mcap"
+    s = run_scenario(scenario.load(TABLE1, ["control.p1=joint", "run.duration=2"]), out=out)
+    assert set(s["p1_status"]) <= {"optimal", "acceptable"}
+    p1 = [m for m in messages(out, "/control/p1") if m["u_sequence"] is not None]
+    for m in p1:
+        assert m["W_u"] + m["W_d"] <= 1.5e6 * (1 + 1e-6)
+        assert m["D_u_max"] + m["D_d_max"] <= 0.15 * (1 + 1e-6)
+        assert m["eps_c"] <= 0.1
+        assert m["W_u"] * 3.2129 >= 200e3 * (1 - 1e-6)
+    two_stage_eps = s["predicted"]["eps_c"]
+    assert min(m["eps_c"] for m in p1) > 1e50 * two_stage_eps

@@ -49,6 +49,17 @@ class EdgeController:
         self.compute_delay = ctl["compute_delay"]
         self.frame_d = 0.0 if self.ideal else loop.net_model.downlink.frame_time(loop.alloc.W_d)
         self.status = loop.alloc_status  # "optimal" or "infeasible_fallback"
+        a = loop.alloc
+        #: the allocation in force (logged with every solve); the joint P1 changes it
+        self.alloc = {"W_u": a.W_u, "W_d": a.W_d, "eps_u": a.eps_u, "eps_d": a.eps_d,
+                      "eps_c": self.eps_c, "D_u_max": a.D_u_max, "D_d_max": a.D_d_max,
+                      "C_u": a.C_u, "C_d": a.C_d, "lambda_u": a.lambda_u,
+                      "lambda_d": a.lambda_d}
+        self.joint = None
+        if ctl["p1"] == "joint" and not self.ideal and self.status == "optimal":
+            from cosim.control.joint import JointStage
+
+            self.joint = JointStage(self.stage, loop.net_model, a)
         self.pending: list[Round] = []
         self.busy = False
         self.prev_m: int | None = None
@@ -100,7 +111,12 @@ class EdgeController:
         d = self._committed(env.now + known, rnd)
         u_fixed = [self.planned(rnd.m + k) for k in range(d)]
         shift = 1 if self.last_solved_m is None else max(1, rnd.m - self.last_solved_m)
-        res = self.stage.solve(xhat, self.eps_c, noise_var, d, u_fixed, shift=shift)
+        if self.joint is not None:
+            res = self.joint.solve(xhat, noise_var, d, u_fixed)
+            if res.status != "solver_fallback":
+                self._apply(res)
+        else:
+            res = self.stage.solve(xhat, self.eps_c, noise_var, d, u_fixed, shift=shift)
         self.last_solved_m = rnd.m
         wait = res.wall_solve_ms / 1e3 if delay == "measured" else float(delay)
         if wait > 0:
@@ -116,6 +132,20 @@ class EdgeController:
             self._log(rnd, xhat, seq, res, status)
         loop.send_command(rnd, seq.tolist())
 
+    def _apply(self, res) -> None:
+        """Put the joint P1's allocation in force: bandwidths from the next frame on,
+        deadlines for packets enqueued from now on."""
+        loop = self.loop
+        loop.uplink.set_bandwidth(res.W_u)
+        loop.downlink.set_bandwidth(res.W_d)
+        loop.uplink.set_deadline(res.D_u_max)
+        loop.downlink.set_deadline(res.D_d_max)
+        self.eps_c = res.eps_c
+        self.frame_d = loop.net_model.downlink.frame_time(res.W_d)
+        self.alloc.update(W_u=res.W_u, W_d=res.W_d, eps_u=res.eps_u, eps_d=res.eps_d,
+                          eps_c=res.eps_c, D_u_max=res.D_u_max, D_d_max=res.D_d_max,
+                          C_u=res.C_u, C_d=res.C_d)
+
     def _committed(self, t_send: float, rnd: Round) -> int:
         """d: commands of round ``rnd`` that cannot arrive before their step starts."""
         if self.ideal:
@@ -125,10 +155,9 @@ class EdgeController:
 
     # -- log ------------------------------------------------------------------------------------
     def _alloc_fields(self) -> dict:
-        a = self.loop.alloc
-        return {"W_u": a.W_u, "W_d": a.W_d, "eps_u": a.eps_u, "eps_d": a.eps_d,
-                "eps_c": self.eps_c, "D_u_max": _finite(a.D_u_max), "D_d_max": _finite(a.D_d_max),
-                "C_u": a.C_u, "C_d": a.C_d, "lambda_u": a.lambda_u, "lambda_d": a.lambda_d}
+        a = dict(self.alloc)
+        a["D_u_max"], a["D_d_max"] = _finite(a["D_u_max"]), _finite(a["D_d_max"])
+        return a
 
     def _log(self, rnd: Round, xhat: np.ndarray, seq: np.ndarray, res, status: str) -> None:
         t = self.loop.env.now

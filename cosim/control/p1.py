@@ -86,6 +86,41 @@ def _as_matrix(m: Any, n: int, name: str) -> np.ndarray:
     return 0.5 * (a + a.T)
 
 
+def control_terms(stage: Any, u: Any, xhat: Any, eps: Any, nv: Any, onehot: Any) -> tuple:
+    """CasADi expressions (J, (1-eps_c) F1 - F2 at step d) of the control stage.
+
+    ``stage`` supplies at, bt, p, r, s, p_l, horizon and x_floor; ``u`` the N
+    commands, ``xhat`` the estimate, ``eps`` the loop loss (a number or an
+    expression), ``nv`` sigma^2/n and ``onehot`` the indicator of the first
+    free step d. Shared by the two-stage and the joint P1.
+    """
+    n = stage.horizon
+    at, bt = ca.DM(stage.at), ca.DM(stage.bt)
+    p, s, pl = ca.DM(stage.p), ca.DM(stage.s), ca.DM(stage.p_l)
+    x = xhat
+    cost = 0
+    xd = ca.SX.zeros(3)
+    ud = 0
+    for t in range(n):
+        cost += ca.bilin(p, x, x) + stage.r * u[t] ** 2
+        xd += onehot[t] * x
+        ud += onehot[t] * u[t]
+        x = ca.mtimes(at, x) + (1 - eps) * bt * u[t]
+    cost += ca.bilin(s, x, x)
+
+    # Theorem 3 at (X_d, U_d), as stability_terms(x=X_d, xhat=X_d, u=U_d).
+    ax = ca.mtimes(at, xd)
+    nrm2 = ca.dot(xd, xd)
+    floor2 = ca.fmax(nrm2, stage.x_floor**2)
+    kx = ud * nrm2 / floor2
+    nxt = ax + bt * kx
+    bpb = float(stage.bt[:, 0] @ stage.p_l @ stage.bt[:, 0])
+    vax = ca.bilin(pl, ax, ax)
+    f1 = ca.bilin(pl, nxt, nxt) + nv * bpb * ud**2 / floor2 - vax
+    f2 = ca.bilin(pl, xd, xd) - vax
+    return cost, (1 - eps) * f1 - f2
+
+
 class ControlStage:
     """The per-cycle control NLP of P1, built once, solved many times.
 
@@ -175,8 +210,6 @@ class ControlStage:
     # ------------------------------------------------------------------ build
     def _build(self, extra: dict[str, Any]) -> None:
         n = self.horizon
-        at, bt = ca.DM(self.at), ca.DM(self.bt)
-        p, s, pl = ca.DM(self.p), ca.DM(self.s), ca.DM(self.p_l)
         u = ca.SX.sym("U", n)
         xhat = ca.SX.sym("xhat", 3)
         eps = ca.SX.sym("eps_c")
@@ -184,28 +217,7 @@ class ControlStage:
         onehot = ca.SX.sym("onehot", n)
         par = ca.vertcat(xhat, eps, nv, onehot)
 
-        x = xhat
-        cost = 0
-        xd = ca.SX.zeros(3)
-        ud = 0
-        for t in range(n):
-            cost += ca.bilin(p, x, x) + self.r * u[t] ** 2
-            xd += onehot[t] * x
-            ud += onehot[t] * u[t]
-            x = ca.mtimes(at, x) + (1 - eps) * bt * u[t]
-        cost += ca.bilin(s, x, x)
-
-        # Theorem 3 at (X_d, U_d), as stability_terms(x=X_d, xhat=X_d, u=U_d).
-        ax = ca.mtimes(at, xd)
-        nrm2 = ca.dot(xd, xd)
-        floor2 = ca.fmax(nrm2, self.x_floor**2)
-        kx = ud * nrm2 / floor2
-        nxt = ax + bt * kx
-        bpb = float(self.bt[:, 0] @ self.p_l @ self.bt[:, 0])
-        vax = ca.bilin(pl, ax, ax)
-        f1 = ca.bilin(pl, nxt, nxt) + nv * bpb * ud**2 / floor2 - vax
-        f2 = ca.bilin(pl, xd, xd) - vax
-        gap = (1 - eps) * f1 - f2
+        cost, gap = control_terms(self, u, xhat, eps, nv, onehot)
 
         if self.stability_constraint:
             sl = ca.SX.sym("s")

@@ -1,0 +1,117 @@
+"""Benchmark of whole runs: the closed loop, P1 in the loop, and what MCAP logging costs.
+
+Three measurements in one process (the machine is shared; compare ratios):
+
+1. the default closed-loop run (scenarios/paper-table1.toml, 20 s) with MCAP
+   logging on: wall time per simulated second (goal <= 0.1), and P1's
+   per-cycle wall time (median goal <= 3 ms, p99 <= 20 ms) from the solver's
+   own timing;
+2. the same NLPs (the logged X_hat and sigma^2/n of the first ``--opti``
+   cycles) rebuilt with ``casadi.Opti`` every cycle and solved, against the
+   built-once ``nlpsol`` (goal >= 5x);
+3. an open-loop heavy run (110 kHz, k_s = 16) with and without logging: the
+   cost of logging per message and per packet.
+
+    python tools/bench_loop.py [--duration 20] [--opti 50]
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cosim import scenario
+from cosim.log import LogReader, LogWriter
+from cosim.loop import Loop
+
+ROOT = Path(__file__).resolve().parents[1]
+TABLE1 = ROOT / "scenarios" / "paper-table1.toml"
+
+
+def _bench_p1():
+    spec = importlib.util.spec_from_file_location("bench_p1", ROOT / "tools" / "bench_p1.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def timed_run(sc, out: Path | None, seed: int = 1) -> tuple[Loop, float, int]:
+    """(loop, wall seconds of the simulation, messages logged)."""
+    writer = None
+    if out is not None:
+        writer = LogWriter(str(out), scenario=sc.data, seed=seed, cosim_version="bench")
+    loop = Loop(sc, seed=seed, log=writer)
+    t0 = time.perf_counter()
+    loop.run()
+    wall = time.perf_counter() - t0
+    n = 0
+    if writer is not None:
+        writer.close()
+        n = sum(1 for _ in LogReader(str(out)).messages())
+    return loop, wall, n
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=20.0, help="simulated s per run")
+    ap.add_argument("--opti", type=int, default=50, help="cycles rebuilt with casadi.Opti")
+    args = ap.parse_args(argv)
+    tmp = Path(tempfile.mkdtemp(prefix="cosim-bench-"))
+
+    sc = scenario.load(TABLE1, [f"run.duration={args.duration}"])
+    loop, wall, n_msg = timed_run(sc, tmp / "closed.mcap")
+    solves = np.array([s[4] for s in loop.controller.solves])
+    per_sim_s = wall / args.duration
+    print(f"closed loop, {args.duration:g} s simulated, logging on ({n_msg} messages): "
+          f"{wall:.3f} s wall = {per_sim_s:.4f} wall-s per simulated s (goal <= 0.1)")
+    med, p99 = np.median(solves), np.quantile(solves, 0.99)
+    print(f"P1 in the loop: {len(solves)} solves, median {med:.2f} ms (goal <= 3), "
+          f"p99 {p99:.2f} ms (goal <= 20), max {solves.max():.2f} ms")
+
+    bp = _bench_p1()
+    stage = loop.controller.stage
+    msgs = [m for _, _, m in LogReader(str(tmp / "closed.mcap")).messages("/control/p1")
+            if m["xhat"] is not None][: args.opti]
+    sigma2 = float(sc["sensing"]["sigma"]) ** 2
+    eps_c = float(loop.controller.eps_c)
+    opti_ms, built_ms = [], []
+    stage.reset()
+    for m in msgs:
+        xhat = np.array(m["xhat"])
+        nv = sigma2 / m["n_samples"]
+        res = stage.solve(xhat, eps_c, nv, 0, None)
+        built_ms.append(res.wall_solve_ms)
+        guess = bp.lqr_rollout(stage.at, stage.bt, stage.k_lqr, xhat, eps_c, stage.horizon)
+        t0 = time.perf_counter()
+        bp.opti_solve(stage.at, stage.bt, stage.p, stage.r, stage.s, stage.p_l, stage.horizon,
+                      xhat, eps_c, nv, stage.x_floor, stage.slack_penalty, guess)
+        opti_ms.append(1e3 * (time.perf_counter() - t0))
+    ratio = np.median(opti_ms) / np.median(built_ms)
+    print(f"same {len(msgs)} NLPs: nlpsol built once median {np.median(built_ms):.2f} ms, "
+          f"casadi.Opti rebuilt every cycle median {np.median(opti_ms):.2f} ms: "
+          f"{ratio:.1f}x faster (goal >= 5)")
+
+    heavy = scenario.load(TABLE1, [f"run.duration={args.duration}", "run.mode=open-loop",
+                                   "network.bandwidth_total=110e3", "sensing.ks=16"])
+    best_off = best_on = np.inf
+    for _ in range(3):
+        lp, w_off, _ = timed_run(heavy, None)
+        best_off = min(best_off, w_off)
+        lp_on, w_on, n_on = timed_run(heavy, tmp / "open.mcap")
+        best_on = min(best_on, w_on)
+    pk = lp.uplink.arrived + lp.downlink.arrived
+    print(f"open loop 110 kHz, k_s = 16: {pk} packets, {n_on} messages; "
+          f"no log {best_off:.3f} s ({pk / best_off:,.0f} packets/s), "
+          f"log {best_on:.3f} s ({pk / best_on:,.0f} packets/s)")
+    print(f"MCAP logging costs {1e6 * (best_on - best_off) / n_on:.1f} us per message, "
+          f"{1e6 * (best_on - best_off) / pk:.1f} us per packet "
+          f"({(best_on / best_off - 1) * 100:.0f} % of the run)")
+
+
+if __name__ == "__main__":
+    main()
