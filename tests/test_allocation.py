@@ -326,3 +326,12 @@ def test_link_model_replace_does_not_share_cache():
     other = dataclasses.replace(up, snr=100.0)
     want = float(effective_capacity(TH_U, 1.0, 100.0, N_BL, E_U))
     assert other.capacity(TH_U, 1.0) == pytest.approx(want, rel=1e-12)
+
+
+def test_decay_rate_at_the_minimum_bandwidth_is_the_design_theta():
+    """At W_u = lambda_u / c_u(theta_u), C_u(theta_u) = lambda_u: theta* is theta_u itself
+    (the bracket ends exactly on the root)."""
+    up = LinkModel(20.0, 200, 1e-3, 1e-3)
+    lam = 280e3
+    w = up.min_bandwidth(lam)
+    assert up.decay_rate(lam, w) == pytest.approx(1e-3, rel=1e-9)

@@ -90,8 +90,10 @@ def decay_rate(arrival_rate, capacity_at: Callable[[float], float]) -> np.ndarra
             hi *= 10.0
             if hi > 1e6:
                 return np.nan
-        f = lambda u: float(capacity_at(np.exp(u))) - x  # noqa: E731
-        return float(np.exp(brentq(f, np.log(lo), np.log(hi), xtol=1e-14, rtol=1e-13)))
+        f = lambda th: float(capacity_at(th)) - x  # noqa: E731
+        if f(hi) == 0.0:
+            return hi
+        return float(brentq(f, lo, hi, xtol=1e-300, rtol=1e-13))
 
     return np.vectorize(one, otypes=[float])(lam)
 
