@@ -147,24 +147,28 @@ def run_scenario(
     from cosim.loop import Loop
 
     seed = int(sc["run"]["seed"] if seed is None else seed)
-    writer = None
-    if out is not None:
-        from cosim.log import LogWriter
-
-        Path(out).parent.mkdir(parents=True, exist_ok=True)
-        resolved = dict(sc.data)
-        resolved["run"] = {**resolved["run"], "seed": seed}
-        writer = LogWriter(str(out), scenario=resolved, seed=seed, cosim_version=__version__)
     old: dict[int, Any] = {}
     guard = _SignalGuard()
-    log: Any = writer
     if handle_signals:
-        if writer is not None:
-            log = _GuardedLog(writer, guard)
         for s in (signal.SIGINT, signal.SIGTERM):
             old[s] = signal.signal(s, guard.handler)
+    writer = None
     loop = None
     try:
+        if out is not None:
+            from cosim.log import LogWriter
+
+            Path(out).parent.mkdir(parents=True, exist_ok=True)
+            resolved = dict(sc.data)
+            resolved["run"] = {**resolved["run"], "seed": seed}
+            guard.depth += 1  # a signal waits until the header and metadata are written
+            try:
+                writer = LogWriter(str(out), scenario=resolved, seed=seed,
+                                   cosim_version=__version__)
+            finally:
+                guard.depth -= 1
+            guard.check()
+        log: Any = _GuardedLog(writer, guard) if handle_signals and writer is not None else writer
         loop = Loop(sc, seed=seed, log=log, progress=progress)
         summary = loop.run()
         guard.closing = True  # a signal from here on cannot cut the log's summary/footer
