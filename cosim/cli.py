@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from typing import Any, NoReturn
 
 from cosim import __version__
+from cosim.log import LogError
 from cosim.scenario import ScenarioError
 
 
@@ -57,6 +58,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="simulation engine (default: simpy)")
     r.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     r.set_defaults(func=cmd_run)
+
+    from cosim.replay import add_parser as add_replay_parser
+
+    add_replay_parser(sub)
 
     k = sub.add_parser("keys", help="list every scenario key with its default and unit")
     k.set_defaults(func=cmd_keys)
@@ -207,7 +212,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         return int(args.func(args) or 0)
-    except (UsageError, ScenarioError) as exc:
+    except (UsageError, ScenarioError, LogError) as exc:
         print(f"cosim: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
