@@ -54,8 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default=None, metavar="RUN.mcap",
                    help="MCAP log to write (default: runs/<scenario>-seed<N>.mcap)")
     r.add_argument("--no-log", action="store_true", help="write no log")
-    r.add_argument("--engine", choices=("simpy",), default="simpy",
-                   help="simulation engine (default: simpy)")
+    r.add_argument("--engine", choices=("simpy", "vector"), default="simpy",
+                   help="simulation engine: simpy (events, MCAP log) or vector (numpy, "
+                        "open-loop only, no log; default: simpy)")
     r.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     r.set_defaults(func=cmd_run)
 
@@ -77,6 +78,21 @@ def cmd_run(args: argparse.Namespace) -> int:
     seed = int(sc["run"]["seed"] if args.seed is None else args.seed)
     if args.seed is not None and args.seed < 0:
         raise UsageError("--seed: must be >= 0")
+    if args.engine == "vector":
+        from cosim.network.vector import check_scenario, run_vector
+
+        if args.out is not None:
+            raise UsageError("--out: the vector engine writes no log (use --engine simpy)")
+        try:
+            check_scenario(sc)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+        summary = run_vector(sc, seed=seed)
+        if args.json:
+            print_json(summary)
+        else:
+            _print_run(summary)
+        return 0
     out = None if args.no_log else (args.out or str(default_log_path(sc, seed)))
     if out is not None and not out.endswith(".mcap"):
         raise UsageError(f"--out: the log file must end in .mcap, got {out!r}")

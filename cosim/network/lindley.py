@@ -1,0 +1,796 @@
+"""Vectorised FIFO queues with deadlines: the frame link and the verification servers.
+
+Units: time in s, data in bit, bandwidth in Hz, frame indices are integers.
+These are the numpy counterparts of :class:`cosim.network.link.FrameLink` and
+:class:`cosim.network.link.ServerLink` for a fixed bandwidth and a fixed
+relative deadline ``D`` (open-loop mode); they reproduce the same per-packet
+outcomes from the same frame bits (:class:`~cosim.network.service.FrameService`
+drawn by frame index) without a per-packet Python loop.
+
+Frame link: the algorithm
+-------------------------
+Frame ``k`` starts at ``k T_f`` and serves ``S_k`` bits. Write ``F(k) =
+S_0 + ... + S_{k-1}`` for the bits offered before frame ``k`` (a *position*
+on the service axis). Packet ``p`` (FIFO order, ``b_p`` bits) is queued from
+frame ``ka_p`` (the first frame start at or after its arrival) and its drop
+frame is ``kd_p`` (the frame containing its deadline, or ``ka_p`` if later):
+it is dropped at the start of ``kd_p`` unless a frame ``kf < kd_p`` serves its
+last bit. With ``A_p = F(ka_p)`` and ``Delta_p = F(kd_p)``, the link state
+after packet ``p`` is one position ``P_p``; the next packet starts at
+``y_{p+1} = max(P_p, A_{p+1})`` and needs ``E_{p+1} = y_{p+1} + b_{p+1}``:
+
+* delivered iff ``E_p <= Delta_p + BIT_TOL``; it finishes in the first frame
+  ``kf`` with ``F(kf + 1) >= E_p - BIT_TOL`` (a ``searchsorted``), departs at
+  ``(kf + 1) T_f``, and ``P_p = min(E_p, F(kf + 1))`` (its frame's leftover
+  goes to packets queued at that frame's start, exactly the ``max`` above);
+* dropped otherwise, at ``kd_p T_f``, and ``P_p = Delta_p``: a head dropped at
+  the start of ``kd_p`` wasted the frames before it, and any packet dropped
+  at the same instant has the same ``kd`` (deadlines ``t + D`` are monotone in
+  FIFO order, so ``kd`` is too; a packet still queued behind a head at its
+  drop frame is dropped with it, and drops happen in FIFO order).
+
+Induction gives ``P_p <= Delta_p`` for every packet, so up to the sub-bit
+tolerance the recursion is ``P_p = min(max(P_{p-1}, A_p) + b_p, Delta_p)``,
+a Lindley recursion between two moving barriers. With the cumulative packet
+bits ``C_p`` (exact: packet sizes are integers in practice) and ``x_p = P_p -
+C_p`` it reads ``x_p = clamp(x_{p-1}, alpha_p, beta_p) = min(max(x_{p-1},
+alpha_p), beta_p)``, ``alpha_p = A_p - C_{p-1}``, ``beta_p = Delta_p - C_p``.
+Clamps compose into clamps, ``clamp(clamp(x, a1, b1), a2, b2) = clamp(x,
+max(a1, a2), min(max(b1, a2), b2))``, an associative operation on pairs, so
+all prefixes come from a parallel (Hillis-Steele) scan in ``log2(n)`` numpy
+passes. Only ``max`` and ``min`` are involved: the scan is exactly the
+sequential recursion. Without deadlines (``beta = inf``) it is one
+``numpy.maximum.accumulate`` (the classic ``W_k = max_j`` form), and when no
+barrier binds the same single pass is used (checked, not assumed).
+Decisions are then re-derived from the scanned ``P`` with the link's own
+rules above. The clamp differs from those rules only when a packet ends
+within ``BIT_TOL`` (1e-6 bit) of a frame boundary or of its deadline
+position, and then by less than ``BIT_TOL`` in the state. The frames, their
+indices and the times ``k T_f`` are the link's to the bit; positions are
+sums taken in another order than the link's, so the engines round
+differently (by about 1e-8 bit). A decision can therefore differ only if a
+packet ends within that rounding of a boundary: of order 1e-11 per packet
+under fading, and never with exact arithmetic (integer frame bits, where
+ties are real and both engines resolve them alike). No difference has been
+seen (tests/test_vector.py compares every packet with the SimPy engine).
+
+Frames are only evaluated where packets need them. Packets of a window are
+split into *clusters* where the gap between arrival frames exceeds ``gap``
+frames; a cluster is evaluated on frames ``[first arrival, last arrival +
+margin)`` and clusters are laid end to end on one compressed service axis
+(idle frames between them never enter a cumulative sum). A cluster is
+assumed to start on an empty link; that is checked (the previous cluster must
+be resolved by the next one's first arrival frame), and a cluster whose last
+packet is unresolved within its frames is extended. Failing checks merge the
+two clusters; the rounds repeat on the changed clusters only. Windows bound
+memory (``window_packets`` packets, ``window_span`` frames); the state carried
+from one window to the next is SimPy's own: the frame ``kc`` that served the
+last packet and the bits ``left`` unused in it.
+
+Floating point: positions are relative to the window's first frame, so their
+magnitudes (and rounding, about 1e-8 bit) stay bounded however long the run;
+frame times are ``k * T_f`` exactly as the link computes them.
+
+Verification servers
+--------------------
+``"exponential"`` and ``"deterministic"`` (:class:`ServerQueue`): the head
+starts at ``h_p = max(a_p, r_{p-1})`` and completes at ``c_p = h_p + s_p``
+unless its deadline is earlier, in which case it is dropped at ``h_p``
+without service. Without drops ``r = S + maximum.accumulate(a - S_prev)``
+(``S`` the cumulative service times). A drop costs nothing, so the recursion
+is not monotone; instead each pass runs the drop-free recursion from an exact
+state to the first drop, which is then exact, and restarts after it (windows
+adapt to the gaps between drops; where drops are dense the next packets are
+stepped through with the link's own arithmetic instead). Deterministic service uses the link's own
+expression ``busy_start + (busy_bits + bits) / rate`` per busy period, so its
+times are the link's to the last bit; exponential times agree to rounding
+(about 1e-12 s).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from cosim.network.service import (
+    BIT_TOL,
+    DEFAULT_BLOCK,
+    CounterStream,
+    FrameService,
+    as_seed_sequence,
+)
+from cosim.theory.fbl import fbl_rate, shannon_rate
+
+INF = math.inf
+
+__all__ = [
+    "FrameBits",
+    "FrameQueue",
+    "ServerQueue",
+    "clamp_scan",
+    "drop_frames",
+    "first_frames",
+    "last_boundary",
+]
+
+
+# -- the frame grid (the same float expressions as FrameLink with one epoch from t = 0) --------
+
+
+def first_frames(t: np.ndarray, tf: float) -> np.ndarray:
+    """Index of the first frame start ``k * tf`` at or after each time ``t`` [s] (int64)."""
+    t = np.asarray(t, dtype=float)
+    with np.errstate(invalid="ignore"):
+        k = np.ceil(t / tf)
+    k = np.where(t > 0.0, k, 0.0).astype(np.int64)
+    while True:
+        m = (k > 0) & ((k - 1) * tf >= t)
+        if not m.any():
+            break
+        k[m] -= 1
+    while True:
+        m = k * tf < t
+        if not m.any():
+            break
+        k[m] += 1
+    return k
+
+
+def drop_frames(deadline: np.ndarray, ka: np.ndarray, tf: float, beyond: int) -> np.ndarray:
+    """Drop frame of each packet: the frame containing its ``deadline`` [s], or ``ka`` if later.
+
+    Deadlines past the start of frame ``beyond`` (and infinite ones) give ``beyond``.
+    """
+    dl = np.asarray(deadline, dtype=float)
+    far = ~(dl < (beyond + 2.0) * tf)
+    k = np.trunc(np.where(far, 0.0, dl) / tf).astype(np.int64)
+    while True:
+        m = ~far & ((k + 1) * tf <= dl)
+        if not m.any():
+            break
+        k[m] += 1
+    while True:
+        m = ~far & (k >= 0) & (k * tf > dl)
+        if not m.any():
+            break
+        k[m] -= 1
+    k = np.maximum(k, ka)
+    return np.where(far, beyond, np.minimum(k, beyond))
+
+
+def last_boundary(t_end: float, tf: float) -> int:
+    """Largest ``k`` with ``k * tf <= t_end`` (frame boundaries at which events still count)."""
+    if not math.isfinite(t_end) or t_end < 0:
+        raise ValueError(f"the end of the run must be a finite time >= 0 s, got {t_end!r}")
+    k = int(t_end / tf)
+    while (k + 1) * tf <= t_end:
+        k += 1
+    while k > 0 and k * tf > t_end:
+        k -= 1
+    return k
+
+
+# -- frame bits at chosen frames -------------------------------------------------------------------
+
+
+class _Blocks:
+    """Counter blocks of one stream drawn per the :mod:`cosim.network.service` contract.
+
+    Block ``b`` is ``draw(Generator(Philox(key, counter=b << 128)), B)``; one
+    Philox is reused by setting its state (cheaper than building one per
+    block), and the last blocks are kept.
+    """
+
+    def __init__(self, seed: np.random.SeedSequence | int, kind: str, size: int,
+                 m: float = 1.0, keep: int = 8) -> None:
+        self.key = as_seed_sequence(seed, "seed").generate_state(2, np.uint64)
+        self.bg = np.random.Philox(key=self.key)
+        self.gen = np.random.Generator(self.bg)
+        self.kind, self.size, self.m = kind, int(size), float(m)
+        self.keep = keep
+        self.cache: dict[int, np.ndarray] = {}
+
+    def block(self, b: int) -> np.ndarray:
+        vals = self.cache.get(b)
+        if vals is not None:
+            return vals
+        self.bg.state = {
+            "bit_generator": "Philox",
+            "state": {"counter": np.array([0, 0, b & 0xFFFFFFFFFFFFFFFF, b >> 64],
+                                          dtype=np.uint64), "key": self.key},
+            "buffer": np.zeros(4, dtype=np.uint64), "buffer_pos": 4,
+            "has_uint32": 0, "uinteger": 0}
+        if self.kind == "exponential":
+            vals = self.gen.standard_exponential(self.size)
+        elif self.kind == "gamma":
+            vals = self.gen.gamma(self.m, 1.0 / self.m, self.size)
+        else:
+            vals = self.gen.random(self.size)
+        if len(self.cache) >= self.keep:
+            self.cache.pop(next(iter(self.cache)))
+        self.cache[b] = vals
+        return vals
+
+    def at(self, fr: np.ndarray, blk: np.ndarray, starts: list[int], ends: list[int]) -> np.ndarray:
+        """Values at the sorted indices ``fr`` (``blk = fr // B``, runs of one block given)."""
+        out = np.empty(fr.size)
+        size = self.size
+        for s, e in zip(starts, ends, strict=True):
+            b = int(blk[s])
+            out[s:e] = self.block(b)[fr[s:e] - b * size]
+        return out
+
+
+class FrameBits:
+    """Bits served by chosen frames of a :class:`FrameService`, bit for bit its :meth:`bits`.
+
+    Fading gains and decoding-error uniforms are drawn by block exactly as the
+    service's counter streams draw them (``fading_seed`` / ``error_seed`` are
+    the service's seeds), but the rate is evaluated only at the frames asked
+    for, which is what makes idle frames cheap.
+    """
+
+    def __init__(self, frames: FrameService, bandwidth: float,
+                 fading_seed: np.random.SeedSequence | int | None = None,
+                 error_seed: np.random.SeedSequence | int | None = None) -> None:
+        self.frames = frames
+        self.bandwidth = float(bandwidth)
+        self.block = frames.block_size
+        self.n = float(frames.blocklength)
+        self.snr = frames.snr
+        self.e = frames.error_prob
+        self.rate_model = frames.rate_model
+        self.fading = frames.rate_model != "paper" and frames.fading != "awgn"
+        self.errors = frames.rate_model == "fbl"
+        self.const = math.nan
+        if frames.rate_model == "paper":
+            self.const = frames.paper_frame_bits(self.bandwidth)
+        elif not self.fading:
+            self.const = float(self.n * self._rate(np.array(self.snr)))
+        self.serves = frames.serves(self.bandwidth)
+        self.typical = float(self.n * self._rate(np.array(self.snr))) \
+            if frames.rate_model != "paper" else self.const  # bits of a frame at g = 1
+        self._gain: _Blocks | None = None
+        self._err: _Blocks | None = None
+        if self.fading:
+            kind = "exponential" if frames.fading == "rayleigh" else "gamma"
+            self._gain = _Blocks(as_seed_sequence(fading_seed, "fading_seed"), kind,
+                                 self.block, frames.nakagami_m)
+        if self.errors:
+            self._err = _Blocks(as_seed_sequence(error_seed, "error_seed"), "uniform",
+                                self.block)
+
+    def _rate(self, snr: np.ndarray) -> np.ndarray:
+        if self.rate_model == "shannon":
+            return shannon_rate(snr)
+        return fbl_rate(snr, self.n, self.e)
+
+    def at(self, fr: np.ndarray) -> np.ndarray:
+        """Bits of frames ``fr`` (sorted, non-decreasing int64 array)."""
+        fr = np.asarray(fr, dtype=np.int64)
+        if fr.size == 0:
+            return np.empty(0)
+        if self._gain is None and self._err is None:
+            return np.full(fr.size, self.const)
+        blk = fr // self.block
+        cut = np.flatnonzero(blk[1:] != blk[:-1]) + 1
+        starts = [0, *cut.tolist()]
+        ends = [*cut.tolist(), int(fr.size)]
+        if self._gain is not None:
+            bits = self.n * self._rate(self.snr * self._gain.at(fr, blk, starts, ends))
+        else:
+            bits = np.full(fr.size, self.const)
+        if self._err is not None:
+            bits = np.where(self._err.at(fr, blk, starts, ends) >= self.e, bits, 0.0)
+        return bits
+
+
+# -- the clamp scan ------------------------------------------------------------------------------
+
+
+def clamp_scan(alpha: np.ndarray, beta: np.ndarray, x0: float = -INF) -> np.ndarray:
+    """``x_p = min(max(x_{p-1}, alpha_p), beta_p)`` for all p, with ``x_{-1} = x0``.
+
+    Exact (only min and max): a single running maximum when no upper barrier
+    binds, otherwise a Hillis-Steele scan of clamp compositions.
+    """
+    n = alpha.size
+    if n == 0:
+        return np.empty(0)
+    a = alpha.astype(float, copy=True)
+    b = beta.astype(float, copy=True)
+    v = min(max(x0, a[0]), b[0])
+    a[0] = b[0] = v  # a constant map: every prefix composition is then constant
+    x = np.maximum.accumulate(a)
+    if bool(np.all(x <= b)):
+        return x  # no barrier binds (and constants never have to reset a running max)
+    s = 1
+    while s < n:
+        na = np.maximum(a[:-s], a[s:])
+        nb = np.minimum(np.maximum(b[:-s], a[s:]), b[s:])
+        a[s:] = na
+        b[s:] = nb
+        s *= 2
+    return b
+
+
+# -- the frame link --------------------------------------------------------------------------------
+
+_DELIVERED, _DROPPED, _UNRESOLVED = 0, 1, 2
+
+
+class FrameQueue:
+    """FIFO bit queue served by the frames of ``frames`` at ``bandwidth`` Hz, deadline ``D`` s.
+
+    ``fading_seed`` / ``error_seed`` must be the seeds ``frames`` was built
+    with (needed for its fading and decoding-error draws). Tuning (results do
+    not depend on it): ``gap`` (frames) splits clusters, ``margin`` (frames
+    evaluated past a cluster's last arrival; default about 1.5 packets' worth
+    at the SNR without fading), ``window_packets`` and ``window_span``
+    (frames) bound one window.
+
+    Call :meth:`run` with packets in arrival order (times never decreasing
+    across calls); events after ``t_end`` (s) do not happen, so packets not
+    resolved by then stay queued. See the module docstring for the algorithm.
+    """
+
+    def __init__(
+        self,
+        frames: FrameService,
+        bandwidth: float,
+        deadline: float = INF,
+        *,
+        t_end: float,
+        fading_seed: np.random.SeedSequence | int | None = None,
+        error_seed: np.random.SeedSequence | int | None = None,
+        gap: int = 64,
+        margin: int | None = None,
+        window_packets: int = 1 << 16,
+        window_span: int = 1 << 20,
+    ) -> None:
+        if not (bandwidth > 0 and math.isfinite(bandwidth)):
+            raise ValueError(f"bandwidth must be a finite bandwidth > 0 Hz, got {bandwidth!r}")
+        if not deadline > 0:
+            raise ValueError(f"deadline must be > 0 s or inf, got {deadline!r}")
+        if margin is not None and not 1 <= margin <= gap:
+            raise ValueError("need 1 <= margin <= gap (frames)")
+        self.frames = frames
+        self.bandwidth = float(bandwidth)
+        self.deadline = float(deadline)
+        self.tf = float(frames.blocklength) / self.bandwidth
+        self.t_end = float(t_end)
+        self.last = last_boundary(self.t_end, self.tf)  # H: last frame boundary that counts
+        self.bits = FrameBits(frames, self.bandwidth, fading_seed, error_seed)
+        self.gap = int(gap)
+        self.margin = None if margin is None else int(margin)
+        self.window_packets, self.window_span = int(window_packets), int(window_span)
+        self.kc = -1  # frame that served the last resolved packet ...
+        self.left = 0.0  # ... and its unused bits
+        self.censored = False  # a packet stayed queued past t_end: so do all later ones
+        self.frames_evaluated = 0
+
+    # -- public -----------------------------------------------------------------------------
+
+    def run(self, t_enq: np.ndarray, bits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Outcomes of packets put at ``t_enq`` [s] with ``bits`` [bit], after all earlier ones.
+
+        Returns ``(t_out, dropped)``: departure or drop time [s] (NaN if still
+        queued at ``t_end``) and whether it was dropped.
+        """
+        t_enq = np.asarray(t_enq, dtype=float)
+        bits = np.asarray(bits, dtype=float)
+        n = t_enq.size
+        kres = np.full(n, -1, dtype=np.int64)
+        drop = np.zeros(n, dtype=bool)
+        if n and not self.censored:
+            last = self.last
+            ka = first_frames(t_enq, self.tf)
+            if math.isfinite(self.deadline):
+                kd = drop_frames(t_enq + self.deadline, ka, self.tf, last + 1)
+            else:
+                kd = np.full(n, last + 1, dtype=np.int64)
+            if not self.bits.serves:
+                self._never_serves(ka, kd, kres, drop)
+            else:
+                i = 0
+                while i < n and not self.censored:
+                    if ka[i] > last:
+                        self.censored = True
+                        break
+                    i = self._window(ka, kd, bits, i, kres, drop)
+        t_out = np.where(kres >= 0, kres * self.tf, np.nan)
+        return t_out, drop
+
+    # -- machinery ----------------------------------------------------------------------------
+
+    def _never_serves(self, ka, kd, kres, drop) -> None:
+        """No frame ever serves a bit: each packet is dropped at its drop frame (if it counts)."""
+        ok = kd <= self.last
+        stop = int(np.argmin(ok)) if not ok.all() else ok.size
+        kres[:stop] = kd[:stop]
+        drop[:stop] = True
+        if stop < ok.size:
+            self.censored = True
+        elif stop:
+            self.kc, self.left = int(kd[stop - 1]) - 1, 0.0
+
+    def _window(self, ka, kd, bits, i, kres, drop) -> int:
+        """Resolve packets from ``i`` on (one window); returns the index of the next one."""
+        last, gap, margin = self.last, self.gap, self.margin
+        if margin is None:  # frames evaluated past a cluster's last arrival, before extending
+            typ = self.bits.typical
+            need = 1.5 * float(bits[i:i + 64].max()) / typ if typ > 0 else gap
+            margin = int(min(gap, max(2, 1 + math.ceil(need))))
+        carried = self.kc + 1 > ka[i]
+        anchor = self.kc + 1 if carried else int(ka[i])
+        p0 = -self.left if carried else -INF
+        stop = min(ka.size, i + self.window_packets)
+        j = i + int(np.searchsorted(ka[i:stop], min(last, anchor + self.window_span), "right"))
+        wka = np.maximum(ka[i:j], anchor)
+        pre = ka[i:j] < anchor  # queued before the window's first frame (carried backlog)
+        wkd = kd[i:j]
+        wb = bits[i:j]
+        nw = j - i
+
+        brk = np.flatnonzero(wka[1:] > wka[:-1] + gap) + 1
+        cs = np.concatenate(([0], brk))
+        ce = np.concatenate((brk, [nw]))
+        lo = wka[cs].copy()
+        lo[0] = anchor
+        hi = np.minimum(np.maximum(wka[ce - 1], lo) + margin, last)
+
+        status = np.full(nw, _UNRESOLVED, dtype=np.int8)
+        wres = np.full(nw, -1, dtype=np.int64)
+        wE = np.zeros(nw)
+        wnext = np.zeros(nw)
+        active = np.ones(cs.size, dtype=bool)
+        while active.any():
+            self._solve(np.flatnonzero(active), cs, ce, lo, hi, wka, wkd, wb, pre, p0, carried,
+                        status, wres, wE, wnext)
+            nc = cs.size
+            unres = status == _UNRESOLVED
+            cu = np.concatenate(([0], np.cumsum(unres)))
+            has_u = cu[ce] > cu[cs]
+            active = np.zeros(nc, dtype=bool)
+            merge = np.zeros(nc, dtype=bool)  # merge[c]: cluster c joins cluster c - 1
+            if nc > 1:
+                # a resolved cluster must be done by the first arrival frame of the next one
+                merge[1:] |= ~has_u[:-1] & (wres[ce[:-1] - 1] > lo[1:])
+                # an unresolved cluster before the last: extend it, or merge the next one in
+                inner = has_u[:-1]
+                full = inner & (hi[:-1] >= lo[1:])
+                merge[1:] |= full
+                ext = np.flatnonzero(inner & ~full)
+                if ext.size:
+                    grow = np.maximum(margin, hi[ext] - lo[ext])
+                    hi[ext] = np.minimum(np.minimum(lo[ext + 1], hi[ext] + grow), last)
+                    active[ext] = True
+            c = nc - 1
+            if has_u[c] and not merge[c]:
+                u = int(cs[c] + np.argmax(unres[cs[c]:ce[c]]))
+                if u > 0:  # cut the window before its first unresolved packet
+                    nw = u
+                    ce[c] = u
+                    if u == cs[c]:
+                        cs, ce, lo, hi = cs[:c], ce[:c], lo[:c], hi[:c]
+                        active, merge = active[:c], merge[:c]
+                elif hi[c] < last:  # the window's first packet needs more frames
+                    hi[c] = min(last, hi[c] + max(margin, hi[c] - lo[c]))
+                    active[c] = True
+                else:  # it cannot leave by t_end: neither can any later packet
+                    self.censored = True
+                    return i
+            if merge.any():
+                keep = ~merge
+                gid = np.cumsum(keep) - 1
+                first = np.flatnonzero(keep)
+                lastm = np.concatenate((first[1:] - 1, [keep.size - 1]))
+                grown = np.zeros(first.size, dtype=bool)
+                np.logical_or.at(grown, gid, merge | active)
+                cs, ce = cs[first], ce[lastm]
+                lo, hi = lo[first], np.maximum.reduceat(hi, first)
+                active = grown
+
+        st = status[:nw]
+        kres[i:i + nw] = wres[:nw]
+        drop[i:i + nw] = st == _DROPPED
+        q = nw - 1
+        self.kc = int(wres[q]) - 1  # delivered: the frame that served it; dropped: kd - 1
+        left = wnext[q] - wE[q] if st[q] == _DELIVERED else 0.0
+        self.left = left if left > 0.0 else 0.0
+        return i + nw
+
+    def _solve(self, act, cs, ce, lo, hi, wka, wkd, wb, pre, p0, carried,
+               status, wres, wE, wnext) -> None:
+        """Evaluate clusters ``act`` (sorted) on one compressed frame axis; write results."""
+        clo, chi = lo[act], hi[act]
+        flen = chi - clo
+        foff = np.concatenate(([0], np.cumsum(flen)))
+        nf = int(foff[-1])
+        fr = np.repeat(clo - foff[:-1], flen) + np.arange(nf, dtype=np.int64)
+        self.frames_evaluated += nf
+        fcum = np.empty(nf + 1)
+        fcum[0] = 0.0
+        np.cumsum(self.bits.at(fr), out=fcum[1:])
+
+        pcs, pce = cs[act], ce[act]
+        plen = pce - pcs
+        poff = np.concatenate(([0], np.cumsum(plen)))
+        npk = int(poff[-1])
+        whole = npk == wka.size  # every cluster, in order: packets are the window itself
+        pc = slice(0, npk) if whole else \
+            np.repeat(pcs - poff[:-1], plen) + np.arange(npk, dtype=np.int64)
+        fp = poff[:-1]  # first packet of each cluster: a fresh start (y = A) ...
+        first0 = carried and act[0] == 0  # ... except the window's first cluster, carried over
+        if act.size == 1:
+            base = np.int64(foff[0] - clo[0])  # frame boundary k -> fcum[base + k]
+            hic = chi[0]
+        else:
+            cid = np.repeat(np.arange(act.size), plen)
+            base = foff[:-1][cid] - clo[cid]
+            hic = chi[cid]
+        pka, pkd, pb = wka[pc], wkd[pc], wb[pc]
+        a = fcum[base + pka]
+        if first0:
+            n0 = int(plen[0])
+            a[:n0] = np.where(pre[pc][:n0], -INF, a[:n0])
+        known = pkd <= hic
+        any_known = bool(known.any())
+        csum = np.cumsum(pb)
+        alpha = a - (csum - pb)
+        if any_known:
+            delta = np.where(known, fcum[base + np.minimum(pkd, hic)], INF)
+            beta = delta - csum
+        else:
+            beta = np.full(npk, INF)
+        v = np.minimum(alpha[fp], beta[fp])
+        start0 = -INF
+        if first0:
+            start0 = p0
+            v[0] = min(max(p0 - (csum[0] - pb[0]), alpha[0]), beta[0])
+        alpha[fp] = v
+        beta[fp] = v
+        x = clamp_scan(alpha, beta)
+        y = np.empty(npk)
+        y[1:] = x[:-1] + csum[:-1]  # the state after the previous packet
+        y[fp] = -INF
+        y[0] = start0
+        np.maximum(y, a, out=y)
+        e = y + pb
+        etol = e - BIT_TOL
+        end = fcum[base + hic]
+        if any_known:
+            ok = np.where(known, etol <= delta, etol <= end)
+            unres = ~(known | ok)
+        else:
+            ok = etol <= end
+            unres = ~ok
+        if unres.any():  # after the first unresolved packet of a cluster nothing is known
+            cu = np.cumsum(unres)
+            before = (cu - unres)[fp]
+            unres = (cu - (before[cid] if act.size > 1 else before[0])) > 0
+        idx = np.searchsorted(fcum, etol, "left")
+        np.minimum(idx, nf, out=idx)
+        st = np.full(npk, _DELIVERED, dtype=np.int8)
+        res = idx - base  # delivered: the end of frame kf = idx - 1 - base
+        if any_known:
+            dropped = ~ok
+            st[dropped] = _DROPPED
+            res[dropped] = pkd[dropped]
+        st[unres] = _UNRESOLVED
+        res[unres] = -1
+        status[pc] = st
+        wres[pc] = res
+        wE[pc] = e
+        wnext[pc] = fcum[idx]
+
+
+# -- verification servers --------------------------------------------------------------------------
+
+
+class ServerQueue:
+    """Single FIFO server (``"exponential"``: Exp(``mu``) per packet seq; ``"deterministic"``).
+
+    Same rules as :class:`cosim.network.link.ServerLink`: a head whose
+    deadline precedes its completion is dropped when it reaches the head.
+    ``mu`` in packets/s, ``rate`` in bit/s, ``deadline`` relative (s),
+    ``t_end`` (s) the last instant at which events happen.
+    """
+
+    def __init__(
+        self,
+        kind: str,
+        *,
+        mu: float | None = None,
+        rate: float | None = None,
+        seed: np.random.SeedSequence | int | None = None,
+        deadline: float = INF,
+        t_end: float,
+        block_size: int = DEFAULT_BLOCK,
+    ) -> None:
+        if kind == "exponential":
+            if mu is None or not (mu > 0 and math.isfinite(mu)):
+                raise ValueError("service 'exponential' needs mu > 0 (packets/s)")
+            self._stream: CounterStream | None = CounterStream(
+                as_seed_sequence(seed, "seed"), lambda rng, n: rng.standard_exponential(n),
+                block_size)
+        elif kind == "deterministic":
+            if rate is None or not (rate > 0 and math.isfinite(rate)):
+                raise ValueError("service 'deterministic' needs rate > 0 (bit/s)")
+            self._stream = None
+        else:
+            raise ValueError(f"kind must be 'exponential' or 'deterministic', got {kind!r}")
+        if not deadline > 0:
+            raise ValueError(f"deadline must be > 0 s or inf, got {deadline!r}")
+        self.kind = kind
+        self.mu = mu
+        self.rate = rate
+        self.deadline = float(deadline)
+        self.t_end = float(t_end)
+        self._seq = 0
+        self._r = -INF  # time the last packet left (departure or drop)
+        self._t0 = 0.0  # deterministic: start of the current busy period ...
+        self._busy = 0.0  # ... and the bits served in it
+        self.censored = False
+
+    def run(self, t_enq: np.ndarray, bits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Outcomes ``(t_out, dropped)`` of packets put at ``t_enq`` [s] (NaN: still queued)."""
+        t_enq = np.asarray(t_enq, dtype=float)
+        bits = np.asarray(bits, dtype=float)
+        n = t_enq.size
+        t_out = np.full(n, np.nan)
+        drop = np.zeros(n, dtype=bool)
+        seq0 = self._seq
+        self._seq += n
+        if n == 0 or self.censored:
+            return t_out, drop
+        if self._stream is not None:
+            s = self._stream.values(seq0, seq0 + n) / self.mu
+        else:
+            s = bits / self.rate
+        dl = t_enq + self.deadline
+        i, w = 0, 4096
+        while i < n:
+            j = min(n, i + w)
+            f = self._pass(t_enq[i:j], s[i:j], bits[i:j], dl[i:j], t_out[i:j], drop[i:j])
+            if self.censored:
+                break
+            if f < 0:
+                i = j
+                w = min(w * 2, 1 << 16)
+            elif f < 32:  # drops are dense here: step through the next packets one by one
+                i += f + 1
+                k = min(n, i + 512)
+                self._sequential(t_enq[i:k], s[i:k], bits[i:k], dl[i:k], t_out[i:k],
+                                 drop[i:k])
+                i = k
+                w = 256
+            else:
+                i += f + 1
+                w = max(64, min(4 * (f + 1), 1 << 16))
+        return t_out, drop
+
+    def _sequential(self, a, s, bits, dl, t_out, drop) -> None:
+        """The link's own recursion, packet by packet (exact to the last bit)."""
+        r, t0, busy, rate = self._r, self._t0, self._busy, self.rate
+        det = self.kind == "deterministic"
+        t_end = self.t_end
+        out, dr = t_out.tolist(), drop.tolist()
+        for p, (ap, sp, bp, dp) in enumerate(zip(a.tolist(), s.tolist(), bits.tolist(),
+                                                 dl.tolist(), strict=True)):
+            new = ap >= r
+            h = ap if new else r
+            if det:
+                if new:
+                    t0, busy = ap, 0.0
+                c = t0 + (busy + bp) / rate
+            else:
+                c = h + sp
+            if dp < c:
+                if h > t_end:
+                    self.censored = True
+                    break
+                out[p], dr[p], r = h, True, h
+            else:
+                if c > t_end:
+                    self.censored = True
+                    break
+                if det:
+                    busy += bp
+                out[p], r = c, c
+        t_out[:] = out
+        drop[:] = dr
+        self._r, self._t0, self._busy = r, t0, busy
+
+    def _pass(self, a, s, bits, dl, t_out, drop) -> int:
+        """Drop-free recursion from the exact state; commit up to and including the first drop.
+
+        Returns the window index of that drop, or -1 if none.
+        """
+        n = a.size
+        r0 = self._r
+        if self.kind == "exponential":
+            csum = np.cumsum(s)
+            m = np.maximum(np.maximum.accumulate(a - (csum - s)), r0)
+            r = csum + m
+            rp = np.concatenate(([r0], r[:-1]))
+            h = np.maximum(a, rp)
+            c = h + s
+            new = a >= rp
+        else:
+            c, h, new = self._deterministic(a, bits, r0)
+        late = dl < c
+        f = int(np.argmax(late)) if late.any() else -1
+        upto = n if f < 0 else f
+        out = c[:upto]
+        if upto and out[-1] > self.t_end:  # departures are in order: cut at t_end
+            k = int(np.argmax(out > self.t_end))
+            t_out[:k] = out[:k]
+            self._commit(k, c, h, new, bits, dropped_at=None)
+            self.censored = True
+            return -1
+        t_out[:upto] = out
+        if f < 0:
+            self._commit(n, c, h, new, bits, dropped_at=None)
+            return -1
+        if h[f] > self.t_end:
+            self._commit(f, c, h, new, bits, dropped_at=None)
+            self.censored = True
+            return -1
+        t_out[f] = h[f]
+        drop[f] = True
+        self._commit(f, c, h, new, bits, dropped_at=f)
+        return f
+
+    def _deterministic(self, a, bits, r0):
+        """Departure times under no drops with the link's busy-period expression."""
+        n = a.size
+        s = bits / self.rate
+        csum = np.cumsum(s)
+        r = csum + np.maximum(np.maximum.accumulate(a - (csum - s)), r0)
+        for _ in range(4):
+            rp = np.concatenate(([r0], r[:-1]))
+            new = a >= rp
+            starts = np.flatnonzero(new)
+            t0 = np.full(n, self._t0)
+            b0 = np.full(n, self._busy)
+            if starts.size:
+                seg = np.cumsum(new)  # 0 before the first start
+                idx = np.where(seg > 0, starts[np.maximum(seg - 1, 0)], 0)
+                t0 = np.where(seg > 0, a[idx], t0)
+                b0 = np.where(seg > 0, 0.0, b0)
+                bc = np.cumsum(bits)
+                base = np.where(seg > 0, (bc - bits)[idx], 0.0)
+                busy = b0 + (bc - base)
+            else:
+                busy = b0 + np.cumsum(bits)
+            c = t0 + busy / self.rate
+            if np.array_equal(c, r):
+                break
+            r = c
+        rp = np.concatenate(([r0], c[:-1]))
+        new = a >= rp
+        h = np.where(new, a, rp)
+        self._dc_t0, self._dc_busy = t0, busy
+        return c, h, new
+
+    def _commit(self, k, c, h, new, bits, dropped_at: int | None) -> None:
+        """Set the state after the first ``k`` packets delivered (and packet ``k`` dropped)."""
+        if dropped_at is None:
+            if k == 0:
+                return
+            self._r = float(c[k - 1])
+            if self.kind == "deterministic":
+                self._t0 = float(self._dc_t0[k - 1])
+                self._busy = float(self._dc_busy[k - 1])
+            return
+        f = dropped_at
+        self._r = float(h[f])
+        if self.kind == "deterministic":
+            if new[f]:  # dropped at the start of a new busy period: nothing served in it
+                self._t0 = float(h[f])
+                self._busy = 0.0
+            else:
+                self._t0 = float(self._dc_t0[f])
+                self._busy = float(self._dc_busy[f] - bits[f])

@@ -1,0 +1,123 @@
+"""Benchmark (not a test): the vector engine against the SimPy engine, and a rare-event run.
+
+Runs, in one process, the same open-loop scenario (the paper's Table I
+scenario in open-loop mode, rayleigh fading, fbl rates) with
+
+1. the SimPy engine (:class:`cosim.loop.Loop`, ``log=None``) for
+   ``--simpy-duration`` simulated seconds, and
+2. the vector engine (:func:`cosim.network.vector.run_vector`) for
+   ``--vector-duration`` simulated seconds (longer, so that its wall time is
+   measurable),
+
+and prints packets per wall-clock second of each (packets of both links over
+the simulation's own ``wall_seconds``, best of ``--repeat``) and the ratio.
+The uplink carries ``--load`` (default 0.85) of its mean service rate:
+``W_u = k_s beta / T_s / (load E[S] / n)``. The downlink keeps the scenario's
+allocation (the network stage's ``W_d``) unless ``--downlink-bandwidth`` is
+given; a wide, nearly idle downlink costs the vector engine one Philox draw
+per frame (the frames must be the very ones the SimPy engine draws), so the
+ratio is lower there. Then, unless ``--rare-packets 0``, one long run of at
+least that many packets prints the uplink and downlink delay CCDFs (delivered
+packets) down to 1e-6 and its wall time.
+
+    PYTHONPATH=. python tools/bench_vector.py                        # ks = 10, T_s = 50 ms
+    PYTHONPATH=. python tools/bench_vector.py --ks 1 --period 0.005 --downlink-bandwidth 1e5
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import numpy as np
+
+from cosim import scenario
+from cosim.loop import Loop
+from cosim.network.service import FrameService
+from cosim.network.vector import run_vector
+
+
+def build(args: argparse.Namespace, duration: float) -> scenario.Scenario:
+    """The benchmark scenario for ``duration`` simulated seconds."""
+    base = scenario.load("scenarios/paper-table1.toml")
+    net, up = base["network"], base["network"]["uplink"]
+    svc = FrameService(float(up["snr"]), int(net["blocklength"]), float(up["decoding_error"]),
+                       fading=net["fading"], fading_seed=1, error_seed=2)
+    mean_rate = svc.mean_bits() / float(net["blocklength"])  # bit/s per Hz
+    lam = args.ks * float(base["sensing"]["packet_bits"]) / args.period  # bit/s
+    w_u = lam / (args.load * mean_rate)
+    sets = ['run.mode="open-loop"', f"run.duration={duration}", f"run.seed={args.seed}",
+            f"sensing.ks={args.ks}", f"sensing.period={args.period}",
+            f"plant.dt={args.period}", f'sensing.phase="{args.phase}"',
+            f"network.uplink.bandwidth={w_u}", f"network.uplink.deadline={args.deadline}"]
+    if args.downlink_bandwidth is not None:
+        sets.append(f"network.downlink.bandwidth={args.downlink_bandwidth}")
+    return scenario.load("scenarios/paper-table1.toml", sets)
+
+
+def packets(summary: dict) -> int:
+    return int(summary["packets"]["uplink"] + summary["packets"]["downlink"])
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--ks", type=int, default=10, help="sensors per round")
+    ap.add_argument("--period", type=float, default=0.05, help="T_s (= T_d) [s]")
+    ap.add_argument("--phase", default="synchronous", choices=("synchronous", "staggered"))
+    ap.add_argument("--load", type=float, default=0.85, help="uplink load (of its mean rate)")
+    ap.add_argument("--deadline", default="inf", help="uplink deadline [s] (TOML value)")
+    ap.add_argument("--downlink-bandwidth", type=float, default=None,
+                    help="fixed downlink bandwidth [Hz] (default: the network stage's W_d)")
+    ap.add_argument("--simpy-duration", type=float, default=100.0, help="[s] simulated")
+    ap.add_argument("--vector-duration", type=float, default=2000.0, help="[s] simulated")
+    ap.add_argument("--repeat", type=int, default=3, help="runs per engine (best is reported)")
+    ap.add_argument("--rare-packets", type=float, default=1e7,
+                    help="packets of the rare-event run (0: skip it)")
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args(argv)
+
+    sc_s = build(args, args.simpy_duration)
+    sc_v = build(args, args.vector_duration)
+    best_s = best_v = 0.0
+    for _ in range(args.repeat):
+        s = Loop(sc_s).run()
+        best_s = max(best_s, packets(s) / s["wall_seconds"])
+        v = run_vector(sc_v)
+        best_v = max(best_v, packets(v) / v["wall_seconds"])
+    w_u, w_d = v["predicted"]["W_u"], v["predicted"]["W_d"]
+    print(f"scenario: open-loop, ks={args.ks} {args.phase}, T_s={args.period:g} s, "
+          f"uplink load {args.load:g} (W_u={w_u / 1e3:.1f} kHz, deadline {args.deadline}), "
+          f"W_d={w_d / 1e3:.1f} kHz")
+    print(f"uplink drop rate {v['links']['uplink']['drop_rate']:.4g}, "
+          f"mean delay {v['links']['uplink']['delay_mean'] * 1e3:.3f} ms")
+    print(f"{'engine':8s} {'sim s':>8s} {'packets':>10s} {'packets/s':>12s}")
+    print(f"{'simpy':8s} {args.simpy_duration:8g} {packets(s):10d} {best_s:12.0f}")
+    print(f"{'vector':8s} {args.vector_duration:8g} {packets(v):10d} {best_v:12.0f}")
+    print(f"ratio vector/simpy: {best_v / best_s:.1f}x (best of {args.repeat})")
+
+    if args.rare_packets > 0:
+        per_second = packets(v) / args.vector_duration
+        duration = math.ceil(args.rare_packets / per_second * 1.01)
+        sc_r = build(args, float(duration))
+        delays: dict[str, np.ndarray] = {}
+        t0 = time.perf_counter()
+        r = run_vector(sc_r, delays=delays)
+        wall = time.perf_counter() - t0
+        print(f"\nrare-event run: {duration} s simulated, {packets(r)} packets, "
+              f"wall {wall:.2f} s ({r['wall_seconds']:.2f} s simulating, "
+              f"{packets(r) / r['wall_seconds']:.0f} packets/s)")
+        print(f"{'P(D > d)':>10s} " + " ".join(f"{name + ' d [ms]':>16s}" for name in delays))
+        ordered = [np.sort(d) for d in delays.values()]
+        for k in range(1, 7):
+            q = 10.0 ** -k
+            row = []
+            for ds in ordered:
+                i = int(math.ceil(ds.size * (1.0 - q)))
+                row.append(f"{ds[min(i, ds.size - 1)] * 1e3:16.4f}" if ds.size * q >= 1
+                           else f"{'n/a':>16s}")
+            print(f"{q:10.0e} " + " ".join(row))
+
+
+if __name__ == "__main__":
+    main()
