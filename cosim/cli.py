@@ -64,6 +64,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_replay_parser(sub)
 
+    from cosim.montecarlo.cli import add_report_parser, add_validate_parser
+
+    add_validate_parser(sub)
+    add_report_parser(sub)
+
     k = sub.add_parser("keys", help="list every scenario key with its default and unit")
     k.set_defaults(func=cmd_keys)
     return p

@@ -1,0 +1,230 @@
+"""``cosim validate`` and ``cosim report``: argument parsers and commands.
+
+Wired into :mod:`cosim.cli` by ``add_validate_parser(sub)`` and
+``add_report_parser(sub)``; also runnable on its own as ``python -m
+cosim.montecarlo.cli validate|report ...``. Bad arguments raise
+:class:`cosim.cli.UsageError` (exit status 2, one line).
+
+Environment: ``COSIM_FAIL_REPS`` injects failures for tests (see
+:mod:`cosim.montecarlo.worker`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from cosim.montecarlo.store import DEFAULT_STORE
+
+
+def add_validate_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Add ``validate`` to the ``cosim`` subparsers."""
+    v = subparsers.add_parser(
+        "validate", help="Monte Carlo validation: N seeded replications of every sweep point, "
+        "stored in SQLite, bound-by-bound verdicts at 95 %%")
+    v.add_argument("scenario", help="scenario TOML file (its [sweep] table gives the points)")
+    v.add_argument("--reps", type=int, required=True, metavar="N",
+                   help="replications per sweep point (>= 1)")
+    v.add_argument("--executor", choices=("local", "dask"), default=None,
+                   help="local process pool (default) or Dask")
+    v.add_argument("--workers", type=int, default=None, metavar="K",
+                   help="worker processes (default: os.cpu_count())")
+    v.add_argument("--scheduler", default=None, metavar="ADDR",
+                   help="address of an existing Dask scheduler (implies --executor dask; "
+                        "default: a LocalCluster started and stopped by cosim)")
+    v.add_argument("--store", default=DEFAULT_STORE, metavar="FILE",
+                   help=f"SQLite store; a re-run reuses what it holds (default: {DEFAULT_STORE})")
+    v.add_argument("--report", default=None, metavar="DIR",
+                   help="also write index.html and summary.md to DIR")
+    v.add_argument("--batch-size", type=int, default=None, metavar="B",
+                   help="replications per batch (default: about 8 batches per worker, <= 8)")
+    v.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario key, value in TOML syntax; repeatable")
+    v.add_argument("--json", action="store_true",
+                   help="print replications, reused, failed and per-point verdicts as JSON")
+    v.set_defaults(func=cmd_validate)
+    return v
+
+
+def add_report_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Add ``report`` to the ``cosim`` subparsers."""
+    r = subparsers.add_parser("report", help="HTML and Markdown report of a validation store")
+    r.add_argument("store", metavar="STORE", help="SQLite store written by cosim validate")
+    r.add_argument("--out", required=True, metavar="DIR", help="directory for index.html, "
+                   "summary.md and the figures")
+    r.add_argument("--scenario", default=None, metavar="HASH",
+                   help="only the scenario whose hash starts with HASH (default: all)")
+    r.set_defaults(func=cmd_report)
+    return r
+
+
+def _usage(msg: str) -> Exception:
+    from cosim.cli import UsageError
+
+    return UsageError(msg)
+
+
+class _Terminated(Exception):
+    pass
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    """``cosim validate``: run or resume the validation, print and report it."""
+    from cosim import scenario
+    from cosim.montecarlo.store import StoreError
+    from cosim.montecarlo.sweep import validate
+    from cosim.montecarlo.worker import FAIL_ENV, parse_fail_spec
+
+    if args.reps is None or args.reps < 1:
+        raise _usage("--reps: must be >= 1")
+    if args.workers is not None and args.workers < 1:
+        raise _usage("--workers: must be >= 1")
+    if args.batch_size is not None and args.batch_size < 1:
+        raise _usage("--batch-size: must be >= 1")
+    executor = args.executor or ("dask" if args.scheduler else "local")
+    if args.scheduler and executor != "dask":
+        raise _usage("--scheduler: needs --executor dask")
+    import os
+
+    try:
+        parse_fail_spec(os.environ.get(FAIL_ENV))
+    except ValueError as exc:
+        raise _usage(str(exc)) from None
+    if executor == "dask":
+        from importlib.util import find_spec
+
+        if find_spec("distributed") is None:
+            raise _usage("--executor dask: needs dask[distributed] (pip install 'cosim[dask]')")
+    sc = scenario.load(args.scenario, args.overrides)
+    if Path(args.store).is_dir():
+        raise _usage(f"--store: {args.store} is a directory")
+
+    def _term(signum: int, frame: Any) -> None:  # noqa: ARG001
+        raise _Terminated()
+
+    old = signal.signal(signal.SIGTERM, _term)
+    try:
+        res = validate(sc, args.reps, executor=executor, workers=args.workers,
+                       scheduler=args.scheduler, store=args.store, batch_size=args.batch_size)
+    except (KeyboardInterrupt, _Terminated) as exc:
+        status = 143 if isinstance(exc, _Terminated) else 130
+        print(f"cosim: interrupted; finished replications are kept in {args.store}: run the "
+              "same command again to resume", file=sys.stderr)
+        return status
+    except StoreError as exc:
+        raise _usage(f"--store: {exc}") from None
+    except OSError as exc:
+        if args.scheduler:
+            raise _usage(f"--scheduler: cannot reach {args.scheduler} ({exc})") from None
+        raise
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    if args.report:
+        from cosim.report.html import write_report
+
+        paths = write_report(args.store, args.report, scenario=res["scenario_hash"],
+                             reps=args.reps)
+        where = f"report written to {paths['html']} and {paths['markdown']}"
+        print(("cosim: " + where) if args.json else where,
+              file=sys.stderr if args.json else sys.stdout)
+    if args.json:
+        from cosim.cli import print_json
+
+        print_json(res)
+    else:
+        print_validation(res)
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    """``cosim report``: write the report of every scenario in a store."""
+    from cosim.montecarlo.store import StoreError
+    from cosim.report.html import write_report
+
+    if not Path(args.store).is_file():
+        raise _usage(f"STORE: {args.store}: no such file")
+    try:
+        paths = write_report(args.store, args.out, scenario=args.scenario)
+    except StoreError as exc:
+        raise _usage(f"STORE: {exc}") from None
+    except LookupError as exc:
+        raise _usage(f"--scenario: {exc}") from None
+    print(f"report written to {paths['html']} and {paths['markdown']}")
+    return 0
+
+
+def _g(x: Any) -> str:
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "n/a"
+    if isinstance(x, float):
+        return f"{x:.3g}"
+    return str(x)
+
+
+def print_validation(res: dict[str, Any]) -> None:
+    """The human-readable form of a validation result."""
+    n_points = len(res["points"])
+    print(f"cosim validate: {res['scenario']} (hash {res['scenario_hash'][:12]}), "
+          f"{n_points} point{'s' if n_points != 1 else ''} x {res['reps']} replications")
+    print(f"  replications {res['replications']} (reused {res['reused']}, failed "
+          f"{res['failed']}, retried {res['retried']}) on {res['executor']} x{res['workers']} "
+          f"in {res['wall_seconds']:.1f} s; store {res['store']}")
+    for i, pt in enumerate(res["points"]):
+        ov = ", ".join(f"{k} = {v}" for k, v in pt["overrides"].items()) or "base scenario"
+        t = pt["tally"]
+        print(f"  point {i} ({ov}): {t['holds']} holds, {t['violated']} violated, "
+              f"{t['inconclusive']} inconclusive")
+        for v in pt["verdicts"]:
+            where = " ".join(x for x in (v.get("link") or "", _at(v)) if x)
+            print(f"    {v['bound']:<16} {where:<28} predicted {_g(v['predicted']):>9}  "
+                  f"measured {_g(v['measured']):>9}  [{_g(v['ci_low'])}, {_g(v['ci_high'])}]"
+                  f"  {v['verdict']}")
+
+
+def _at(v: dict[str, Any]) -> str:
+    at = v.get("at")
+    if at is None:
+        return ""
+    if v["bound"] == "delay_violation":
+        return f"d={at * 1e3:.3g} ms ({v['theta']})"
+    if v["bound"] == "departure_eb":
+        return f"theta={at:.3g} ({v['theta']})"
+    if v["bound"] == "cycle_time":
+        return f"d={at * 1e3:.3g} ms"
+    return f"at {at:g}"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """A stand-alone parser with ``validate`` and ``report``."""
+    from cosim.cli import _Parser
+
+    p = _Parser(prog="cosim", description="Monte Carlo validation of cosim")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    add_validate_parser(sub)
+    add_report_parser(sub)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m cosim.montecarlo.cli``: the same commands without cosim.cli's wiring."""
+    from cosim.cli import UsageError
+    from cosim.scenario import ScenarioError
+
+    try:
+        args = build_parser().parse_args(argv)
+        return int(args.func(args) or 0)
+    except (UsageError, ScenarioError) as exc:
+        print(f"cosim: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("cosim: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,193 @@
+"""The SQLite store of a validation: scenarios, sweep points and replications.
+
+Default file: ``runs/validate.sqlite`` (relative to the working directory).
+Tables:
+
+* ``scenario(hash, source, scenario, cosim_version, created)``: ``hash`` is
+  :meth:`cosim.scenario.Scenario.digest` of the scenario with its ``--set``
+  overrides (sweep table included); ``scenario`` its canonical JSON.
+* ``point(hash, point, overrides, model)``: one row per sweep point, the
+  overrides and the :func:`~cosim.montecarlo.model.point_model` (JSON) that
+  every replication of the point was counted against. Written once; a
+  second run reuses the stored model so that records stay comparable.
+* ``replication(hash, point, rep, seed, status, attempts, record, arrays,
+  error, cosim_version, wall_seconds)``, primary key (hash, point, rep):
+  ``status`` "ok" or "failed"; ``record`` JSON; ``arrays`` a zlib blob
+  (:func:`cosim.montecarlo.worker.pack_arrays`).
+
+Every batch is written in one transaction as it completes (WAL journal), so
+a killed sweep keeps what it finished and loses nothing else; an "ok" row is
+never overwritten, so nothing is counted twice, and a "failed" row is tried
+again (and replaced if it succeeds) when the sweep is run again.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sqlite3
+import time
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+from cosim import __version__
+
+DEFAULT_STORE = "runs/validate.sqlite"
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS scenario (
+    hash TEXT PRIMARY KEY, source TEXT, scenario TEXT NOT NULL,
+    cosim_version TEXT, created REAL);
+CREATE TABLE IF NOT EXISTS point (
+    hash TEXT NOT NULL, point INTEGER NOT NULL, overrides TEXT NOT NULL, model TEXT NOT NULL,
+    PRIMARY KEY (hash, point));
+CREATE TABLE IF NOT EXISTS replication (
+    hash TEXT NOT NULL, point INTEGER NOT NULL, rep INTEGER NOT NULL, seed INTEGER NOT NULL,
+    status TEXT NOT NULL, attempts INTEGER NOT NULL, record TEXT, arrays BLOB, error TEXT,
+    cosim_version TEXT, wall_seconds REAL,
+    PRIMARY KEY (hash, point, rep));
+"""
+
+
+def clean(x: Any) -> Any:
+    """JSON-safe copy: NaN and infinity become None (JSON null), tuples become lists."""
+    if isinstance(x, dict):
+        return {k: clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [clean(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+class StoreError(Exception):
+    """The store file cannot be opened or is not a cosim validation store."""
+
+
+class Store:
+    """An open validation store (one SQLite connection; use as a context manager)."""
+
+    def __init__(self, path: str | Path, *, create: bool = True) -> None:
+        self.path = Path(path)
+        if not create and not self.path.is_file():
+            raise StoreError(f"{path}: no such store")
+        if create:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.conn = sqlite3.connect(str(self.path), timeout=30.0)
+            self.conn.execute("PRAGMA journal_mode=WAL")
+            self.conn.execute("PRAGMA synchronous=NORMAL")
+            if create:
+                with self.conn:
+                    self.conn.executescript(_SCHEMA)
+            else:
+                names = {r[0] for r in self.conn.execute(
+                    "SELECT name FROM sqlite_master WHERE type='table'")}
+                if not {"scenario", "point", "replication"} <= names:
+                    raise StoreError(f"{path}: not a cosim validation store")
+        except sqlite3.DatabaseError as exc:
+            raise StoreError(f"{path}: cannot open store ({exc})") from None
+
+    def close(self) -> None:
+        """Close the connection."""
+        self.conn.close()
+
+    def __enter__(self) -> Store:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- scenarios and points -------------------------------------------------------------------
+    def put_scenario(self, digest: str, source: str, scenario_json: str,
+                     points: list[tuple[dict[str, Any], dict[str, Any]]]) -> list[dict[str, Any]]:
+        """Register a scenario and its points (overrides, model); returns the stored models.
+
+        Points already stored keep their first model.
+        """
+        with self.conn:
+            self.conn.execute(
+                "INSERT OR IGNORE INTO scenario VALUES (?, ?, ?, ?, ?)",
+                (digest, source, scenario_json, __version__, time.time()))
+            for i, (overrides, model) in enumerate(points):
+                self.conn.execute(
+                    "INSERT OR IGNORE INTO point VALUES (?, ?, ?, ?)",
+                    (digest, i, json.dumps(overrides, sort_keys=True),
+                     json.dumps(clean(model), allow_nan=False)))
+        return [p["model"] for p in self.points(digest)]
+
+    def scenarios(self) -> list[dict[str, Any]]:
+        """Stored scenarios, oldest first: hash, source, scenario (JSON text), created."""
+        rows = self.conn.execute(
+            "SELECT hash, source, scenario, created FROM scenario ORDER BY created, hash")
+        return [{"hash": h, "source": s, "scenario": j, "created": c} for h, s, j, c in rows]
+
+    def points(self, digest: str) -> list[dict[str, Any]]:
+        """The points of a scenario: index, overrides, model."""
+        rows = self.conn.execute(
+            "SELECT point, overrides, model FROM point WHERE hash = ? ORDER BY point", (digest,))
+        return [{"point": i, "overrides": json.loads(o), "model": json.loads(m)}
+                for i, o, m in rows]
+
+    # -- replications ---------------------------------------------------------------------------
+    def statuses(self, digest: str) -> dict[tuple[int, int], str]:
+        """(point, rep) -> "ok" / "failed" for every stored replication of a scenario."""
+        rows = self.conn.execute(
+            "SELECT point, rep, status FROM replication WHERE hash = ?", (digest,))
+        return {(p, r): s for p, r, s in rows}
+
+    def put_outcomes(self, digest: str, outcomes: Iterable[dict[str, Any]]) -> None:
+        """Write finished replications (ok or finally failed) in one transaction.
+
+        Each outcome: point, rep, seed, attempt, ok, record, arrays, error,
+        wall_seconds. An existing "ok" row is left as it is.
+        """
+        rows = []
+        for o in outcomes:
+            rec = json.dumps(clean(o["record"]), allow_nan=False) if o.get("record") is not None \
+                else None
+            rows.append((digest, o["point"], o["rep"], int(o["seed"]),
+                         "ok" if o["ok"] else "failed", int(o["attempt"]), rec,
+                         o.get("arrays"), o.get("error"), __version__,
+                         float(o.get("wall_seconds") or 0.0)))
+        with self.conn:
+            self.conn.executemany(
+                "INSERT INTO replication VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) "
+                "ON CONFLICT(hash, point, rep) DO UPDATE SET seed = excluded.seed, "
+                "status = excluded.status, attempts = replication.attempts + excluded.attempts, "
+                "record = excluded.record, arrays = excluded.arrays, error = excluded.error, "
+                "cosim_version = excluded.cosim_version, wall_seconds = excluded.wall_seconds "
+                "WHERE replication.status != 'ok'", rows)
+
+    def records(self, digest: str, point: int, reps: int | None = None,
+                with_arrays: bool = True) -> list[tuple[dict[str, Any], bytes | None]]:
+        """(record, arrays blob) of the ok replications of a point, by rep (only rep < reps)."""
+        col = "arrays" if with_arrays else "NULL"
+        q = (f"SELECT record, {col} FROM replication WHERE hash = ? AND point = ? "
+             "AND status = 'ok'")
+        args: list[Any] = [digest, point]
+        if reps is not None:
+            q += " AND rep < ?"
+            args.append(int(reps))
+        rows = self.conn.execute(q + " ORDER BY rep", args)
+        return [(json.loads(r), a) for r, a in rows]
+
+    def failures(self, digest: str, reps: int | None = None) -> list[dict[str, Any]]:
+        """The failed replications of a scenario: point, rep, attempts, error."""
+        q = "SELECT point, rep, attempts, error FROM replication WHERE hash = ? AND status='failed'"
+        args: list[Any] = [digest]
+        if reps is not None:
+            q += " AND rep < ?"
+            args.append(int(reps))
+        return [{"point": p, "rep": r, "attempts": a, "error": e}
+                for p, r, a, e in self.conn.execute(q + " ORDER BY point, rep", args)]
+
+    def count(self, digest: str | None = None, status: str = "ok") -> int:
+        """Number of replications with ``status`` (of one scenario, or all)."""
+        if digest is None:
+            q, args = "SELECT COUNT(*) FROM replication WHERE status = ?", (status,)
+        else:
+            q = "SELECT COUNT(*) FROM replication WHERE hash = ? AND status = ?"
+            args = (digest, status)
+        return int(self.conn.execute(q, args).fetchone()[0])

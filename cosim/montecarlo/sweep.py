@@ -1,0 +1,249 @@
+"""``cosim validate``: N seeded replications of every sweep point, stored and judged.
+
+:func:`validate` loads what the store already holds for the scenario, runs
+only the missing (or previously failed) replications in batches on an
+executor, writes each batch to the store as it completes, retries a failed
+replication once (then records it as failed), and finally analyses every
+point (:func:`cosim.montecarlo.analysis.analyse_point`).
+
+Seeds: replication ``r`` of point ``i`` runs with root seed
+:func:`replication_seed` ``(run.seed, i, r)``, from
+``numpy.random.SeedSequence(run.seed, spawn_key=(i, r))``, so results depend
+neither on the executor, the number of workers, the batching nor the order
+of completion.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from cosim.montecarlo.analysis import analyse_point
+from cosim.montecarlo.executors import make_executor
+from cosim.montecarlo.model import point_model
+from cosim.montecarlo.store import DEFAULT_STORE, Store, clean
+from cosim.montecarlo.worker import FAIL_ENV, parse_fail_spec
+from cosim.scenario import Scenario
+
+#: attempts per replication that raised: the first and one retry
+MAX_ATTEMPTS = 2
+#: a worker process that dies takes the batches running beside it down with it, so a
+#: replication caught in a dead worker's batch is tried up to this many times
+MAX_BREAKS = 3
+#: most replications in one batch
+MAX_BATCH = 8
+
+
+def replication_seed(root: int, point: int, rep: int) -> int:
+    """The root seed (63-bit int) of replication ``rep`` of sweep point ``point``."""
+    ss = np.random.SeedSequence(int(root), spawn_key=(int(point), int(rep)))
+    return int(ss.generate_state(1, np.uint64)[0] >> np.uint64(1))
+
+
+def auto_batch_size(n_tasks: int, workers: int) -> int:
+    """Replications per batch: about eight batches per worker (so that the last
+    batches balance the load), at most MAX_BATCH."""
+    return max(1, min(MAX_BATCH, math.ceil(n_tasks / max(1, 8 * workers))))
+
+
+class CountProgress:
+    """A one-line count-based progress bar on stderr (terminal only)."""
+
+    def __init__(self, total: int, label: str = "validate", enabled: bool | None = None) -> None:
+        self.total = total
+        self.label = label
+        self.enabled = sys.stderr.isatty() if enabled is None else enabled
+        self.t0 = time.perf_counter()
+        self.shown = False
+
+    def update(self, done: int, reused: int, failed: int) -> None:
+        """Redraw with ``done`` of ``total`` replications finished."""
+        if not self.enabled:
+            return
+        frac = done / self.total if self.total else 1.0
+        bar = "#" * int(30 * frac)
+        wall = time.perf_counter() - self.t0
+        sys.stderr.write(f"\r{self.label} [{bar:<30}] {done}/{self.total} replications "
+                         f"({reused} reused, {failed} failed) {wall:6.1f} s")
+        sys.stderr.flush()
+        self.shown = True
+
+    def close(self) -> None:
+        """End the line."""
+        if self.shown:
+            sys.stderr.write("\n")
+            sys.stderr.flush()
+
+
+def prepare(sc: Scenario) -> list[tuple[dict[str, Any], Scenario]]:
+    """The sweep points of ``sc``: (overrides, scenario of the point)."""
+    return [(ov, sc.with_overrides(ov) if ov else sc) for ov in sc.sweep_points()]
+
+
+def validate(
+    sc: Scenario,
+    reps: int,
+    *,
+    executor: str = "local",
+    workers: int | None = None,
+    scheduler: str | None = None,
+    store: str = DEFAULT_STORE,
+    batch_size: int | None = None,
+    progress: bool | None = None,
+    on_batch: Callable[[int], None] | None = None,
+) -> dict[str, Any]:
+    """Run (or resume) the validation of ``sc`` with ``reps`` replications per point.
+
+    Returns the ``cosim validate --json`` object: ``scenario_hash``, ``store``,
+    ``replications`` (ok replications now stored for the requested set),
+    ``reused`` (of those, how many were already stored), ``failed``
+    (replications recorded as failed after their retry), ``retried``, ``ran``,
+    ``executor``, ``workers``, ``wall_seconds`` (all of it), ``wall_startup_seconds``
+    (starting the pool or cluster) and ``points`` (per point:
+    ``overrides``, ``replications``, ``failed``, ``predicted``, ``measured``,
+    ``verdicts``). ``on_batch(n_stored)`` is called after each stored batch.
+    """
+    if reps < 1:
+        raise ValueError("reps must be >= 1")
+    w0 = time.perf_counter()
+    fail_text = os.environ.get(FAIL_ENV, "")
+    parse_fail_spec(fail_text)  # refuse a malformed hook before anything runs
+    points = prepare(sc)
+    digest = sc.digest()
+    root = int(sc["run"]["seed"])
+    with Store(store) as st:
+        # the stored model of a point wins (its replications were counted against it); a new
+        # point's model goes through JSON as the stored one would
+        stored = {p["point"]: p["model"] for p in st.points(digest)}
+        models = [stored[i] if i in stored else json.loads(json.dumps(clean(point_model(psc))))
+                  for i, (_ov, psc) in enumerate(points)]
+        status = st.statuses(digest)
+        todo: dict[int, list[int]] = {}
+        reused = 0
+        for i in range(len(points)):
+            for r in range(reps):
+                if status.get((i, r)) == "ok":
+                    reused += 1
+                else:
+                    todo.setdefault(i, []).append(r)
+        n_todo = sum(len(v) for v in todo.values())
+        total = reps * len(points)
+        counts = {"ran": 0, "failed": 0, "retried": 0}
+        bar = CountProgress(total, enabled=progress)
+        bar.update(reused, reused, 0)
+        kind = executor
+        n_workers = int(workers or os.cpu_count() or 1)
+        t_start = 0.0
+        if n_todo:
+            t0 = time.perf_counter()
+            ex = make_executor(kind, n_workers, scheduler)  # may fail: nothing written yet
+            t_start = time.perf_counter() - t0
+            try:
+                st.put_scenario(digest, sc.source, sc.to_json(),
+                                [(ov, m) for (ov, _psc), m in zip(points, models, strict=True)])
+                size = batch_size or auto_batch_size(n_todo, n_workers)
+                payloads = []
+                for i, rs in todo.items():
+                    for k in range(0, len(rs), size):
+                        payloads.append(_payload(points[i][1], models[i], i, [
+                            (r, replication_seed(root, i, r), 1) for r in rs[k:k + size]],
+                            fail_text))
+                _drive(ex, payloads, st, digest, counts, bar, reused, on_batch)
+            except BaseException:
+                ex.close(abort=True)
+                bar.close()
+                raise
+            ex.close()
+        bar.close()
+        st_now = st.statuses(digest)
+        done = sum(1 for i in range(len(points)) for r in range(reps)
+                   if st_now.get((i, r)) == "ok")
+        failed = sum(1 for i in range(len(points)) for r in range(reps)
+                     if st_now.get((i, r)) == "failed")
+        out_points = []
+        for i, (ov, _psc) in enumerate(points):
+            rows = st.records(digest, i, reps)
+            summary = analyse_point(models[i], rows)
+            summary["overrides"] = ov
+            summary["failed"] = sum(1 for r in range(reps) if st_now.get((i, r)) == "failed")
+            out_points.append(summary)
+    return {
+        "scenario": sc.source,
+        "scenario_hash": digest,
+        "store": str(store),
+        "reps": reps,
+        "replications": done,
+        "reused": reused,
+        "failed": failed,
+        "retried": counts["retried"],
+        "ran": counts["ran"],
+        "executor": kind,
+        "workers": n_workers,
+        "wall_seconds": time.perf_counter() - w0,
+        "wall_startup_seconds": t_start,
+        "points": out_points,
+    }
+
+
+def _payload(psc: Scenario, model: dict[str, Any], point: int, tasks: list[tuple[int, int, int]],
+             fail_text: str) -> dict[str, Any]:
+    return {"scenario": psc.to_json(), "model": model, "point": point,
+            "tasks": [list(t) for t in tasks], "fail": fail_text}
+
+
+def _drive(ex: Any, payloads: list[dict[str, Any]], st: Store, digest: str,
+           counts: dict[str, int], bar: CountProgress, reused: int,
+           on_batch: Callable[[int], None] | None) -> None:
+    """Submit every batch, retry failures, store each finished batch as one transaction.
+
+    A replication that raised is retried once (MAX_ATTEMPTS); one whose batch
+    was lost with its worker process up to MAX_BREAKS times. The attempt
+    number sent to the worker counts both.
+    """
+    in_flight: dict[Any, dict[str, Any]] = {}
+    errors: dict[tuple[int, int], int] = {}
+    breaks: dict[tuple[int, int], int] = {}
+    for p in payloads:
+        in_flight[ex.submit(p)] = p
+    finished = reused
+    while in_flight:
+        for h in ex.wait(list(in_flight), timeout=0.5):
+            payload = in_flight.pop(h)
+            try:
+                outcomes = ex.result(h)
+                lost = False
+            except Exception as exc:  # the worker died: no task of the batch has a result
+                ex.recover(h)
+                lost = True
+                outcomes = [{"point": payload["point"], "rep": rep, "seed": seed,
+                             "attempt": attempt, "ok": False, "record": None, "arrays": None,
+                             "error": f"batch lost with its worker: {exc!r}",
+                             "wall_seconds": 0.0}
+                            for rep, seed, attempt in payload["tasks"]]
+            final = []
+            for o in outcomes:
+                key = (o["point"], o["rep"])
+                if not o["ok"]:
+                    tally = breaks if lost else errors
+                    tally[key] = tally.get(key, 0) + 1
+                give_up = errors.get(key, 0) >= MAX_ATTEMPTS or breaks.get(key, 0) >= MAX_BREAKS
+                if o["ok"] or give_up:
+                    final.append(o)
+                    counts["ran" if o["ok"] else "failed"] += 1
+                else:
+                    counts["retried"] += 1
+                    retry = dict(payload, tasks=[[o["rep"], o["seed"], o["attempt"] + 1]])
+                    in_flight[ex.submit(retry)] = retry
+            if final:
+                st.put_outcomes(digest, final)
+                finished += len(final)
+                if on_batch is not None:
+                    on_batch(finished)
+            bar.update(finished, reused, counts["failed"])

@@ -1,0 +1,247 @@
+"""One replication, and a batch of them, as run in a worker process.
+
+:func:`run_batch` is what the executors ship (a module-level function, so
+that both the local process pool and Dask can pickle it). A batch holds
+replications of one sweep point; each is run by :func:`run_replication` and
+comes back as an outcome dict ``{"point", "rep", "seed", "attempt", "ok",
+"record", "arrays", "error", "wall_seconds"}``. A replication that raises
+is reported with ``ok = False`` and the traceback; it never takes the batch
+down with it, and the parent decides whether to retry.
+
+The record holds only deterministic values (a function of scenario, seed and
+cosim version) except fields named ``wall_*``; ``arrays`` (zlib-compressed
+JSON) holds the per-step position, the cycle times and the delays of every
+delivered packet, for the report and the quantile intervals.
+
+Failure injection for tests (scenario-independent): the parent reads the
+environment variable ``COSIM_FAIL_REPS`` and passes it along, so it works on
+any executor. Its value is a comma-separated list of ``POINT:REP`` (fail on
+the first attempt only, so the retry succeeds), ``POINT:REP:always`` (fail
+on every attempt: recorded as failed) or ``POINT:REP:crash`` (the worker
+process exits on the first attempt); POINT or REP may be ``*``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+import traceback
+import zlib
+from typing import Any
+
+import numpy as np
+
+from cosim import __version__
+from cosim.montecarlo.model import SETTLE_FRACTION, SLACK_TOL
+from cosim.scenario import Scenario, from_json
+
+FAIL_ENV = "COSIM_FAIL_REPS"
+
+
+class InjectedFailure(RuntimeError):
+    """Raised by the ``COSIM_FAIL_REPS`` hook."""
+
+
+def parse_fail_spec(text: str | None) -> list[tuple[int | None, int | None, str]]:
+    """``COSIM_FAIL_REPS`` as (point, rep, mode) triples; None stands for ``*``."""
+    out: list[tuple[int | None, int | None, str]] = []
+    for item in (text or "").split(","):
+        item = item.strip()
+        if not item:
+            continue
+        parts = item.split(":")
+        if len(parts) not in (2, 3) or (len(parts) == 3 and parts[2] not in
+                                        ("once", "always", "crash")):
+            raise ValueError(f"{FAIL_ENV}: cannot parse {item!r} (POINT:REP[:always|crash])")
+        p, r = (None if x == "*" else int(x) for x in parts[:2])
+        out.append((p, r, parts[2] if len(parts) == 3 else "once"))
+    return out
+
+
+def _inject(spec: list[tuple[int | None, int | None, str]], point: int, rep: int,
+            attempt: int) -> None:
+    for p, r, mode in spec:
+        if (p is None or p == point) and (r is None or r == rep):
+            if mode == "always" or attempt == 1:
+                if mode == "crash":
+                    os._exit(17)
+                raise InjectedFailure(f"injected failure at point {point} rep {rep} "
+                                      f"attempt {attempt} ({FAIL_ENV})")
+
+
+def pack_arrays(arrays: dict[str, Any]) -> bytes:
+    """zlib-compressed JSON of a dict of float lists (NaN as null)."""
+    clean = {k: [None if (v is None or not math.isfinite(v)) else v for v in vals]
+             for k, vals in arrays.items()}
+    return zlib.compress(json.dumps(clean, separators=(",", ":")).encode(), 6)
+
+
+def unpack_arrays(blob: bytes | None) -> dict[str, np.ndarray]:
+    """Inverse of :func:`pack_arrays` (null becomes NaN)."""
+    if not blob:
+        return {}
+    raw = json.loads(zlib.decompress(blob).decode())
+    return {k: np.array([math.nan if v is None else v for v in vals], dtype=float)
+            for k, vals in raw.items()}
+
+
+def _settling_time(pos: np.ndarray, x0_pos: float, dt: float) -> float | None:
+    """First time [s] after which |position| stays below SETTLE_FRACTION |x0 position|."""
+    thr = SETTLE_FRACTION * abs(x0_pos)
+    if thr == 0:
+        thr = SETTLE_FRACTION * float(np.max(np.abs(pos))) or 1e-12
+    above = np.flatnonzero(np.abs(pos) >= thr)
+    if above.size == 0:
+        return 0.0
+    last = int(above[-1])
+    if last == pos.size - 1:
+        return None  # never settled within the run
+    return (last + 1) * dt
+
+
+def run_replication(sc: Scenario, model: dict[str, Any], point: int, rep: int,
+                    seed: int) -> tuple[dict[str, Any], dict[str, list[float]]]:
+    """Simulate one replication and reduce it to its record and arrays.
+
+    Times in s, bits in bit, the cost J in the units of P and R.
+    """
+    from cosim.loop import Loop
+
+    w0 = time.perf_counter()
+    loop = Loop(sc, seed=seed)
+    applied: dict[int, float | None] = {}  # round -> first time one of its commands was used
+    close = loop._close_round
+
+    def _close(rnd: Any) -> None:
+        if not rnd.done:
+            applied[rnd.j] = rnd.t_applied
+        close(rnd)
+
+    loop._close_round = _close  # type: ignore[method-assign]
+    loop.run()
+    links: dict[str, Any] = {}
+    arrays: dict[str, list[float]] = {}
+    for name in ("uplink", "downlink"):
+        link = getattr(loop, name)
+        d = np.sort(np.asarray(loop.delays[name], dtype=float))
+        grid = np.asarray(model["links"][name]["grid"], dtype=float)
+        gt = d.size - np.searchsorted(d, grid, side="right")
+        links[name] = {
+            "arrived": int(link.arrived), "delivered": int(link.delivered),
+            "dropped": int(link.dropped), "queued": int(link.queued_packets),
+            "delivered_gt": [int(x) for x in gt],
+            "delay_mean": float(d.mean()) if d.size else None,
+            "delay_max": float(d[-1]) if d.size else None,
+        }
+        arrays[f"delay_{name}"] = [float(x) for x in loop.delays[name]]
+    ct = [math.nan if c is None else float(c) for c in loop.cycle_times]
+    ct_arr = np.asarray(ct, dtype=float)
+    dc = model["D_c_max"]
+    delivered_ct = ct_arr[np.isfinite(ct_arr)]
+    loop_rec = {
+        "rounds": len(loop.cycle_lost),
+        "lost": int(sum(bool(x) for x in loop.cycle_lost)),
+        "any_drop": int(sum(bool(x) for x in loop.cycle_any_drop)),
+        "late": int(np.sum(delivered_ct > dc)) if dc is not None else 0,
+    }
+    arrays["cycle_time"] = ct
+
+    # control outcome
+    traj = np.asarray(loop.trajectory, dtype=float)
+    u = np.asarray(loop.commands, dtype=float)
+    ctl = sc["control"]
+    p = np.asarray(ctl["P"], dtype=float)
+    r = float(np.asarray(ctl["R"], dtype=float).reshape(-1)[0])
+    cost = float(np.einsum("ij,jk,ik->", traj, p, traj) + r * np.sum(u * u))
+    pos = traj[:, 0]
+    control = {
+        "J": cost,
+        "settling_time": _settling_time(pos, model["x0"][0], model["dt"]),
+        "final_error": float(abs(pos[-1])),
+        "final_state": [float(v) for v in traj[-1]],
+        "p1_status": dict(loop.p1_status),
+    }
+    arrays["position"] = [float(v) for v in pos]
+
+    # Theorem 3: slack 0 (inequality held) against the Lyapunov function's change over the
+    # cycle that the round's command governs: from the first step that applied it, r steps on
+    stab = {"solves": 0, "held": 0, "cycles": 0, "converged": 0, "held_cycles": 0,
+            "held_converged": 0}
+    drift: list[float] = []
+    held_flags: list[float] = []
+    if loop.controller is not None:
+        p_l = np.asarray(loop.controller.stage.p_l, dtype=float)
+        v = np.einsum("ij,jk,ik->i", traj, p_l, traj)
+        ratio = loop.ratio
+        for j, slack, _j, _status, _wall in loop.controller.solves:
+            held = bool(slack <= SLACK_TOL)
+            stab["solves"] += 1
+            stab["held"] += held
+            t_a = applied.get(j)
+            if t_a is None:
+                continue  # its command was never used: no cycle to judge
+            m = int(round(t_a / loop.dt))
+            if m + ratio < v.size:
+                conv = bool(v[m + ratio] < v[m])
+                stab["cycles"] += 1
+                stab["converged"] += conv
+                stab["held_cycles"] += held
+                stab["held_converged"] += held and conv
+                drift.append(float(v[m + ratio] - v[m]))
+                held_flags.append(1.0 if held else 0.0)
+    arrays["lyapunov_drift"] = drift
+    arrays["held"] = held_flags
+
+    # Theorem 2: bits departed from the uplink per block of length tau
+    tau = float(model["departure"]["tau"])
+    nb = int(math.floor(loop.duration / tau + 1e-9))
+    t_dep = np.asarray(loop.departures["uplink"], dtype=float)
+    bits = np.asarray(loop.departed_bits["uplink"], dtype=float)
+    blocks = np.zeros(nb)
+    if nb and t_dep.size:
+        idx = np.floor(t_dep / tau + 1e-12).astype(int)
+        keep = idx < nb
+        blocks = np.bincount(idx[keep], weights=bits[keep], minlength=nb)[:nb]
+    record = {
+        "point": point, "rep": rep, "seed": int(seed), "cosim_version": __version__,
+        "links": links, "loop": loop_rec, "control": control, "stability": stab,
+        "departures": {"tau": tau, "block_bits": [float(x) for x in blocks]},
+        "wall_seconds": time.perf_counter() - w0,
+        "wall_simulation_seconds": float(loop.wall_seconds),
+    }
+    return record, arrays
+
+
+def run_batch(payload: dict[str, Any]) -> list[dict[str, Any]]:
+    """Run the replications of one batch (one sweep point) and return their outcomes.
+
+    ``payload``: ``scenario`` (JSON of the point's scenario), ``model`` (see
+    :func:`cosim.montecarlo.model.point_model`), ``point``, ``tasks`` (list of
+    ``[rep, seed, attempt]``) and ``fail`` (the ``COSIM_FAIL_REPS`` text).
+    """
+    sc = from_json(payload["scenario"])
+    model = payload["model"]
+    point = int(payload["point"])
+    spec = parse_fail_spec(payload.get("fail"))
+    out = []
+    for rep, seed, attempt in payload["tasks"]:
+        w0 = time.perf_counter()
+        res: dict[str, Any] = {"point": point, "rep": int(rep), "seed": int(seed),
+                               "attempt": int(attempt)}
+        try:
+            _inject(spec, point, int(rep), int(attempt))
+            record, arrays = run_replication(sc, model, point, int(rep), int(seed))
+            res.update(ok=True, record=record, arrays=pack_arrays(arrays), error=None)
+        except Exception:  # noqa: BLE001 - reported to the parent, which retries
+            res.update(ok=False, record=None, arrays=None, error=traceback.format_exc(limit=8))
+        res["wall_seconds"] = time.perf_counter() - w0
+        out.append(res)
+    return out
+
+
+def warm_up() -> None:
+    """Import the heavy modules (SimPy, CasADi) once per worker process."""
+    import cosim.control.controller  # noqa: F401
+    import cosim.loop  # noqa: F401

@@ -1,0 +1,331 @@
+"""Figures of a Monte Carlo validation (matplotlib, Agg), returned as PNG bytes.
+
+* :func:`point_figure`: one sweep point: the delay CCDF of each link (pooled
+  over replications, with its 95 % Clopper-Pearson band) against the
+  Theorem 1 bounds exp(-theta C d) (design exponent) and exp(-theta* lambda
+  d) (true decay rate), and the cycle-time CCDF against D_c,max and eps_c.
+  Log-y; log-x, so that both the frame-scale body and D_max are visible.
+  The checked delays carry a marker coloured by their verdict.
+* :func:`sweep_figure`: per point, the measured drop and loss rates against
+  eps_u, eps_d and eps_c, and the cycle-time quantiles against D_c,max.
+  A prediction below the axis (1e-111 at Table I) is drawn as an arrow at the
+  bottom with its value.
+* :func:`trajectory_figure`: Fig. 3-style bands: median and 10-90 % spread of
+  the position over replications, one colour per sweep value (linear, and
+  |position| on a log axis to show the approach to 0).
+
+Units on the axes: delays and cycle times in ms, time in s, position in m.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter  # noqa: E402
+
+from cosim.montecarlo.stats import clopper_pearson  # noqa: E402
+
+VERDICT_COLOURS = {"holds": "#2a9d3f", "violated": "#d62728", "inconclusive": "#8c8c8c"}
+LINK_COLOURS = {"uplink": "#1f77b4", "downlink": "#ff7f0e"}
+DPI = 100
+
+
+def _png(fig: Any) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=DPI)
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def _plain_log(axis: Any) -> None:
+    """Log axis with ticks at 1, 2, 5 x 10^k labelled as plain numbers, no minor labels."""
+    axis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+    axis.set_major_formatter(FuncFormatter(lambda v, _pos: f"{v:g}"))
+    axis.set_minor_formatter(NullFormatter())
+
+
+def _prob_log(axis: Any) -> None:
+    """Log probability axis: labels at decades, no minor labels."""
+    axis.set_major_locator(LogLocator(base=10, numticks=12))
+    axis.set_minor_formatter(NullFormatter())
+
+
+def _legend_below(ax: Any, ncol: int = 2) -> None:
+    ax.legend(fontsize=7.5, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=ncol,
+              frameon=False)
+
+
+def _floor(n: int) -> float:
+    """Bottom of a log-y probability axis: a decade or so below 1/n."""
+    return 10.0 ** math.floor(math.log10(0.3 / max(n, 1)))
+
+
+def _below(ax: Any, x: float, y_bottom: float, text: str, colour: str,
+           vertical: bool = True) -> None:
+    """Mark a prediction that lies below the axis: an arrow at the bottom and its value."""
+    ax.annotate("", xy=(x, y_bottom), xytext=(0, 16), textcoords="offset points",
+                arrowprops={"arrowstyle": "->", "color": colour, "lw": 1.0})
+    if vertical:
+        ax.annotate(text, xy=(x, y_bottom), xytext=(0, 19), textcoords="offset points",
+                    ha="center", va="bottom", fontsize=6.5, color=colour, rotation=90)
+    else:
+        ax.annotate(text, xy=(x, y_bottom), xytext=(4, 6), textcoords="offset points",
+                    ha="left", va="bottom", fontsize=7.5, color=colour)
+
+
+def _verdict_marker(ax: Any, x: float, v: dict[str, Any]) -> None:
+    """The measured value (circle) or, when nothing was seen, the upper limit (triangle)."""
+    seen = bool(v["measured"]) and v["measured"] > 0
+    y = v["measured"] if seen else v["ci_high"]
+    ax.plot(x, y, "o" if seen else "v", ms=7, mfc=VERDICT_COLOURS[v["verdict"]], mec="k",
+            mew=0.6, zorder=5)
+
+
+def _link_panel(ax: Any, name: str, lm: dict[str, Any], curve: dict[str, Any],
+                verdicts: list[dict[str, Any]]) -> None:
+    grid = np.asarray(curve["grid"], dtype=float)
+    n = int(curve["n"])
+    pos = grid > 0
+    g = grid[pos] * 1e3  # ms
+    p = np.asarray(curve["p"], dtype=float)[pos]
+    lo = np.asarray(curve["lo"], dtype=float)[pos]
+    hi = np.asarray(curve["hi"], dtype=float)[pos]
+    bottom = _floor(n)
+    colour = LINK_COLOURS[name]
+    ax.fill_between(g, np.maximum(lo, bottom), hi, step="post", color=colour, alpha=0.22,
+                    lw=0, label="95 % CI (Clopper-Pearson)")
+    ax.step(g, np.where(p > 0, p, np.nan), where="post", color=colour, lw=1.8,
+            label=f"simulated ({n} packets)")
+    theta, cap, lam, ts = lm["theta"], lm["C"], lm["lambda"], lm["theta_star"]
+    d = np.geomspace(g[0], g[-1], 300) / 1e3
+    if cap:
+        ax.plot(d * 1e3, np.exp(-theta * cap * d), color="k", lw=1.2,
+                label=r"$e^{-\theta C d}$, design $\theta$ = " + f"{theta:.3g}")
+    if ts and lam:
+        ax.plot(d * 1e3, np.exp(-ts * lam * d), color="k", lw=1.2, ls="--",
+                label=r"$e^{-\theta^* \lambda d}$, $\theta^*$ = " + f"{ts:.3g}")
+    if lm["D_max"]:
+        ax.axvline(lm["D_max"] * 1e3, color="#555", ls=":", lw=1.2)
+        ax.text(lm["D_max"] * 1e3, 1.2, r" $D_{max}$", fontsize=8, color="#555", va="bottom")
+    for v in verdicts:
+        if v["link"] == name and v["bound"] == "delay_violation" and v["theta"] == "design":
+            _verdict_marker(ax, v["at"] * 1e3, v)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    _plain_log(ax.xaxis)
+    _prob_log(ax.yaxis)
+    ax.set_ylim(bottom, 2.0)
+    ax.set_xlim(g[0], g[-1])
+    ax.set_xlabel("delay d (ms)")
+    ax.set_ylabel("Pr{D > d}   (dropped counted as late)")
+    ax.set_title(f"{name} delay CCDF", fontsize=10)
+    ax.grid(True, which="major", alpha=0.3)
+    _legend_below(ax)
+
+
+def _cycle_panel(ax: Any, model: dict[str, Any], curves: dict[str, Any],
+                 verdicts: list[dict[str, Any]]) -> None:
+    ct = np.asarray(curves["cycle_times"], dtype=float)
+    rounds = int(curves["rounds"])
+    lost = rounds - ct.size
+    bottom = _floor(rounds)
+    dc = model["D_c_max"]
+    if ct.size:
+        lo_x = max(ct.min() / 1.5, 1e-6)
+        hi_x = max(ct.max(), dc or 0) * 1.5
+    else:
+        lo_x, hi_x = 1e-4, (dc or 0.15) * 1.5
+    grid = np.geomspace(lo_x, hi_x, 200)
+    k = ct.size - np.searchsorted(ct, grid, side="right") + lost
+    p = k / rounds if rounds else np.full(grid.size, np.nan)
+    c_lo, c_hi = clopper_pearson(k, np.full(grid.size, rounds))
+    ax.fill_between(grid * 1e3, np.maximum(c_lo, bottom), c_hi, step="post", color="#6a3d9a",
+                    alpha=0.22, lw=0, label="95 % CI (Clopper-Pearson)")
+    ax.step(grid * 1e3, np.where(p > 0, p, np.nan), where="post", color="#6a3d9a", lw=1.8,
+            label=f"simulated ({rounds} rounds, {lost} lost)")
+    if dc:
+        ax.axvline(dc * 1e3, color="#555", ls=":", lw=1.2)
+        ax.text(dc * 1e3, 1.2, r" $D_{c,max}$", fontsize=8, color="#555", va="bottom")
+        eps_c = model["eps_c"]
+        if eps_c is not None:
+            if eps_c >= bottom:
+                ax.plot([dc * 1e3], [eps_c], "k*", ms=10,
+                        label=r"predicted $\epsilon_c$ at $D_{c,max}$")
+            else:
+                _below(ax, dc * 1e3, bottom, f"predicted eps_c = {eps_c:.1e}", "k",
+                       vertical=False)
+        for v in verdicts:
+            if v["bound"] == "cycle_time":
+                _verdict_marker(ax, dc * 1e3, v)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    _plain_log(ax.xaxis)
+    _prob_log(ax.yaxis)
+    ax.set_ylim(bottom, 2.0)
+    ax.set_xlim(grid[0] * 1e3, grid[-1] * 1e3)
+    ax.set_xlabel("cycle time c (ms)")
+    ax.set_ylabel("Pr{cycle > c}   (lost counted as late)")
+    ax.set_title("cycle time CCDF", fontsize=10)
+    ax.grid(True, which="major", alpha=0.3)
+    _legend_below(ax)
+
+
+def point_figure(model: dict[str, Any], analysis: dict[str, Any], title: str) -> bytes:
+    """Delay CCDFs of both links and the cycle-time CCDF of one point (PNG)."""
+    curves = analysis["curves"]
+    fig, axes = plt.subplots(1, 3, figsize=(15, 5.0), layout="constrained")
+    for ax, name in zip(axes[:2], ("uplink", "downlink"), strict=True):
+        _link_panel(ax, name, model["links"][name], curves["links"][name], analysis["verdicts"])
+    _cycle_panel(axes[2], model, curves, analysis["verdicts"])
+    handles = [plt.Line2D([], [], ls="", marker="o", mfc=c, mec="k", label=v)
+               for v, c in VERDICT_COLOURS.items()]
+    handles.append(plt.Line2D([], [], ls="", marker="v", mfc="w", mec="k",
+                              label="nothing seen: 95 % upper limit"))
+    fig.legend(handles=handles, loc="outside upper right", ncol=4, fontsize=8, frameon=False,
+               title="checks (design theta):", title_fontsize=8)
+    fig.suptitle(title, fontsize=11, x=0.01, ha="left")
+    return _png(fig)
+
+
+def _sweep_x(points: list[dict[str, Any]], parameter: str | None) -> list[Any]:
+    if parameter and all(parameter in p["overrides"] for p in points):
+        return [p["overrides"][parameter] for p in points]
+    return [f"point {i}" for i in range(len(points))]
+
+
+def _fmt_x(v: Any) -> str:
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def _prob_series(ax: Any, x: np.ndarray, est: list[float], lo: list[float], hi: list[float],
+                 bottom: float, colour: str, label: str) -> None:
+    est_a, lo_a, hi_a = (np.asarray([np.nan if v is None else v for v in vals], dtype=float)
+                         for vals in (est, lo, hi))
+    seen = est_a > 0
+    if np.any(seen):
+        yerr = np.vstack([est_a - np.maximum(lo_a, bottom), hi_a - est_a])
+        ax.errorbar(x[seen], est_a[seen], yerr=yerr[:, seen], fmt="o", color=colour, ms=5,
+                    capsize=3, label=f"{label} (95 % CI)")
+    if np.any(~seen & np.isfinite(hi_a)):
+        ax.plot(x[~seen], hi_a[~seen], "v", color=colour, ms=6, mfc="white",
+                label=f"{label}: none seen, 95 % upper limit")
+
+
+def _pred_marks(ax: Any, x: np.ndarray, pred: list[float | None], bottom: float, colour: str,
+                label: str) -> None:
+    y = np.array([np.nan if v is None else v for v in pred], dtype=float)
+    shown = np.isfinite(y) & (y >= bottom)
+    if np.any(shown):
+        ax.hlines(y[shown], x[shown] - 0.1, x[shown] + 0.1, colors=colour, lw=2.2, label=label)
+    low = np.isfinite(y) & (y < bottom)
+    for xi, yi in zip(x[low], y[low], strict=True):
+        _below(ax, xi, bottom, f"{yi:.0e}", colour)
+    if np.any(low):
+        ax.plot([], [], ls="", marker=r"$\downarrow$", ms=9, color=colour,
+                label=f"{label}, below the axis")
+
+
+def sweep_figure(points: list[dict[str, Any]], models: list[dict[str, Any]],
+                 parameter: str | None, label: str | None) -> bytes:
+    """Drop and loss rates against eps_i, eps_c, and cycle-time quantiles, per point (PNG)."""
+    xv = _sweep_x(points, parameter)
+    x = np.arange(len(points), dtype=float)
+    fig, axes = plt.subplots(1, 3, figsize=(15, 5.4), layout="constrained")
+    n_max = max([max(1, p["measured"]["links"]["uplink"]["delivered"]
+                     + p["measured"]["links"]["uplink"]["dropped"]) for p in points])
+    bottom = min(_floor(n_max), 1e-4)
+    # per-packet drops
+    ax = axes[0]
+    for off, name, key in ((-0.15, "uplink", "eps_u"), (0.15, "downlink", "eps_d")):
+        ms = [p["measured"]["links"][name] for p in points]
+        _prob_series(ax, x + off, [m["drop_rate"] for m in ms],
+                     [m["drop_rate_ci"][0] for m in ms], [m["drop_rate_ci"][1] for m in ms],
+                     bottom, LINK_COLOURS[name], f"{name} drop rate")
+        _pred_marks(ax, x + off, [p["predicted"][key] for p in points], bottom,
+                    LINK_COLOURS[name], f"predicted {key}")
+    ax.set_title("per-packet drop rate per link", fontsize=10)
+    ax.set_ylabel("probability")
+    # rounds
+    ax = axes[1]
+    lp = [p["measured"]["loop"] for p in points]
+    _prob_series(ax, x - 0.15, [m["any_drop_rate"] for m in lp],
+                 [m["any_drop_rate_ci"][0] for m in lp], [m["any_drop_rate_ci"][1] for m in lp],
+                 bottom, "#6a3d9a", "rounds with a drop")
+    _prob_series(ax, x + 0.15, [m["round_loss"] for m in lp],
+                 [m["round_loss_ci"][0] for m in lp], [m["round_loss_ci"][1] for m in lp],
+                 bottom, "#e377c2", "rounds lost")
+    _pred_marks(ax, x, [p["predicted"]["eps_c"] for p in points], bottom, "k",
+                r"predicted $\epsilon_c$")
+    ax.set_title("loop loss per round", fontsize=10)
+    for ax in axes[:2]:
+        ax.set_yscale("log")
+        _prob_log(ax.yaxis)
+        ax.set_ylim(bottom, 2.0)
+    # cycle time
+    ax = axes[2]
+    for key, colour, off in (("cycle_time_p50", "#17becf", -0.12),
+                             ("cycle_time_p99", "#9467bd", 0.12)):
+        est = np.array([np.nan if m[key] is None else m[key] for m in lp], dtype=float)
+        lo = np.array([np.nan if m[key + "_ci"][0] is None else m[key + "_ci"][0] for m in lp],
+                      dtype=float)
+        hi = np.array([np.nan if m[key + "_ci"][1] is None else m[key + "_ci"][1] for m in lp],
+                      dtype=float)
+        lo_c = np.where(np.isfinite(lo), lo, est)
+        hi_c = np.where(np.isfinite(hi), hi, est)
+        ax.errorbar(x + off, est * 1e3, yerr=[(est - lo_c) * 1e3, (hi_c - est) * 1e3], fmt="o",
+                    color=colour, ms=5, capsize=3,
+                    label=f"{key[11:]} (95 % CI; an open end is not drawn)")
+    dcm = np.array([np.nan if p["predicted"]["D_c_max"] is None else p["predicted"]["D_c_max"]
+                    for p in points], dtype=float)
+    ax.hlines(dcm * 1e3, x - 0.3, x + 0.3, colors="k", lw=2.2, label=r"predicted $D_{c,max}$")
+    ax.hlines([m["D_0"] * 1e3 for m in models], x - 0.3, x + 0.3, colors="#999", lw=1.2,
+              linestyles="--", label=r"$D_0$")
+    ax.set_yscale("log")
+    _plain_log(ax.yaxis)
+    ax.set_title("cycle time of delivered rounds", fontsize=10)
+    ax.set_ylabel("cycle time (ms)")
+    for ax in axes:
+        ax.set_xticks(x)
+        ax.set_xticklabels([_fmt_x(v) for v in xv], fontsize=8)
+        ax.set_xlim(-0.5, len(points) - 0.5)
+        ax.set_xlabel(label or parameter or "sweep point")
+        ax.grid(True, which="major", alpha=0.3)
+        _legend_below(ax, ncol=2)
+    return _png(fig)
+
+
+def trajectory_figure(points: list[dict[str, Any]], parameter: str | None,
+                      label: str | None) -> bytes:
+    """Median and 10-90 % band of the position over replications, per point (PNG)."""
+    xv = _sweep_x(points, parameter)
+    fig, axes = plt.subplots(1, 2, figsize=(15, 4.8), layout="constrained")
+    many = len(points) > 6
+    cmap = plt.get_cmap("viridis" if many else "tab10")
+    for i, (p, v) in enumerate(zip(points, xv, strict=True)):
+        band = p["curves"]["position"]
+        if band is None:
+            continue
+        c = cmap(0.9 * i / max(1, len(points) - 1)) if many else cmap(i)
+        name = f"{label or parameter} = {_fmt_x(v)}" if parameter else "position"
+        for ax, tr in ((axes[0], band), (axes[1], band["abs"])):
+            ax.fill_between(band["t"], tr["q10"], tr["q90"], color=c, alpha=0.2, lw=0)
+            ax.plot(band["t"], tr["q50"], color=c, lw=1.6,
+                    label=f"{name} (n = {band['n']})" if ax is axes[0] else None)
+    axes[0].axhline(0, color="#444", lw=0.8)
+    axes[0].set_ylabel("position (m)")
+    axes[0].set_title("AGV position: median and 10-90 % band over replications", fontsize=10)
+    axes[0].legend(fontsize=8, loc="upper right")
+    axes[1].set_yscale("log")
+    axes[1].set_ylabel("|position| (m)")
+    axes[1].set_title("|position| (log): the approach to 0 and the noise floor", fontsize=10)
+    for ax in axes:
+        ax.set_xlabel("time (s)")
+        ax.grid(True, alpha=0.3)
+    return _png(fig)
