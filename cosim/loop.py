@@ -68,7 +68,9 @@ class Loop:
     After :meth:`run`, besides the summary: ``delays[link]`` and
     ``departures[link]`` (delivered packets' delays and delivery times, s, in
     delivery order), ``departed_bits[link]``, ``trajectory`` (X_m per plant
-    step, an (M+1, 3) list) and ``commands`` (U_m per step).
+    step, an (M+1, 3) list), ``commands`` (U_m per step), and per closed round
+    (in closing order) ``cycle_rounds``, ``cycle_times``, ``cycle_lost``,
+    ``cycle_any_drop`` and ``cycle_applied`` (s, None if never applied).
     """
 
     def __init__(self, sc: Scenario, *, seed: int | None = None, log: Any = None,
@@ -111,6 +113,8 @@ class Loop:
         self.cycle_times: list[float | None] = []
         self.cycle_lost: list[bool] = []
         self.cycle_any_drop: list[bool] = []
+        self.cycle_rounds: list[int] = []  # round index of each closed round, in close order
+        self.cycle_applied: list[float | None] = []  # first time one of its commands was used
         self.delays: dict[str, list[float]] = {"uplink": [], "downlink": []}
         self.departures: dict[str, list[float]] = {"uplink": [], "downlink": []}
         self.departed_bits: dict[str, list[float]] = {"uplink": [], "downlink": []}
@@ -253,6 +257,8 @@ class Loop:
         self.cycle_times.append(ct)
         self.cycle_lost.append(rnd.lost)
         self.cycle_any_drop.append(rnd.any_drop)
+        self.cycle_rounds.append(rnd.j)
+        self.cycle_applied.append(rnd.t_applied)
         self.rounds.pop(rnd.j, None)
         if self.log is not None:
             t = self.env.now

@@ -36,6 +36,7 @@ import numpy as np
 from cosim import __version__
 from cosim.montecarlo.model import SETTLE_FRACTION, SLACK_TOL
 from cosim.scenario import Scenario, from_json
+from cosim.summary import settling_time
 
 FAIL_ENV = "COSIM_FAIL_REPS"
 
@@ -87,18 +88,8 @@ def unpack_arrays(blob: bytes | None) -> dict[str, np.ndarray]:
             for k, vals in raw.items()}
 
 
-def _settling_time(pos: np.ndarray, x0_pos: float, dt: float) -> float | None:
-    """First time [s] after which |position| stays below SETTLE_FRACTION |x0 position|."""
-    thr = SETTLE_FRACTION * abs(x0_pos)
-    if thr == 0:
-        thr = SETTLE_FRACTION * float(np.max(np.abs(pos))) or 1e-12
-    above = np.flatnonzero(np.abs(pos) >= thr)
-    if above.size == 0:
-        return 0.0
-    last = int(above[-1])
-    if last == pos.size - 1:
-        return None  # never settled within the run
-    return (last + 1) * dt
+def _none_if_nan(x: float) -> float | None:
+    return None if math.isnan(x) else x
 
 
 def run_replication(sc: Scenario, model: dict[str, Any], point: int, rep: int,
@@ -111,16 +102,8 @@ def run_replication(sc: Scenario, model: dict[str, Any], point: int, rep: int,
 
     w0 = time.perf_counter()
     loop = Loop(sc, seed=seed)
-    applied: dict[int, float | None] = {}  # round -> first time one of its commands was used
-    close = loop._close_round
-
-    def _close(rnd: Any) -> None:
-        if not rnd.done:
-            applied[rnd.j] = rnd.t_applied
-        close(rnd)
-
-    loop._close_round = _close  # type: ignore[method-assign]
     loop.run()
+    applied = dict(zip(loop.cycle_rounds, loop.cycle_applied, strict=True))
     links: dict[str, Any] = {}
     arrays: dict[str, list[float]] = {}
     for name in ("uplink", "downlink"):
@@ -158,7 +141,8 @@ def run_replication(sc: Scenario, model: dict[str, Any], point: int, rep: int,
     pos = traj[:, 0]
     control = {
         "J": cost,
-        "settling_time": _settling_time(pos, model["x0"][0], model["dt"]),
+        "settling_time": _none_if_nan(settling_time(np.arange(pos.size) * model["dt"], pos,
+                                                    SETTLE_FRACTION)),
         "final_error": float(abs(pos[-1])),
         "final_state": [float(v) for v in traj[-1]],
         "p1_status": dict(loop.p1_status),
