@@ -12,13 +12,12 @@ every second of wall time).
 from __future__ import annotations
 
 import signal
-import sys
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from cosim import __version__
+from cosim.progress import ProgressBar
 from cosim.scenario import Scenario
 
 
@@ -102,37 +101,18 @@ def default_log_path(sc: Scenario, seed: int) -> Path:
     return Path("runs") / f"{stem}-seed{seed}.mcap"
 
 
-class Progress:
-    """A one-line progress bar on stderr for runs longer than a few seconds (terminal only)."""
+class Progress(ProgressBar):
+    """Simulated-time progress of one run, on stderr, for runs longer than a few seconds."""
 
     def __init__(self, total: float, label: str = "simulating", min_wall: float = 2.0) -> None:
+        super().__init__(label, min_wall=min_wall)
         self.total = total
-        self.label = label
-        self.enabled = sys.stderr.isatty()
-        self.t0 = time.perf_counter()
-        self.min_wall = min_wall
-        self._last = 0.0
-        self.shown = False
 
     def __call__(self, t: float) -> None:
-        if not self.enabled:
-            return
-        now = time.perf_counter()
-        if now - self.t0 < self.min_wall or now - self._last < 0.2:
-            return
-        self._last = now
-        frac = min(1.0, t / self.total) if self.total > 0 else 1.0
-        bar = "#" * int(30 * frac)
-        rate = t / (now - self.t0)
-        sys.stderr.write(f"\r{self.label} [{bar:<30}] {t:7.2f}/{self.total:g} s simulated "
-                         f"({rate:.2f} sim-s per wall-s)")
-        sys.stderr.flush()
-        self.shown = True
-
-    def close(self) -> None:
-        if self.shown:
-            sys.stderr.write("\n")
-            sys.stderr.flush()
+        if self.enabled:
+            rate = t / max(self.elapsed, 1e-9)
+            self.draw(t / self.total if self.total > 0 else 1.0,
+                      f"{t:7.2f}/{self.total:g} s simulated ({rate:.2f} sim-s per wall-s)")
 
 
 def run_scenario(

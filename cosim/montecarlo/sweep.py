@@ -18,7 +18,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import sys
 import time
 from collections.abc import Callable
 from typing import Any
@@ -30,6 +29,7 @@ from cosim.montecarlo.executors import make_executor
 from cosim.montecarlo.model import point_model
 from cosim.montecarlo.store import DEFAULT_STORE, Store, clean
 from cosim.montecarlo.worker import FAIL_ENV, parse_fail_spec
+from cosim.progress import ProgressBar
 from cosim.scenario import Scenario
 
 #: attempts per replication that raised: the first and one retry
@@ -53,33 +53,18 @@ def auto_batch_size(n_tasks: int, workers: int) -> int:
     return max(1, min(MAX_BATCH, math.ceil(n_tasks / max(1, 8 * workers))))
 
 
-class CountProgress:
-    """A one-line count-based progress bar on stderr (terminal only)."""
+class CountProgress(ProgressBar):
+    """Replications done of a sweep, on stderr (terminal only)."""
 
     def __init__(self, total: int, label: str = "validate", enabled: bool | None = None) -> None:
+        super().__init__(label, enabled=enabled)
         self.total = total
-        self.label = label
-        self.enabled = sys.stderr.isatty() if enabled is None else enabled
-        self.t0 = time.perf_counter()
-        self.shown = False
 
     def update(self, done: int, reused: int, failed: int) -> None:
         """Redraw with ``done`` of ``total`` replications finished."""
-        if not self.enabled:
-            return
-        frac = done / self.total if self.total else 1.0
-        bar = "#" * int(30 * frac)
-        wall = time.perf_counter() - self.t0
-        sys.stderr.write(f"\r{self.label} [{bar:<30}] {done}/{self.total} replications "
-                         f"({reused} reused, {failed} failed) {wall:6.1f} s")
-        sys.stderr.flush()
-        self.shown = True
-
-    def close(self) -> None:
-        """End the line."""
-        if self.shown:
-            sys.stderr.write("\n")
-            sys.stderr.flush()
+        self.draw(done / self.total if self.total else 1.0,
+                  f"{done}/{self.total} replications ({reused} reused, {failed} failed) "
+                  f"{self.elapsed:6.1f} s", force=done == self.total)
 
 
 def prepare(sc: Scenario) -> list[tuple[dict[str, Any], Scenario]]:
