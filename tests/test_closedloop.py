@@ -182,3 +182,27 @@ def test_joint_p1_is_feasible_but_degenerate(tmp_path):
         assert m["W_u"] * 3.2129 >= 200e3 * (1 - 1e-6)
     two_stage_eps = s["predicted"]["eps_c"]
     assert min(m["eps_c"] for m in p1) > 1e50 * two_stage_eps
+
+
+def test_constant_compute_delay_adds_to_the_cycle_time():
+    """Over an ideal network the cycle time is exactly the simulated solve time."""
+    s = run_scenario(scenario.load(TABLE1, ["network.ideal=true", "control.compute_delay=0.02",
+                                            "run.duration=2"]))
+    assert s["cycle_time_p50"] == pytest.approx(0.02, abs=1e-12)
+    assert s["cycle_time_max"] == pytest.approx(0.02, abs=1e-12)
+
+
+def test_kalman_estimator_beats_the_sample_mean(tmp_path):
+    """Using the model between rounds, the Kalman estimate's error is below sigma^2/k_s."""
+    errs = {}
+    for est in ("ml", "kalman"):
+        out = tmp_path / f"{est}.mcap"
+        run_scenario(scenario.load(TABLE1, ["network.ideal=true", "sensing.ks=2",
+                                            f"sensing.estimator={est}", "run.duration=20"]),
+                     out=out)
+        x = {round(m["t"] / 0.05): m["x"] for m in messages(out, "/plant/state")}
+        e = [np.array(m["xhat"]) - x[m["round"]] for m in messages(out, "/control/p1")
+             if m["round"] >= 40]
+        errs[est] = float(np.mean(np.square(e)))
+    assert errs["ml"] == pytest.approx(1.5**2 / 2, rel=0.15)
+    assert errs["kalman"] < 0.7 * errs["ml"]

@@ -32,6 +32,9 @@ def add_validate_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="replications per sweep point (>= 1)")
     v.add_argument("--executor", choices=("local", "dask"), default=None,
                    help="local process pool (default) or Dask")
+    v.add_argument("--engine", choices=("simpy", "vector"), default="simpy",
+                   help="simulation engine of the replications: simpy (default) or vector "
+                        "(numpy, open-loop scenarios only; the same records, much faster)")
     v.add_argument("--workers", type=int, default=None, metavar="K",
                    help="worker processes (default: os.cpu_count())")
     v.add_argument("--scheduler", default=None, metavar="ADDR",
@@ -101,6 +104,15 @@ def cmd_validate(args: argparse.Namespace) -> int:
         if find_spec("distributed") is None:
             raise _usage("--executor dask: needs dask[distributed] (pip install 'cosim[dask]')")
     sc = scenario.load(args.scenario, args.overrides)
+    engine = getattr(args, "engine", None) or "simpy"
+    if engine == "vector":
+        from cosim.montecarlo.sweep import prepare
+
+        for ov, psc in prepare(sc):
+            if psc["run"]["mode"] != "open-loop":
+                where = f" (sweep point {ov})" if ov else ""
+                raise _usage(f"--engine vector: runs open-loop scenarios only, run.mode is "
+                             f"{psc['run']['mode']!r}{where} (use --engine simpy)")
     if Path(args.store).is_dir():
         raise _usage(f"--store: {args.store} is a directory")
 
@@ -110,7 +122,8 @@ def cmd_validate(args: argparse.Namespace) -> int:
     old = signal.signal(signal.SIGTERM, _term)
     try:
         res = validate(sc, args.reps, executor=executor, workers=args.workers,
-                       scheduler=args.scheduler, store=args.store, batch_size=args.batch_size)
+                       scheduler=args.scheduler, store=args.store, batch_size=args.batch_size,
+                       engine=engine)
     except (KeyboardInterrupt, _Terminated) as exc:
         status = 143 if isinstance(exc, _Terminated) else 130
         print(f"cosim: interrupted; finished replications are kept in {args.store}: run the "
@@ -173,6 +186,7 @@ def print_validation(res: dict[str, Any]) -> None:
           f"{n_points} point{'s' if n_points != 1 else ''} x {res['reps']} replications")
     print(f"  replications {res['replications']} (reused {res['reused']}, failed "
           f"{res['failed']}, retried {res['retried']}) on {res['executor']} x{res['workers']} "
+          f"({res.get('engine', 'simpy')} engine) "
           f"in {res['wall_seconds']:.1f} s; store {res['store']}")
     for i, pt in enumerate(res["points"]):
         ov = ", ".join(f"{k} = {v}" for k, v in pt["overrides"].items()) or "base scenario"

@@ -11,6 +11,13 @@ Seeds: replication ``r`` of point ``i`` runs with root seed
 ``numpy.random.SeedSequence(run.seed, spawn_key=(i, r))``, so results depend
 neither on the executor, the number of workers, the batching nor the order
 of completion.
+
+Engines: ``engine = "vector"`` runs the replications of open-loop scenarios on
+the vectorised engine (:func:`cosim.montecarlo.worker.run_replication_vector`),
+which gives the very same records and arrays as the SimPy loop (up to
+``wall_*`` fields). The engine is therefore not part of a stored replication's
+key (scenario digest, point, rep): a store filled by one engine is reused by
+the other.
 """
 
 from __future__ import annotations
@@ -83,6 +90,7 @@ def validate(
     batch_size: int | None = None,
     progress: bool | None = None,
     on_batch: Callable[[int], None] | None = None,
+    engine: str = "simpy",
 ) -> dict[str, Any]:
     """Run (or resume) the validation of ``sc`` with ``reps`` replications per point.
 
@@ -93,14 +101,23 @@ def validate(
     ``executor``, ``workers``, ``wall_seconds`` (all of it), ``wall_startup_seconds``
     (starting the pool or cluster) and ``points`` (per point:
     ``overrides``, ``replications``, ``failed``, ``predicted``, ``measured``,
-    ``verdicts``). ``on_batch(n_stored)`` is called after each stored batch.
+    ``verdicts``) and ``engine``. ``on_batch(n_stored)`` is called after each stored
+    batch. ``engine``: ``"simpy"`` or ``"vector"`` (open-loop points only; ValueError
+    naming ``run.mode`` otherwise).
     """
     if reps < 1:
         raise ValueError("reps must be >= 1")
+    if engine not in ("simpy", "vector"):
+        raise ValueError(f"engine must be 'simpy' or 'vector', got {engine!r}")
     w0 = time.perf_counter()
     fail_text = os.environ.get(FAIL_ENV, "")
     parse_fail_spec(fail_text)  # refuse a malformed hook before anything runs
     points = prepare(sc)
+    if engine == "vector":
+        from cosim.network.vector import check_scenario
+
+        for _ov, psc in points:
+            check_scenario(psc)
     digest = sc.digest()
     root = int(sc["run"]["seed"])
     with Store(store) as st:
@@ -139,7 +156,7 @@ def validate(
                     for k in range(0, len(rs), size):
                         payloads.append(_payload(points[i][1], models[i], i, [
                             (r, replication_seed(root, i, r), 1) for r in rs[k:k + size]],
-                            fail_text))
+                            fail_text, engine))
                 _drive(ex, payloads, st, digest, counts, bar, reused, on_batch)
             except BaseException:
                 ex.close(abort=True)
@@ -170,6 +187,7 @@ def validate(
         "retried": counts["retried"],
         "ran": counts["ran"],
         "executor": kind,
+        "engine": engine,
         "workers": n_workers,
         "wall_seconds": time.perf_counter() - w0,
         "wall_startup_seconds": t_start,
@@ -178,9 +196,9 @@ def validate(
 
 
 def _payload(psc: Scenario, model: dict[str, Any], point: int, tasks: list[tuple[int, int, int]],
-             fail_text: str) -> dict[str, Any]:
+             fail_text: str, engine: str = "simpy") -> dict[str, Any]:
     return {"scenario": psc.to_json(), "model": model, "point": point,
-            "tasks": [list(t) for t in tasks], "fail": fail_text}
+            "tasks": [list(t) for t in tasks], "fail": fail_text, "engine": engine}
 
 
 def _drive(ex: Any, payloads: list[dict[str, Any]], st: Store, digest: str,
