@@ -360,3 +360,84 @@ def test_cosim_validate_subprocess_json_and_resume(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "cosim", "validate", TABLE1, "--reps", "0"],
                          cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
+
+
+# -- the vector engine --------------------------------------------------------------------------
+# open loop at a narrow W_0 and k_s = 16: uplink drops in most rounds
+OPEN_DROPS = ['run.mode="open-loop"', "network.bandwidth_total=110e3", "sensing.ks=16",
+              "run.duration=5"]
+# staggered sensors at a narrower W_0: rounds lost for want of samples and on the downlink
+OPEN_LOST = ['run.mode="open-loop"', "network.bandwidth_total=30e3", "sensing.ks=4",
+             "run.duration=5", 'sensing.phase="staggered"']
+
+
+def _same(a, b, path=""):
+    """Equal JSON-like values, floats to 1e-9 (relative above 1), NaN == NaN, wall_* skipped."""
+    if isinstance(a, dict):
+        assert set(a) == set(b), path
+        for k in a:
+            if not k.startswith("wall_"):
+                _same(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, (list, tuple, np.ndarray)):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            _same(x, y, f"{path}[{i}]")
+    elif isinstance(a, float) or isinstance(b, float):
+        assert a is not None and b is not None, (path, a, b)
+        assert (math.isnan(a) and math.isnan(b)) or a == pytest.approx(b, rel=1e-9, abs=1e-9), \
+            (path, a, b)
+    else:
+        assert a == b, (path, a, b)
+
+
+@pytest.mark.parametrize("overrides", [OPEN_DROPS, OPEN_LOST], ids=["drops", "lost"])
+def test_vector_replication_equals_simpy(overrides):
+    from cosim.montecarlo.model import point_model
+    from cosim.montecarlo.store import clean
+    from cosim.montecarlo.worker import run_replication, run_replication_vector
+
+    sc = scenario.load(TABLE1, overrides)
+    model = json.loads(json.dumps(clean(point_model(sc))))
+    for rep in range(2):
+        seed = replication_seed(1, 0, rep)
+        rec_s, arr_s = run_replication(sc, model, 0, rep, seed)
+        rec_v, arr_v = run_replication_vector(sc, model, 0, rep, seed)
+        _same(rec_s, rec_v)
+        _same(arr_s, arr_v)
+        assert rec_s["links"]["uplink"]["dropped"] > 0
+        if overrides is OPEN_LOST:
+            assert 0 < rec_s["loop"]["lost"] < rec_s["loop"]["rounds"]
+            assert any(math.isnan(x) for x in arr_s["cycle_time"][:-10])
+
+
+def test_validate_vector_engine_stores_the_simpy_records(tmp_path):
+    sc = scenario.load(TABLE1, OPEN_DROPS)
+    a, b = tmp_path / "simpy.sqlite", tmp_path / "vector.sqlite"
+    ra = validate(sc, 2, workers=2, store=str(a), progress=False)
+    rb = validate(sc, 2, workers=2, store=str(b), progress=False, engine="vector")
+    assert (ra["engine"], rb["engine"]) == ("simpy", "vector")
+    assert ra["replications"] == rb["replications"] == 2
+    sa, sb = _stored(a), _stored(b)
+    assert sa.keys() == sb.keys()
+    from cosim.montecarlo.worker import unpack_arrays
+
+    for key in sa:
+        _same(sa[key]["record"], sb[key]["record"])
+        _same(unpack_arrays(sa[key]["arrays"]), unpack_arrays(sb[key]["arrays"]))
+    assert [v["verdict"] for v in ra["points"][0]["verdicts"]] == \
+        [v["verdict"] for v in rb["points"][0]["verdicts"]]
+    with pytest.raises(ValueError, match="run.mode"):
+        validate(scenario.load(TABLE1, ["run.duration=1"]), 1, store=str(a), engine="vector")
+
+
+def test_cosim_validate_engine_vector_refuses_closed_loop(tmp_path):
+    store = tmp_path / "s.sqlite"
+    module = "cosim" if _wired() else "cosim.montecarlo.cli"
+    r = subprocess.run([sys.executable, "-m", module, "validate", TABLE1, "--reps", "1",
+                        "--engine", "vector", "--store", str(store)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=60)
+    code, err = r.returncode, r.stderr
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "--engine" in lines[0] and "closed-loop" in lines[0]
+    assert not store.exists()

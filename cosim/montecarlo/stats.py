@@ -101,8 +101,14 @@ def bootstrap_ci(data: np.ndarray, statistic: Callable[[np.ndarray], np.ndarray]
     if n == 1:
         return est, est, est
     rng = np.random.default_rng(seed)
-    idx = rng.integers(0, n, size=(resamples, n))
-    vals = np.asarray(statistic(data[idx]), dtype=float)
+    # resample in chunks of about 2e6 elements: memory stays bounded for any n, and the
+    # draws are the same stream as one (resamples, n) draw
+    chunk = max(1, min(resamples, int(2_000_000 // n)))
+    vals = np.empty(resamples)
+    for start in range(0, resamples, chunk):
+        rows = min(chunk, resamples - start)
+        idx = rng.integers(0, n, size=(rows, n))
+        vals[start:start + rows] = np.asarray(statistic(data[idx]), dtype=float)
     alpha = 1.0 - confidence
     lo, hi = np.quantile(vals, [alpha / 2, 1 - alpha / 2])
     return est, float(min(lo, est)), float(max(hi, est))
