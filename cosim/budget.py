@@ -90,7 +90,7 @@ def _fixed_allocation(sc: Scenario, net: NetworkModel, best: Allocation) -> Allo
         elif spec["deadline"] is not None:
             d = spec["deadline"]
             l = a * d
-        else:  # the network stage's deadline at this bandwidth
+        else:  # the network stage's deadline (chosen at its own bandwidth)
             d = d_best if math.isfinite(d_best) else sc["network"]["cycle_deadline"] / 2
             l = a * d
         out[name] = (cap, l, d)

@@ -3,8 +3,10 @@
 At one instant the loop's events happen in this order (DESIGN.md section 3):
 link deliveries and drops; the plant update; the sensors sampling; the
 controller; the actuator. SimPy orders events of equal time by priority, then
-by insertion; ordinary timeouts (link frames) have priority 1, and
-:func:`at_phase` schedules an event with a later priority.
+by insertion; link deliveries and drops use priority 0 (URGENT), ordinary
+timeouts 1, and :func:`at_phase` schedules an event with a later priority.
+The loop runs its actuator a hair (1e-9 T_d) after the step instant, so that
+a delivery whose float time lands just after m T_d still counts for step m.
 """
 
 from __future__ import annotations
@@ -12,7 +14,6 @@ from __future__ import annotations
 import simpy
 from simpy.events import Event
 
-LINKS = 1  # simpy.events.NORMAL: link deliveries and drops
 PLANT = 2
 SENSORS = 3
 CONTROLLER = 4

@@ -89,6 +89,8 @@ class Loop:
         self.period = float(sensing["period"])
         self.ratio = int(round(self.period / self.dt))
         self.steps = int(math.floor(self.duration / self.dt + 1e-9))
+        #: times closer than this [s] count as the same instant for the actuator
+        self.simultaneous = 1e-9 * self.dt
         self.ks = int(sensing["ks"])
         self.sigma = float(sensing["sigma"])
         self.beta = float(sensing["packet_bits"])
@@ -139,7 +141,7 @@ class Loop:
         sc = self.sc
         net, spec = sc["network"], sc["network"][name]
         deadline = spec["deadline"] if spec["deadline"] is not None else d_max
-        if not deadline > 0 or math.isnan(deadline):
+        if math.isnan(deadline):
             deadline = INF
         return make_link(
             self.env, name, service=spec["service"], bandwidth=bandwidth,
@@ -169,9 +171,14 @@ class Loop:
 
     def _staggered(self, sensor: int):
         env, ks = self.env, self.ks
+        r = self.ratio
         j = 0
         while True:
-            t = (j * ks + sensor) * self.period / ks
+            # from integer indices; on the plant grid, the clock's own expression m * T_d
+            if (sensor * r) % ks == 0:
+                t = (j * r + sensor * r // ks) * self.dt
+            else:
+                t = (j * r) * self.dt + sensor * self.period / ks
             if t > self.duration + 1e-12:
                 return
             yield events.at_phase(env, t - env.now, events.SENSORS)
@@ -282,7 +289,7 @@ class Loop:
             if self.actuator == "buffer":
                 ok = 0 <= k
             else:  # fresh-only: covers the r steps from the first step at or after delivery
-                m0 = math.ceil(rnd.t_delivered / self.dt - 1e-9)
+                m0 = math.ceil((rnd.t_delivered - self.simultaneous) / self.dt)
                 ok = m0 <= m < m0 + self.ratio and k >= 0
             if ok and (chosen is None or rnd.j > chosen.j):
                 chosen = rnd
@@ -310,7 +317,9 @@ class Loop:
                 rnd = self._new_round(j, j * self.period, m)
                 for i in range(self.ks):
                     self._sample(rnd, i, t)
-            yield events.at_phase(env, 0.0, events.ACTUATOR)
+            # a delivery "at" the step instant counts for it even when its float time lands
+            # a hair after m T_d (frame grids and the step grid are computed separately)
+            yield events.at_phase(env, self.simultaneous, events.ACTUATOR)
             self.u = self._actuate(m)
             x = self.x.tolist()
             self.trajectory.append(x)
@@ -349,6 +358,7 @@ class Loop:
             links[name] = link_summary(self.delays[name], link.arrived, link.delivered,
                                        link.dropped, link.queued_packets)
         loop = loop_summary(self.cycle_times, self.cycle_lost, self.cycle_any_drop)
+        loop["rounds_unresolved"] = len(self.rounds)  # still in flight when the run ended
         a = self.alloc
         return {
             "mode": self.sc["run"]["mode"],

@@ -139,6 +139,7 @@ class Replay:
         self.links = {name: _Link() for name in LINKS}
         self.cycle_times = array("d")
         self.n_rounds = 0
+        self.n_sensed = 0  # rounds with at least one sample (numbered from 0)
         self.n_lost = 0
         self.n_round_drop = 0
         self.round_drop = bytearray()  # 1 if round j had a dropped packet
@@ -192,6 +193,9 @@ class Replay:
 
     def _sample(self, t: float, msg: dict[str, Any]) -> None:
         self.links["uplink"].arrived += 1
+        j = int(msg["round"])
+        if j >= self.n_sensed:
+            self.n_sensed = j + 1  # rounds are numbered from 0 in sensing order
 
     def _packet(self, link: _Link, t: float, msg: dict[str, Any]) -> bool:
         dropped = bool(msg["dropped"])
@@ -273,6 +277,7 @@ class Replay:
         loop = loop_summary(ct, lost)
         loop["round_drop_rate"] = (self.n_round_drop / self.n_rounds if self.n_rounds
                                    else math.nan)
+        loop["rounds_unresolved"] = max(0, self.n_sensed - self.n_rounds)
         links: dict[str, Any] = {}
         for name, ln in self.links.items():
             queued = ln.arrived - ln.delivered - ln.dropped

@@ -206,3 +206,58 @@ def test_kalman_estimator_beats_the_sample_mean(tmp_path):
         errs[est] = float(np.mean(np.square(e)))
     assert errs["ml"] == pytest.approx(1.5**2 / 2, rel=0.15)
     assert errs["kalman"] < 0.7 * errs["ml"]
+
+
+def test_staggered_sensors_sample_the_current_plant_step(tmp_path):
+    """Sensor i samples at t_j + i T_s / k_s the state of the current plant step (sigma = 0);
+    the times are computed from integer indices so that none falls a hair before its step."""
+    out = tmp_path / "stag.mcap"
+    run_scenario(scenario.load(TABLE1, ["network.ideal=true", "sensing.sigma=0",
+                                        "sensing.phase=staggered", "sensing.period=0.1",
+                                        "sensing.ks=4", "run.duration=4"]), out=out)
+    states = [m["x"] for m in messages(out, "/plant/state")]
+    for m in messages(out, "/sensing/sample"):
+        step = math.floor(m["t"] / 0.05 + 1e-9)
+        assert m["y"] == states[step], (m["round"], m["sensor"], m["t"])
+
+
+def test_a_delivery_on_the_step_grid_counts_for_that_step():
+    """Frames of 1/300 s meet the 50 ms step grid; a command whose float delivery time lands
+    a hair after m T_d is still applied at step m (DESIGN: a delivery at a step's instant
+    counts for it)."""
+    for actuator in ("fresh-only", "buffer"):
+        sc = scenario.from_dict({
+            "run": {"duration": 10.0, "seed": 3, "mode": "open-loop"},
+            "sensing": {"ks": 1},
+            "control": {"command_bits": 1.0, "actuator": actuator},
+            "network": {"fading": "awgn",
+                        "uplink": {"bandwidth": 1e6, "deadline": 1.0},
+                        "downlink": {"bandwidth": 6e4, "deadline": 1.0}}})
+        loop = Loop(sc)
+        bits = loop.downlink.frames.mean_bits()
+        sc = sc.with_overrides({"control.command_bits": 13.5 * bits / 10})
+        loop = Loop(sc)
+        delivered: list[Round] = []
+        depart = loop.downlink.on_depart
+
+        def spy(p, t, dropped, depart=depart, delivered=delivered):
+            depart(p, t, dropped)
+            if not dropped:
+                delivered.append(p.meta)
+
+        loop.downlink.on_depart = spy
+        loop.run()
+        on_grid = [r for r in delivered
+                   if abs(r.t_delivered / 0.05 - round(r.t_delivered / 0.05)) < 1e-9]
+        assert len(on_grid) > 50
+        for r in on_grid:
+            assert r.t_applied is not None and abs(r.t_applied - r.t_delivered) < 1e-9, r.j
+
+
+def test_no_feasible_ks_still_runs_with_a_fallback():
+    """Even k_s = 1 overloads W_0: W_0 is split in proportion to the needs, the loop runs."""
+    s = run_scenario(scenario.load(TABLE1, ["sensing.packet_bits=1e6", "sensing.ks=1",
+                                            "run.duration=2"]))
+    assert s["predicted"]["allocation"] == "infeasible_fallback"
+    assert s["predicted"]["W_u"] + s["predicted"]["W_d"] == pytest.approx(1.5e6)
+    assert s["links"]["uplink"]["dropped"] > 0

@@ -65,6 +65,7 @@ class EdgeController:
         self.prev_m: int | None = None
         self.prev_seq: np.ndarray | None = None
         self.last_solved_m: int | None = None
+        self.last_solved_j: int | None = None
         #: per solve: (round, slack [J], J, status, wall_solve_ms)
         self.solves: list[tuple[int, float, float, str, float]] = []
 
@@ -93,12 +94,14 @@ class EdgeController:
         yield events.at_phase(env, 0.0, events.CONTROLLER)
         while self.pending:
             newest = max(self.pending, key=lambda r: r.j)
+            last = self.last_solved_j
             for rnd in self.pending:
-                if rnd is not newest:
+                if rnd is not newest or (last is not None and rnd.j <= last):
                     self._log_skipped(rnd)
                     self.loop.lose(rnd, "stale")
             self.pending = []
-            yield from self._solve(newest)
+            if last is None or newest.j > last:
+                yield from self._solve(newest)
         self.busy = False
 
     def _solve(self, rnd: Round):
@@ -118,9 +121,11 @@ class EdgeController:
         else:
             res = self.stage.solve(xhat, self.eps_c, noise_var, d, u_fixed, shift=shift)
         self.last_solved_m = rnd.m
+        self.last_solved_j = rnd.j
         wait = res.wall_solve_ms / 1e3 if delay == "measured" else float(delay)
         if wait > 0:
             yield env.timeout(wait)
+            yield events.at_phase(env, 0.0, events.CONTROLLER)  # keep the order of the instant
         status = res.status
         if status != "solver_fallback" and self.status == "infeasible_fallback":
             status = "infeasible_fallback"

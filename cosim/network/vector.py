@@ -18,7 +18,8 @@ loop's arrivals and its wiring exactly:
   absolute time ``t`` is resumed at ``now + (t - now)`` (which is ``t`` except
   where the subtraction rounds, early in a run); synchronous rounds at step
   ``m = j r`` (time ``m T_d``, ``k_s`` packets), staggered sensor ``i`` at
-  ``(j k_s + i) T_s / k_s`` (if ``<= duration + 1e-12``), Poisson arrivals
+  ``(j r) T_d + i T_s / k_s``, or ``(j r + i r / k_s) T_d`` when that is a
+  plant step (if ``<= duration + 1e-12``), Poisson arrivals
   from ``component_rng(seed, "arrivals")`` drawn exactly as
   ``Loop._poisson`` draws them (one ``exponential(T_s)`` per packet, summed in
   order). Sensor noise does not matter for delays and is not drawn.
@@ -192,13 +193,18 @@ def _chunks(st: _Setup, chunk_packets: int) -> Iterator[_Chunk]:
             yield _Chunk(np.repeat(t, ks), np.arange(j.size, dtype=np.int64) * ks, count,
                          np.ones(j.size, dtype=bool), j * st.period, j)
         return
-    # staggered: sensor i samples at (j ks + i) T_s / ks while that is <= duration + 1e-12
+    # staggered: sensor i samples at t_j + i T_s / ks while that is <= duration + 1e-12
     last_now = np.zeros(ks)
-    sensors = np.arange(ks, dtype=np.int64)
     j0 = 0
     while True:
         j = np.arange(j0, j0 + rounds, dtype=np.int64)
-        ideal = ((j[:, None] * ks + sensors[None, :]) * st.period) / ks
+        r = st.ratio
+        ideal = np.empty((j.size, ks))
+        for i in range(ks):  # the Loop's expression: on the plant grid, m T_d
+            if (i * r) % ks == 0:
+                ideal[:, i] = (j * r + i * r // ks) * st.dt
+            else:
+                ideal[:, i] = (j * r) * st.dt + i * st.period / ks
         now = np.empty_like(ideal)
         for i in range(ks):
             now[:, i] = _resume_times(ideal[:, i], last_now[i])
@@ -254,6 +260,7 @@ class _Tally:
         self.packets: dict[str, dict[str, list[np.ndarray]]] = {
             k: {"t_enqueue": [], "t_depart": [], "dropped": [], "round": []} for k in LINKS}
         self.rounds = 0
+        self.sensed = 0  # rounds with at least one sample (numbered from 0)
         self.rounds_lost = 0
         self.round_drops = 0
         self.cycle: list[np.ndarray] = []
@@ -278,6 +285,7 @@ def _simulate(st: _Setup, tally: _Tally, chunk_packets: int) -> None:
     for ch in _chunks(st, chunk_packets):
         if ch.t_put.size == 0:
             continue
+        tally.sensed = max(tally.sensed, int(ch.j.max()) + 1)
         t_out, drop = up.run(ch.t_put, np.full(ch.t_put.size, st.beta))
         tally.link("uplink", ch.t_put, t_out, drop, np.repeat(ch.j, ch.count))
         done = ~np.isnan(t_out)
@@ -342,6 +350,7 @@ def run_vector(sc: Scenario, seed: int | None = None, *, chunk_packets: int = 1 
         "cycle_time_p99": quantile(ct, 0.99),
         "cycle_time_max": float(ct.max()) if ct.size else math.nan,
         "round_drop_rate": tally.round_drops / n if n else math.nan,
+        "rounds_unresolved": max(0, tally.sensed - n),
         "final_state": list(st.x0),
         "settling_time": math.nan,  # open loop: the plant does not move
         "p1_status": {},

@@ -296,13 +296,12 @@ def fallback_allocation(net: NetworkModel) -> Allocation:
 
     The downlink bandwidth and deadline of the network-stage solution at
     k_s = k_s* (the knee); the rest of W_0 to the uplink with deadline
-    D_0 - D_d; eps_c of that solution. Returns the infeasible point as is
-    when no k_s is feasible.
+    D_0 - D_d; eps_c of that solution. When not even k_s = 1 is feasible,
+    W_0 is split in proportion to the minimum bandwidths and D_0 in halves.
     """
     ks_star = knee(net)
     if ks_star == 0:
-        a = network_stage(net)
-        return a
+        return _proportional_fallback(net)
     ref = network_stage(net.with_ks(ks_star))
     w_d = ref.W_d
     w_u = net.bandwidth_total - w_d
@@ -311,3 +310,19 @@ def fallback_allocation(net: NetworkModel) -> Allocation:
     return Allocation(False, "infeasible_fallback", w_u, w_d, ref.eps_u, ref.eps_d, ref.eps_c,
                       ref.log10_eps_c, d_u, ref.D_d_max, net.cycle_deadline, c_u, ref.C_d,
                       net.lambda_u, net.lambda_d(w_u), ref.l_u, ref.l_d)
+
+
+def _proportional_fallback(net: NetworkModel) -> Allocation:
+    """W_0 split in proportion to the minimum bandwidths, D_0 in halves (no k_s feasible)."""
+    up, dn = net.uplink, net.downlink
+    need_u = up.min_bandwidth(net.lambda_u)
+    need_d = dn.min_bandwidth(net.lambda_d(need_u))
+    w_u = net.bandwidth_total * need_u / (need_u + need_d)
+    w_d = net.bandwidth_total - w_u
+    d = net.cycle_deadline / 2
+    c_u, c_d = up.design_capacity(w_u), dn.design_capacity(w_d)
+    l_u, l_d = up.theta * c_u * d, dn.theta * c_d * d
+    lg = float(log_loop_loss(l_u, l_d))
+    return Allocation(False, "infeasible_fallback", w_u, w_d, math.exp(-l_u), math.exp(-l_d),
+                      math.exp(lg), lg / math.log(10), d, d, 2 * d, c_u, c_d, net.lambda_u,
+                      net.lambda_d(w_u), l_u, l_d)
