@@ -20,11 +20,19 @@ def quantile(values: Sequence[float] | np.ndarray, q: float) -> float:
     return float(np.quantile(np.asarray(values, dtype=float), q))
 
 
+def quantiles(values: np.ndarray, qs: Sequence[float]) -> list[float]:
+    """Several empirical quantiles in one pass (the same values as :func:`quantile`)."""
+    if len(values) == 0:
+        return [math.nan] * len(qs)
+    return [float(x) for x in np.quantile(np.asarray(values, dtype=float), list(qs))]
+
+
 def link_summary(delays: Iterable[float], arrived: int, delivered: int, dropped: int,
                  queued: int) -> dict[str, float | int]:
     """Counts, drop rate (dropped / (delivered + dropped)) and delay quantiles of one link."""
     d = np.asarray(list(delays) if not isinstance(delays, np.ndarray) else delays, dtype=float)
     left = delivered + dropped
+    p50, p99, p999 = quantiles(d, (0.5, 0.99, 0.999))
     return {
         "arrived": int(arrived),
         "delivered": int(delivered),
@@ -32,9 +40,9 @@ def link_summary(delays: Iterable[float], arrived: int, delivered: int, dropped:
         "queued": int(queued),
         "drop_rate": dropped / left if left else math.nan,
         "delay_mean": float(d.mean()) if d.size else math.nan,
-        "delay_p50": quantile(d, 0.5),
-        "delay_p99": quantile(d, 0.99),
-        "delay_p999": quantile(d, 0.999),
+        "delay_p50": p50,
+        "delay_p99": p99,
+        "delay_p999": p999,
         "delay_max": float(d.max()) if d.size else math.nan,
     }
 
@@ -46,13 +54,14 @@ def loop_summary(cycle_times: Iterable[float | None], lost: Iterable[bool],
     lost_l = list(lost)
     n = len(lost_l)
     n_lost = int(sum(bool(x) for x in lost_l))
+    c50, c99 = quantiles(ct, (0.5, 0.99))
     out: dict[str, float | int] = {
         "rounds": n,
         "rounds_lost": n_lost,
         "loss_rate": n_lost / n if n else math.nan,
         "cycle_time_mean": float(ct.mean()) if ct.size else math.nan,
-        "cycle_time_p50": quantile(ct, 0.5),
-        "cycle_time_p99": quantile(ct, 0.99),
+        "cycle_time_p50": c50,
+        "cycle_time_p99": c99,
         "cycle_time_max": float(ct.max()) if ct.size else math.nan,
     }
     if any_drop is not None:

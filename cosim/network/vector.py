@@ -55,7 +55,7 @@ from cosim.network.lindley import FrameQueue, ServerQueue
 from cosim.network.service import FrameService
 from cosim.scenario import Scenario
 from cosim.streams import component_rng, component_seed
-from cosim.summary import link_summary, quantile
+from cosim.summary import link_summary, quantiles
 
 INF = math.inf
 LINKS = ("uplink", "downlink")
@@ -336,6 +336,7 @@ def run_vector(sc: Scenario, seed: int | None = None, *, chunk_packets: int = 1 
         links[name] = link_summary(d, tally.arrived[name], tally.delivered[name],
                                    tally.dropped[name], queued)
     ct = _cat(tally.cycle)
+    c50, c99 = quantiles(ct, (0.5, 0.99))
     n, n_lost = tally.rounds, tally.rounds_lost
     a = st.alloc
     return {
@@ -346,8 +347,8 @@ def run_vector(sc: Scenario, seed: int | None = None, *, chunk_packets: int = 1 
         "rounds_lost": n_lost,
         "loss_rate": n_lost / n if n else math.nan,
         "cycle_time_mean": float(ct.mean()) if ct.size else math.nan,
-        "cycle_time_p50": quantile(ct, 0.5),
-        "cycle_time_p99": quantile(ct, 0.99),
+        "cycle_time_p50": c50,
+        "cycle_time_p99": c99,
         "cycle_time_max": float(ct.max()) if ct.size else math.nan,
         "round_drop_rate": tally.round_drops / n if n else math.nan,
         "rounds_unresolved": max(0, tally.sensed - n),
