@@ -30,16 +30,6 @@ SMALL = ["run.duration=1", "sweep.values=[5, 16]"]
 VERDICT_KEYS = {"bound", "link", "at", "predicted", "measured", "ci_low", "ci_high", "verdict"}
 
 
-def _wired() -> bool:
-    """Is ``validate`` a subcommand of cosim.cli yet?"""
-    from cosim.cli import build_parser
-
-    for action in build_parser()._actions:
-        if isinstance(action, argparse._SubParsersAction):
-            return "validate" in action.choices
-    return False
-
-
 def _stored(path: Path) -> dict[tuple[int, int], dict]:
     """Per-replication records of a store, without wall_* fields, with their arrays."""
     con = sqlite3.connect(path)
@@ -239,7 +229,7 @@ def test_worker_crash_is_retried(tmp_path, monkeypatch):
 def test_killed_sweep_resumes_with_exactly_n_per_point(tmp_path):
     store = tmp_path / "s.sqlite"
     reps, points = 6, 2
-    cmd = [sys.executable, "-m", "cosim.montecarlo.cli", "validate", FIG3A, "--reps", str(reps),
+    cmd = [sys.executable, "-m", "cosim", "validate", FIG3A, "--reps", str(reps),
            "--workers", "1", "--batch-size", "1", "--store", str(store)]
     for o in SMALL:
         cmd += ["--set", o]
@@ -291,8 +281,7 @@ def test_resume_does_not_depend_on_batching(tmp_path):
 
 # -- command line -------------------------------------------------------------------------------
 def test_cmd_validate_bad_arguments(tmp_path):
-    from cosim.cli import UsageError
-    from cosim.montecarlo.cli import main
+    from cosim.cli import UsageError, main
 
     ns = argparse.Namespace(scenario=TABLE1, reps=0, executor=None, workers=None,
                             scheduler=None, store=str(tmp_path / "s.sqlite"), report=None,
@@ -310,7 +299,7 @@ def test_cmd_validate_bad_arguments(tmp_path):
 
 
 def test_help_texts_format():
-    from cosim.montecarlo.cli import build_parser
+    from cosim.cli import build_parser
 
     p = build_parser()
     assert "validate" in p.format_help() and "report" in p.format_help()
@@ -341,8 +330,6 @@ def test_cmd_validate_json(tmp_path, capsys):
     assert eps_u["verdict"] == "violated" and eps_u["measured"] > 0.1
 
 
-@pytest.mark.skipif(not _wired(), reason="`validate` is not yet a subcommand of cosim.cli "
-                    "(add_validate_parser is not wired in build_parser)")
 def test_cosim_validate_subprocess_json_and_resume(tmp_path):
     store = tmp_path / "s.sqlite"
     cmd = [sys.executable, "-m", "cosim", "validate", FIG3A, "--reps", "2", "--workers", "2",
@@ -432,8 +419,7 @@ def test_validate_vector_engine_stores_the_simpy_records(tmp_path):
 
 def test_cosim_validate_engine_vector_refuses_closed_loop(tmp_path):
     store = tmp_path / "s.sqlite"
-    module = "cosim" if _wired() else "cosim.montecarlo.cli"
-    r = subprocess.run([sys.executable, "-m", module, "validate", TABLE1, "--reps", "1",
+    r = subprocess.run([sys.executable, "-m", "cosim", "validate", TABLE1, "--reps", "1",
                         "--engine", "vector", "--store", str(store)],
                        cwd=ROOT, capture_output=True, text=True, timeout=60)
     code, err = r.returncode, r.stderr

@@ -8,7 +8,6 @@ registered in :mod:`cosim.cli` (skipped before).
 
 from __future__ import annotations
 
-import argparse
 import copy
 import json
 import math
@@ -30,7 +29,7 @@ from mcap.writer import Writer
 from cosim import __version__
 from cosim.cli import UsageError, build_parser
 from cosim.log import LogError, LogReader, LogWriter
-from cosim.replay import Thinned, add_parser, cmd_replay
+from cosim.replay import Thinned, cmd_replay
 
 ROOT = Path(__file__).resolve().parents[1]
 TABLE1 = str(ROOT / "scenarios" / "paper-table1.toml")
@@ -46,23 +45,11 @@ def cosim(*args: str) -> subprocess.CompletedProcess:
                           text=True, cwd=ROOT, timeout=120)
 
 
-def _wired() -> bool:
-    try:
-        build_parser().parse_args(["replay", "x.mcap"])
-    except UsageError:
-        return False
-    return True
-
-
-wired = pytest.mark.skipif(not _wired(), reason="cosim replay not yet registered in cosim.cli")
 
 
 def replay(capsys, *argv: str) -> tuple[int, str, str]:
     """``cosim replay ARGV`` in-process, with cli.main's error handling (exit 2, one line)."""
     p = build_parser()
-    if not _wired():
-        sub = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction))
-        add_parser(sub)
     capsys.readouterr()
     try:
         args = p.parse_args(["replay", *argv])
@@ -468,7 +455,6 @@ def test_bad_logs_exit_2_with_one_line(capsys, lossy, tmp_path, kind):
 # --- through the real command line (once `replay` is registered in cosim.cli) ---------------
 
 
-@wired
 def test_cli_replay_json_equals_run_json(lossy):
     path, run = lossy
     r = cosim("replay", str(path), "--json")
@@ -482,7 +468,6 @@ def test_cli_replay_json_equals_run_json(lossy):
     assert rep["truncated"] is False
 
 
-@wired
 def test_cli_verify_and_bad_input(lossy, tmp_path):
     r = cosim("replay", str(lossy[0]), "--verify")
     assert r.returncode == 0 and r.stdout.startswith("verified: "), r.stderr

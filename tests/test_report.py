@@ -24,15 +24,6 @@ BOUNDS = {"eps_u", "eps_d", "eps_c", "round_loss", "cycle_time", "cycle_time_p99
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
-def _wired(name: str) -> bool:
-    from cosim.cli import build_parser
-
-    for action in build_parser()._actions:
-        if isinstance(action, argparse._SubParsersAction):
-            return name in action.choices
-    return False
-
-
 @pytest.fixture(scope="module")
 def store(tmp_path_factory):
     """A store with Table I and the calibrated Fig. 3(a) sweep, N = 2, 4 s each."""
@@ -143,8 +134,6 @@ def test_report_missing_store_is_a_usage_error(tmp_path):
     assert not (tmp_path / "o").exists()
 
 
-@pytest.mark.skipif(not _wired("report"), reason="`report` is not yet a subcommand of cosim.cli "
-                    "(add_report_parser is not wired in build_parser)")
 def test_cosim_report_subprocess(store, fig3a_report, tmp_path):
     r = subprocess.run([sys.executable, "-m", "cosim", "report", str(store), "--out",
                         str(tmp_path / "r")], cwd=ROOT, capture_output=True, text=True,

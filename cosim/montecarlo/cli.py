@@ -1,8 +1,7 @@
 """``cosim validate`` and ``cosim report``: argument parsers and commands.
 
 Wired into :mod:`cosim.cli` by ``add_validate_parser(sub)`` and
-``add_report_parser(sub)``; also runnable on its own as ``python -m
-cosim.montecarlo.cli validate|report ...``. Bad arguments raise
+``add_report_parser(sub)``. Bad arguments raise
 :class:`cosim.cli.UsageError` (exit status 2, one line).
 
 Environment: ``COSIM_FAIL_REPS`` injects failures for tests (see
@@ -15,7 +14,6 @@ import argparse
 import math
 import signal
 import sys
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -211,34 +209,3 @@ def _at(v: dict[str, Any]) -> str:
     if v["bound"] == "cycle_time":
         return f"d={at * 1e3:.3g} ms"
     return f"at {at:g}"
-
-
-def build_parser() -> argparse.ArgumentParser:
-    """A stand-alone parser with ``validate`` and ``report``."""
-    from cosim.cli import _Parser
-
-    p = _Parser(prog="cosim", description="Monte Carlo validation of cosim")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    add_validate_parser(sub)
-    add_report_parser(sub)
-    return p
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m cosim.montecarlo.cli``: the same commands without cosim.cli's wiring."""
-    from cosim.cli import UsageError
-    from cosim.scenario import ScenarioError
-
-    try:
-        args = build_parser().parse_args(argv)
-        return int(args.func(args) or 0)
-    except (UsageError, ScenarioError) as exc:
-        print(f"cosim: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("cosim: interrupted", file=sys.stderr)
-        return 130
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

@@ -46,6 +46,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Iterator
+from itertools import chain, repeat
 from typing import Any
 
 import numpy as np
@@ -55,7 +56,7 @@ from cosim.network.lindley import FrameQueue, ServerQueue
 from cosim.network.service import FrameService
 from cosim.scenario import Scenario
 from cosim.streams import component_rng, component_seed
-from cosim.summary import link_summary, quantiles
+from cosim.summary import link_summary, loop_summary
 
 INF = math.inf
 LINKS = ("uplink", "downlink")
@@ -335,22 +336,15 @@ def run_vector(sc: Scenario, seed: int | None = None, *, chunk_packets: int = 1 
         queued = tally.arrived[name] - tally.delivered[name] - tally.dropped[name]
         links[name] = link_summary(d, tally.arrived[name], tally.delivered[name],
                                    tally.dropped[name], queued)
-    ct = _cat(tally.cycle)
-    c50, c99 = quantiles(ct, (0.5, 0.99))
-    n, n_lost = tally.rounds, tally.rounds_lost
+    n, n_lost, n_drop = tally.rounds, tally.rounds_lost, tally.round_drops
+    loop = loop_summary(_cat(tally.cycle), chain(repeat(True, n_lost), repeat(False, n - n_lost)),
+                        chain(repeat(True, n_drop), repeat(False, n - n_drop)))
     a = st.alloc
     return {
         "mode": sc["run"]["mode"],
         "seed": st.seed,
         "duration": st.duration,
-        "rounds": n,
-        "rounds_lost": n_lost,
-        "loss_rate": n_lost / n if n else math.nan,
-        "cycle_time_mean": float(ct.mean()) if ct.size else math.nan,
-        "cycle_time_p50": c50,
-        "cycle_time_p99": c99,
-        "cycle_time_max": float(ct.max()) if ct.size else math.nan,
-        "round_drop_rate": tally.round_drops / n if n else math.nan,
+        **loop,
         "rounds_unresolved": max(0, tally.sensed - n),
         "final_state": list(st.x0),
         "settling_time": math.nan,  # open loop: the plant does not move
