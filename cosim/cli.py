@@ -77,7 +77,13 @@ def build_parser() -> argparse.ArgumentParser:
 def cmd_run(args: argparse.Namespace) -> int:
     """``cosim run``: one packet-level simulation."""
     from cosim import scenario
-    from cosim.runner import Interrupted, Progress, default_log_path, run_scenario
+    from cosim.runner import (
+        Interrupted,
+        LogPathError,
+        Progress,
+        default_log_path,
+        run_scenario,
+    )
 
     sc = scenario.load(args.scenario, args.overrides)
     seed = int(sc["run"]["seed"] if args.seed is None else args.seed)
@@ -104,6 +110,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     progress = Progress(float(sc["run"]["duration"]))
     try:
         summary = run_scenario(sc, seed=seed, out=out, progress=progress, handle_signals=True)
+    except LogPathError as exc:
+        raise UsageError(str(exc)) from None
     except Interrupted as exc:
         progress.close()
         where = f"; log finished at {out}" if out else ""

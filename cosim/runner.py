@@ -95,6 +95,10 @@ class _GuardedLog:
         return getattr(self._writer, name)
 
 
+class LogPathError(ValueError):
+    """The log file cannot be created (a bad ``--out``)."""
+
+
 def default_log_path(sc: Scenario, seed: int) -> Path:
     """``runs/<scenario name>-seed<N>.mcap`` under the current directory."""
     stem = Path(sc.source).stem if sc.source else "scenario"
@@ -138,13 +142,20 @@ def run_scenario(
         if out is not None:
             from cosim.log import LogWriter
 
-            Path(out).parent.mkdir(parents=True, exist_ok=True)
+            try:
+                Path(out).parent.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise LogPathError(f"--out: cannot create the folder of {out} "
+                                   f"({exc.strerror or exc})") from None
             resolved = dict(sc.data)
             resolved["run"] = {**resolved["run"], "seed": seed}
             guard.depth += 1  # a signal waits until the header and metadata are written
             try:
                 writer = LogWriter(str(out), scenario=resolved, seed=seed,
                                    cosim_version=__version__)
+            except OSError as exc:
+                raise LogPathError(f"--out: cannot write {out} ({exc.strerror or exc})") \
+                    from None
             finally:
                 guard.depth -= 1
             guard.check()

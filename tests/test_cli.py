@@ -70,6 +70,12 @@ def test_bounds_infeasible_reports_fallback():
         (["bounds"], "scenario"),
         (["bounds", TABLE1, "--frobnicate"], "--frobnicate"),
         (["nosuchcommand"], "nosuchcommand"),
+        (["run", TABLE1, "--out", "/proc/cosim-test.mcap"], "--out"),
+        (["run", TABLE1, "--out", "log.txt"], "--out"),
+        (["run", TABLE1, "--seed", "-1", "--no-log"], "--seed"),
+        (["run", TABLE1, "--engine", "vector"], "run.mode"),
+        (["replay", str(ROOT / "README.md")], "README.md"),
+        (["validate", TABLE1, "--reps", "1", "--scheduler", "nonsense"], "--scheduler"),
     ],
 )
 def test_bad_input_exits_2_with_one_line(args, needle):

@@ -186,7 +186,10 @@ class DaskExecutor:
                     dashboard_address=None, silence_logs=logging.ERROR)
             self.client = distributed.Client(self.cluster)
         else:
-            self.client = distributed.Client(address, timeout=10)
+            try:
+                self.client = distributed.Client(address, timeout=10)
+            except ValueError as exc:  # a malformed address: say so as a connection failure
+                raise OSError(f"bad scheduler address: {exc}") from None
         self.client.run(warm_up)
         self._n = 0
 
