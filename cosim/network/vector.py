@@ -315,7 +315,7 @@ def _cat(parts: list[np.ndarray], dtype: Any = float) -> np.ndarray:
     return np.concatenate(parts) if parts else np.empty(0, dtype=dtype)
 
 
-def run_vector(sc: Scenario, seed: int | None = None, *, chunk_packets: int = 1 << 16,
+def run_vector(sc: Scenario, seed: int | None = None, *, chunk_packets: int = 1 << 15,
                delays: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
     """Simulate open-loop scenario ``sc`` and return :meth:`cosim.loop.Loop.summary`'s dict.
 
@@ -359,7 +359,7 @@ def run_vector(sc: Scenario, seed: int | None = None, *, chunk_packets: int = 1 
 
 
 def link_outcomes(sc: Scenario, seed: int | None = None, *,
-                  chunk_packets: int = 1 << 16) -> dict[str, dict[str, np.ndarray]]:
+                  chunk_packets: int = 1 << 15) -> dict[str, dict[str, np.ndarray]]:
     """Per-packet outcomes of both links, indexed by the link's packet seq.
 
     ``result[link]`` has ``t_enqueue`` and ``t_depart`` [s] (departure or drop
