@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from cosim.summary import settling_time as summary_settling
+
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
 
@@ -161,12 +163,11 @@ def predicted(sc: Any) -> dict[str, Any]:
 
 # -- per-value statistics ------------------------------------------------------------------
 def settling_time(x: np.ndarray, dt: float, band: float = SETTLE_BAND) -> float:
-    """First time after which |x| stays below ``band`` (NaN if it never does)."""
-    outside = np.flatnonzero(np.abs(x) >= band)
-    if outside.size == 0:
-        return 0.0
-    last = int(outside[-1])
-    return math.nan if last == x.size - 1 else (last + 1) * dt
+    """First time [s] after which |x| stays below ``band`` m (NaN if it never does).
+
+    :func:`cosim.summary.settling_time` with the band as a share of |x(0)|.
+    """
+    return summary_settling(np.arange(x.size) * dt, x, band / abs(x[0])) if x[0] else math.nan
 
 
 def overshoot(x: np.ndarray) -> float:

@@ -21,20 +21,14 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from cosim.control.p1 import _BASE_OPTIONS, _STATUS, ControlStage, control_terms
+from cosim.control.p1 import _BASE_OPTIONS, _STATUS, ControlResult, ControlStage, control_terms
 from cosim.theory import Allocation, NetworkModel
 
 
 @dataclass
-class JointResult:
-    """One solve of the joint P1: the commands and the allocation chosen with them."""
+class JointResult(ControlResult):
+    """One solve of the joint P1: a :class:`ControlResult` and the allocation chosen with it."""
 
-    u_sequence: np.ndarray
-    J: float
-    slack: float
-    status: str
-    iterations: int
-    wall_solve_ms: float
     W_u: float
     W_d: float
     eps_u: float
@@ -125,10 +119,13 @@ class JointStage:
             self.prev = x
         cost, gap, eps_c, c_u, c_d = (float(v) for v in self.eval(x, par))
         l_u, l_d = float(x[n + 2]), float(x[n + 3])
+        u = x[:n].copy()
         return JointResult(
-            u_sequence=x[:n].copy(), J=cost, slack=max(0.0, gap),
+            u_sequence=u, J=cost, slack=max(0.0, gap),
             status=status, iterations=int(st.get("iter_count", 0)),
             wall_solve_ms=1e3 * (time.perf_counter() - t0),
+            x_pred=self.control.predict(xh, u, eps_c),
+            return_status=str(st.get("return_status")),
             W_u=float(x[n]) * w0, W_d=float(x[n + 1]) * w0,
             eps_u=math.exp(-l_u), eps_d=math.exp(-l_d), eps_c=eps_c,
             D_u_max=l_u / (self.net.uplink.theta * c_u),

@@ -96,9 +96,9 @@ import numpy as np
 from cosim.network.service import (
     BIT_TOL,
     DEFAULT_BLOCK,
-    CounterStream,
     FrameService,
     as_seed_sequence,
+    server_stream,
 )
 from cosim.theory.fbl import fbl_rate, shannon_rate
 
@@ -609,18 +609,7 @@ class ServerQueue:
         t_end: float,
         block_size: int = DEFAULT_BLOCK,
     ) -> None:
-        if kind == "exponential":
-            if mu is None or not (mu > 0 and math.isfinite(mu)):
-                raise ValueError("service 'exponential' needs mu > 0 (packets/s)")
-            self._stream: CounterStream | None = CounterStream(
-                as_seed_sequence(seed, "seed"), lambda rng, n: rng.standard_exponential(n),
-                block_size)
-        elif kind == "deterministic":
-            if rate is None or not (rate > 0 and math.isfinite(rate)):
-                raise ValueError("service 'deterministic' needs rate > 0 (bit/s)")
-            self._stream = None
-        else:
-            raise ValueError(f"kind must be 'exponential' or 'deterministic', got {kind!r}")
+        self._stream = server_stream(kind, mu, rate, seed, block_size)
         if not deadline > 0:
             raise ValueError(f"deadline must be > 0 s or inf, got {deadline!r}")
         self.kind = kind

@@ -42,9 +42,8 @@ from cosim.network.service import (
     BIT_TOL,
     DEFAULT_BLOCK,
     NEVER,
-    CounterStream,
     FrameService,
-    as_seed_sequence,
+    server_stream,
 )
 
 INF = math.inf
@@ -519,19 +518,7 @@ class ServerLink(Link):
     ) -> None:
         super().__init__(env, name, bandwidth=bandwidth, deadline=deadline,
                          on_depart=on_depart, priority=priority)
-        if kind == "exponential":
-            if mu is None or not (mu > 0 and math.isfinite(mu)):
-                raise ValueError("service 'exponential' needs mu > 0 (packets/s)")
-            self._stream: CounterStream | None = CounterStream(
-                as_seed_sequence(seed, "seed"), lambda rng, n: rng.standard_exponential(n),
-                block_size)
-        elif kind == "deterministic":
-            if rate is None or not (rate > 0 and math.isfinite(rate)):
-                raise ValueError("service 'deterministic' needs rate > 0 (bit/s)")
-            self._stream = None
-        else:
-            raise ValueError(
-                f"ServerLink kind must be 'exponential' or 'deterministic', got {kind!r}")
+        self._stream = server_stream(kind, mu, rate, seed, block_size)
         self.kind = kind
         self.mu = mu
         self.rate = rate

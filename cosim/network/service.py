@@ -343,3 +343,23 @@ def _length(k0: int, k1: int) -> int:
     if k0 < 0 or k1 < k0:
         raise ValueError(f"need 0 <= k0 <= k1, got [{k0}, {k1})")
     return int(k1) - int(k0)
+
+
+def server_stream(kind: str, mu: float | None, rate: float | None,
+                  seed: np.random.SeedSequence | int | None,
+                  block_size: int = DEFAULT_BLOCK) -> CounterStream | None:
+    """Checked parameters and service-time stream of a verification server.
+
+    ``"exponential"`` (``mu`` packets/s): Exp(1) draws indexed by packet
+    ``seq`` (divide by mu); ``"deterministic"`` (``rate`` bit/s): no stream.
+    """
+    if kind == "exponential":
+        if mu is None or not (mu > 0 and math.isfinite(mu)):
+            raise ValueError("service 'exponential' needs mu > 0 (packets/s)")
+        return CounterStream(as_seed_sequence(seed, "seed"),
+                             lambda rng, n: rng.standard_exponential(n), block_size)
+    if kind == "deterministic":
+        if rate is None or not (rate > 0 and math.isfinite(rate)):
+            raise ValueError("service 'deterministic' needs rate > 0 (bit/s)")
+        return None
+    raise ValueError(f"server kind must be 'exponential' or 'deterministic', got {kind!r}")
