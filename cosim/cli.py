@@ -78,6 +78,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     """``cosim run``: one packet-level simulation."""
     from cosim import scenario
     from cosim.runner import (
+        EngineError,
         Interrupted,
         LogPathError,
         Progress,
@@ -89,28 +90,18 @@ def cmd_run(args: argparse.Namespace) -> int:
     seed = int(sc["run"]["seed"] if args.seed is None else args.seed)
     if args.seed is not None and args.seed < 0:
         raise UsageError("--seed: must be >= 0")
+    if args.engine == "vector" and args.out is not None:
+        raise UsageError("--out: the vector engine writes no log (use --engine simpy)")
     if args.engine == "vector":
-        from cosim.network.vector import check_scenario, run_vector
-
-        if args.out is not None:
-            raise UsageError("--out: the vector engine writes no log (use --engine simpy)")
-        try:
-            check_scenario(sc)
-        except ValueError as exc:
-            raise UsageError(str(exc)) from None
-        summary = run_vector(sc, seed=seed)
-        if args.json:
-            print_json(summary)
-        else:
-            _print_run(summary)
-        return 0
+        args.no_log = True
     out = None if args.no_log else (args.out or str(default_log_path(sc, seed)))
     if out is not None and not out.endswith(".mcap"):
         raise UsageError(f"--out: the log file must end in .mcap, got {out!r}")
     progress = Progress(float(sc["run"]["duration"]))
     try:
-        summary = run_scenario(sc, seed=seed, out=out, progress=progress, handle_signals=True)
-    except LogPathError as exc:
+        summary = run_scenario(sc, seed=seed, out=out, progress=progress, handle_signals=True,
+                               engine=args.engine)
+    except (LogPathError, EngineError) as exc:
         raise UsageError(str(exc)) from None
     except Interrupted as exc:
         progress.close()

@@ -95,6 +95,10 @@ class _GuardedLog:
         return getattr(self._writer, name)
 
 
+class EngineError(ValueError):
+    """The chosen engine cannot run this scenario (a usage error: exit 2)."""
+
+
 class LogPathError(ValueError):
     """The log file cannot be created (a bad ``--out``)."""
 
@@ -126,9 +130,25 @@ def run_scenario(
     out: str | Path | None = None,
     progress: Callable[[float], None] | None = None,
     handle_signals: bool = False,
+    engine: str = "simpy",
 ) -> dict[str, Any]:
-    """Simulate ``sc`` and return its summary; with ``out``, write the MCAP log there."""
+    """Simulate ``sc`` and return its summary; with ``out``, write the MCAP log there.
+
+    ``engine``: "simpy" (the event-driven loop, any scenario, logs) or "vector"
+    (open-loop scenarios only, no log); :class:`EngineError` if it cannot run ``sc``.
+    """
     from cosim.loop import Loop
+
+    if engine == "vector":
+        from cosim.network.vector import check_scenario, run_vector
+
+        if out is not None:
+            raise EngineError("--out: the vector engine writes no log (use --engine simpy)")
+        try:
+            check_scenario(sc)
+        except ValueError as exc:
+            raise EngineError(str(exc)) from None
+        return run_vector(sc, seed=seed)
 
     seed = int(sc["run"]["seed"] if seed is None else seed)
     old: dict[int, Any] = {}
