@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from cosim import __version__
+from cosim.engine import EngineError  # noqa: F401 - re-exported for the CLI
 from cosim.progress import ProgressBar
 from cosim.scenario import Scenario
 
@@ -95,10 +96,6 @@ class _GuardedLog:
         return getattr(self._writer, name)
 
 
-class EngineError(ValueError):
-    """The chosen engine cannot run this scenario (a usage error: exit 2)."""
-
-
 class LogPathError(ValueError):
     """The log file cannot be created (a bad ``--out``)."""
 
@@ -137,19 +134,14 @@ def run_scenario(
     ``engine``: "simpy" (the event-driven loop, any scenario, logs) or "vector"
     (open-loop scenarios only, no log); :class:`EngineError` if it cannot run ``sc``.
     """
-    from cosim.loop import Loop
+    from cosim import engine as engines
+    from cosim.engine.loop import Loop
+    from cosim.spec import loop_spec
 
-    if engine == "vector":
-        from cosim.network.vector import check_scenario, run_vector
-
-        if out is not None:
-            raise EngineError("--out: the vector engine writes no log (use --engine simpy)")
-        try:
-            check_scenario(sc)
-        except ValueError as exc:
-            raise EngineError(str(exc)) from None
-        return run_vector(sc, seed=seed)
-
+    if engine != "simpy":
+        spec = loop_spec(sc, seed)
+        engines.check(spec, engine, log=out is not None)
+        return engines.run(spec, engine).summary()
     seed = int(sc["run"]["seed"] if seed is None else seed)
     old: dict[int, Any] = {}
     guard = _SignalGuard()
@@ -180,8 +172,8 @@ def run_scenario(
                 guard.depth -= 1
             guard.check()
         log: Any = _GuardedLog(writer, guard) if handle_signals and writer is not None else writer
-        loop = Loop(sc, seed=seed, log=log, progress=progress)
-        summary = loop.run()
+        loop = Loop(loop_spec(sc, seed), log=log, progress=progress)
+        summary = loop.run().summary()
         guard.closing = True  # a signal from here on cannot cut the log's summary/footer
         if writer is not None:
             writer.close()

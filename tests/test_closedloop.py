@@ -12,7 +12,9 @@ from scipy import stats
 from cosim import scenario
 from cosim.control.lqr import finite_horizon_lqr
 from cosim.log import LogReader
-from cosim.loop import Loop, Round
+from cosim.engine.loop import Loop
+from cosim.round import Round
+from cosim.spec import loop_spec
 from cosim.runner import run_scenario
 from cosim.theory import agv_discrete, dare_lyapunov
 
@@ -99,7 +101,7 @@ def _round(j: int, m: int, t_delivered: float, n: int = 10) -> Round:
 )
 def test_actuator_picks_the_command_of_the_cycle_time(actuator, t_delivered, step, expected):
     sc = scenario.load(TABLE1, [f"control.actuator={actuator}", "run.mode=open-loop"])
-    loop = Loop(sc)
+    loop = Loop(loop_spec(sc))
     loop.delivered_rounds = [_round(0, 0, t_delivered)]
     # steps before the delivery see nothing (the loop only lists delivered rounds)
     if step * 0.05 < t_delivered - 1e-12:
@@ -109,7 +111,7 @@ def test_actuator_picks_the_command_of_the_cycle_time(actuator, t_delivered, ste
 
 def test_actuator_newest_round_wins():
     sc = scenario.load(TABLE1, ["control.actuator=buffer", "run.mode=open-loop"])
-    loop = Loop(sc)
+    loop = Loop(loop_spec(sc))
     loop.delivered_rounds = [_round(0, 0, 0.01), _round(1, 1, 0.06)]
     assert loop._actuate(2) == 101.0
 
@@ -233,10 +235,10 @@ def test_a_delivery_on_the_step_grid_counts_for_that_step():
             "network": {"fading": "awgn",
                         "uplink": {"bandwidth": 1e6, "deadline": 1.0},
                         "downlink": {"bandwidth": 6e4, "deadline": 1.0}}})
-        loop = Loop(sc)
+        loop = Loop(loop_spec(sc))
         bits = loop.downlink.frames.mean_bits()
         sc = sc.with_overrides({"control.command_bits": 13.5 * bits / 10})
-        loop = Loop(sc)
+        loop = Loop(loop_spec(sc))
         delivered: list[Round] = []
         depart = loop.downlink.on_depart
 

@@ -381,14 +381,14 @@ def _same(a, b, path=""):
 def test_vector_replication_equals_simpy(overrides):
     from cosim.montecarlo.model import point_model
     from cosim.montecarlo.store import clean
-    from cosim.montecarlo.worker import run_replication, run_replication_vector
+    from cosim.montecarlo.worker import run_replication
 
     sc = scenario.load(TABLE1, overrides)
     model = json.loads(json.dumps(clean(point_model(sc))))
     for rep in range(2):
         seed = replication_seed(1, 0, rep)
         rec_s, arr_s = run_replication(sc, model, 0, rep, seed)
-        rec_v, arr_v = run_replication_vector(sc, model, 0, rep, seed)
+        rec_v, arr_v = run_replication(sc, model, 0, rep, seed, "vector")
         _same(rec_s, rec_v)
         _same(arr_s, arr_v)
         assert rec_s["links"]["uplink"]["dropped"] > 0

@@ -14,7 +14,8 @@ from scipy import stats
 
 from cosim import scenario
 from cosim.log import LogReader
-from cosim.loop import Loop
+from cosim.engine.loop import Loop
+from cosim.spec import loop_spec
 from cosim.runner import run_scenario
 from cosim.theory import LinkModel, effective_capacity
 
@@ -113,7 +114,7 @@ def test_fading_queue_tail_decays_at_theta_star():
         "network": {"uplink": {"bandwidth": w, "deadline": math.inf},
                     "downlink": {"bandwidth": 1e6, "deadline": math.inf}},
     })
-    loop = Loop(sc)
+    loop = Loop(loop_spec(sc))
     trace: list[tuple[float, float]] = []
     deliver = loop.uplink.on_depart
 

@@ -19,7 +19,7 @@ import pytest
 import simpy
 
 from cosim import scenario
-from cosim.loop import Loop
+from cosim.engine.loop import Loop
 from cosim.network import lindley
 from cosim.network.lindley import (
     FrameBits,
@@ -31,7 +31,17 @@ from cosim.network.lindley import (
 )
 from cosim.network.link import FrameLink, Packet
 from cosim.network.service import FrameService
-from cosim.network.vector import link_outcomes, run_vector
+from cosim.engine import vector
+from cosim.spec import loop_spec
+
+
+def run_vector(sc: scenario.Scenario, **kw) -> dict:
+    """The vector engine's summary of ``sc``."""
+    return vector.run_vector(loop_spec(sc), **kw).summary()
+
+
+def link_outcomes(sc: scenario.Scenario, **kw) -> dict:
+    return vector.link_outcomes(loop_spec(sc), **kw)
 
 
 def make(raw: dict, *overrides: str) -> scenario.Scenario:
@@ -42,7 +52,7 @@ def make(raw: dict, *overrides: str) -> scenario.Scenario:
 
 def simpy_run(sc: scenario.Scenario) -> tuple[dict, dict]:
     """Summary and per-link arrays (t_enqueue, t_depart, dropped) by seq from a SimPy run."""
-    loop = Loop(sc)
+    loop = Loop(loop_spec(sc))
     rec: dict[str, dict[str, list]] = {}
     for name in ("uplink", "downlink"):
         link = getattr(loop, name)
@@ -62,7 +72,7 @@ def simpy_run(sc: scenario.Scenario) -> tuple[dict, dict]:
             chained(p, t, dropped)
 
         link.put, link.on_depart = on_put, on_depart
-    summary = loop.run()
+    summary = loop.run().summary()
     arrays = {k: {f: np.array(v) for f, v in r.items()} for k, r in rec.items()}
     for name in arrays:
         assert arrays[name]["t_enqueue"].size == getattr(loop, name).arrived

@@ -27,7 +27,8 @@ import numpy as np
 
 from cosim import scenario
 from cosim.log import LogReader, LogWriter
-from cosim.loop import Loop
+from cosim.engine.loop import Loop
+from cosim.spec import loop_spec
 
 ROOT = Path(__file__).resolve().parents[1]
 TABLE1 = ROOT / "scenarios" / "paper-table1.toml"
@@ -45,7 +46,7 @@ def timed_run(sc, out: Path | None, seed: int = 1) -> tuple[Loop, float, int]:
     writer = None
     if out is not None:
         writer = LogWriter(str(out), scenario=sc.data, seed=seed, cosim_version="bench")
-    loop = Loop(sc, seed=seed, log=writer)
+    loop = Loop(loop_spec(sc, seed), log=writer)
     t0 = time.perf_counter()
     loop.run()
     wall = time.perf_counter() - t0

@@ -5,7 +5,7 @@ scenario in open-loop mode, rayleigh fading, fbl rates) with
 
 1. the SimPy engine (:class:`cosim.loop.Loop`, ``log=None``) for
    ``--simpy-duration`` simulated seconds, and
-2. the vector engine (:func:`cosim.network.vector.run_vector`) for
+2. the vector engine (:func:`cosim.engine.vector.run_vector`) for
    ``--vector-duration`` simulated seconds (longer, so that its wall time is
    measurable),
 
@@ -33,9 +33,10 @@ import time
 import numpy as np
 
 from cosim import scenario
-from cosim.loop import Loop
+from cosim.engine.loop import Loop
+from cosim.spec import loop_spec
 from cosim.network.service import FrameService
-from cosim.network.vector import run_vector
+from cosim.engine.vector import run_vector as _run_vector
 
 
 def build(args: argparse.Namespace, duration: float) -> scenario.Scenario:
@@ -81,9 +82,9 @@ def main(argv: list[str] | None = None) -> None:
     sc_v = build(args, args.vector_duration)
     best_s = best_v = 0.0
     for _ in range(args.repeat):
-        s = Loop(sc_s).run()
+        s = Loop(loop_spec(sc_s)).run().summary()
         best_s = max(best_s, packets(s) / s["wall_seconds"])
-        v = run_vector(sc_v)
+        v = _run_vector(loop_spec(sc_v)).summary()
         best_v = max(best_v, packets(v) / v["wall_seconds"])
     w_u, w_d = v["predicted"]["W_u"], v["predicted"]["W_d"]
     print(f"scenario: open-loop, ks={args.ks} {args.phase}, T_s={args.period:g} s, "
@@ -102,7 +103,9 @@ def main(argv: list[str] | None = None) -> None:
         sc_r = build(args, float(duration))
         delays: dict[str, np.ndarray] = {}
         t0 = time.perf_counter()
-        r = run_vector(sc_r, delays=delays)
+        res = _run_vector(loop_spec(sc_r))
+        r = res.summary()
+        delays.update(res.delays)
         wall = time.perf_counter() - t0
         print(f"\nrare-event run: {duration} s simulated, {packets(r)} packets, "
               f"wall {wall:.2f} s ({r['wall_seconds']:.2f} s simulating, "

@@ -1,6 +1,6 @@
 """The edge controller of the closed loop: fuse, solve P1, send the command packet.
 
-One solver used in sequence (DESIGN.md section 3): when several rounds are
+One solver used in sequence (docs/model.md section 3): when several rounds are
 ready, the newest is solved and older ones are skipped (lost, ``stale``); a
 round with no delivered sample sends nothing and is lost. The entries k < d
 of a sequence (commands that cannot arrive in time) are fixed to the
@@ -10,56 +10,81 @@ previous sequence's commands for those steps. Times in s.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import simpy
 
 from cosim import events
 from cosim.control.estimator import KalmanEstimator, MeanEstimator
+from cosim.control.joint import JointStage
 from cosim.control.p1 import ControlStage
 
 if TYPE_CHECKING:
-    from cosim.loop import Loop, Round
+    from cosim.round import Round
+    from cosim.spec import LoopSpec
+
+#: the allocation fields logged with every solve (``/control/p1``)
+ALLOC_KEYS = ("W_u", "W_d", "eps_u", "eps_d", "eps_c", "D_u_max", "D_d_max", "C_u", "C_d",
+              "lambda_u", "lambda_d")
 
 
 def _finite(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
+@dataclass(frozen=True)
+class ControllerPort:
+    """All the controller may do to its loop (the loop never shows it more).
+
+    ``env``: the simulation clock (``now``, ``process``, ``timeout``);
+    ``send_command(round, u_sequence)``: put the round's command packet on the
+    downlink now; ``lose(round, reason)``: the round's command will never arrive;
+    ``apply_allocation(W_u, W_d, D_u_max, D_d_max)``: bandwidths [Hz] from the
+    next frame, deadlines [s] for packets enqueued from now; ``count(status)``:
+    one P1 outcome, for the loop's counters; ``log``: the log writer or None.
+    """
+
+    env: simpy.Environment
+    send_command: Callable[[Round, list[float]], None]
+    lose: Callable[[Round, str], None]
+    apply_allocation: Callable[[float, float, float, float], None]
+    count: Callable[[str], None]
+    log: Any = None
+
+
 class EdgeController:
-    """Attached to a :class:`~cosim.loop.Loop` in closed-loop mode."""
+    """The controller of the loop ``spec`` (closed loop), acting through ``port``."""
 
-    def __init__(self, loop: Loop) -> None:
-        self.loop = loop
-        sc = loop.sc
-        ctl = sc["control"]
+    def __init__(self, spec: LoopSpec, port: ControllerPort) -> None:
+        self.port = port
+        self.dt = spec.dt
+        self.horizon = spec.horizon
+        ctl = spec.control
         self.stage = ControlStage(
-            loop.at, loop.bt, np.array(ctl["P"]), ctl["R"],
-            s=ctl["S"] if ctl["S"] == "dare" else np.array(ctl["S"]),
-            p_l=None if ctl["lyapunov"] == "dare" else np.array(ctl["lyapunov"]),
-            horizon=loop.horizon, stability_constraint=ctl["stability_constraint"],
-            slack_penalty=ctl["slack_penalty"], x_floor=ctl["x_floor"])
-        if sc["sensing"]["estimator"] == "kalman":
+            spec.at, spec.bt, ctl.P, ctl.R, s=ctl.S,
+            p_l=None if isinstance(ctl.lyapunov, str) else ctl.lyapunov,
+            horizon=spec.horizon, stability_constraint=ctl.stability_constraint,
+            slack_penalty=ctl.slack_penalty, x_floor=ctl.x_floor)
+        if ctl.estimator == "kalman":
             self.estimator: MeanEstimator | KalmanEstimator = KalmanEstimator(
-                loop.sigma, loop.at, loop.bt)
+                spec.sigma, spec.at, spec.bt)
         else:
-            self.estimator = MeanEstimator(loop.sigma)
-        self.ideal = bool(sc["network"]["ideal"])
-        self.eps_c = 0.0 if self.ideal else float(loop.alloc.eps_c)
-        self.compute_delay = ctl["compute_delay"]
-        self.frame_d = 0.0 if self.ideal else loop.net_model.downlink.frame_time(loop.alloc.W_d)
-        self.status = loop.alloc_status  # "optimal" or "infeasible_fallback"
-        a = loop.alloc
+            self.estimator = MeanEstimator(spec.sigma)
+        self.ideal = spec.ideal
+        a = spec.alloc
+        self.net_model = spec.net_model
+        self.eps_c = 0.0 if self.ideal else float(a.eps_c)
+        self.compute_delay = ctl.compute_delay
+        self.frame_d = 0.0 if self.ideal else self.net_model.downlink.frame_time(a.W_d)
+        self.status = spec.alloc_status  # "optimal" or "infeasible_fallback"
         #: the allocation in force (logged with every solve); the joint P1 changes it
-        self.alloc = {"W_u": a.W_u, "W_d": a.W_d, "eps_u": a.eps_u, "eps_d": a.eps_d,
-                      "eps_c": self.eps_c, "D_u_max": a.D_u_max, "D_d_max": a.D_d_max,
-                      "C_u": a.C_u, "C_d": a.C_d, "lambda_u": a.lambda_u,
-                      "lambda_d": a.lambda_d}
+        self.alloc = {**a.as_dict(ALLOC_KEYS), "eps_c": self.eps_c}
         self.joint = None
-        if ctl["p1"] == "joint" and not self.ideal and self.status == "optimal":
-            from cosim.control.joint import JointStage
-
-            self.joint = JointStage(self.stage, loop.net_model, a)
+        if ctl.p1 == "joint" and not self.ideal and self.status == "optimal":
+            self.joint = JointStage(self.stage, self.net_model, a)
         self.pending: list[Round] = []
         self.busy = False
         self.prev_m: int | None = None
@@ -82,15 +107,15 @@ class EdgeController:
         """Round ``rnd`` has all its samples delivered or dropped."""
         if not rnd.samples:
             self._log_skipped(rnd)
-            self.loop.lose(rnd, "no samples")
+            self.port.lose(rnd, "no samples")
             return
         self.pending.append(rnd)
         if not self.busy:
             self.busy = True
-            self.loop.env.process(self._serve())
+            self.port.env.process(self._serve())
 
     def _serve(self):
-        env = self.loop.env
+        env = self.port.env
         yield events.at_phase(env, 0.0, events.CONTROLLER)
         while self.pending:
             newest = max(self.pending, key=lambda r: r.j)
@@ -98,15 +123,15 @@ class EdgeController:
             for rnd in self.pending:
                 if rnd is not newest or (last is not None and rnd.j <= last):
                     self._log_skipped(rnd)
-                    self.loop.lose(rnd, "stale")
+                    self.port.lose(rnd, "stale")
             self.pending = []
             if last is None or newest.j > last:
                 yield from self._solve(newest)
         self.busy = False
 
     def _solve(self, rnd: Round):
-        loop = self.loop
-        env = loop.env
+        port = self.port
+        env = port.env
         xhat, noise_var = self.estimator.update(rnd.samples, rnd.m, self.planned)
         delay = self.compute_delay
         # the command leaves after the compute delay; a measured one is known only afterwards
@@ -129,24 +154,20 @@ class EdgeController:
         status = res.status
         if status != "solver_fallback" and self.status == "infeasible_fallback":
             status = "infeasible_fallback"
-        loop.p1_status[status] = loop.p1_status.get(status, 0) + 1
+        port.count(status)
         self.solves.append((rnd.j, res.slack, res.J, status, res.wall_solve_ms))
         seq = np.asarray(res.u_sequence, dtype=float)
         self.prev_m, self.prev_seq = rnd.m, seq
-        if loop.log is not None:
+        if port.log is not None:
             self._log(rnd, xhat, seq, res, status)
-        loop.send_command(rnd, seq.tolist())
+        port.send_command(rnd, seq.tolist())
 
     def _apply(self, res) -> None:
         """Put the joint P1's allocation in force: bandwidths from the next frame on,
         deadlines for packets enqueued from now on."""
-        loop = self.loop
-        loop.uplink.set_bandwidth(res.W_u)
-        loop.downlink.set_bandwidth(res.W_d)
-        loop.uplink.set_deadline(res.D_u_max)
-        loop.downlink.set_deadline(res.D_d_max)
+        self.port.apply_allocation(res.W_u, res.W_d, res.D_u_max, res.D_d_max)
         self.eps_c = res.eps_c
-        self.frame_d = loop.net_model.downlink.frame_time(res.W_d)
+        self.frame_d = self.net_model.downlink.frame_time(res.W_d)
         self.alloc.update(W_u=res.W_u, W_d=res.W_d, eps_u=res.eps_u, eps_d=res.eps_d,
                           eps_c=res.eps_c, D_u_max=res.D_u_max, D_d_max=res.D_d_max,
                           C_u=res.C_u, C_d=res.C_d)
@@ -155,8 +176,8 @@ class EdgeController:
         """d: commands of round ``rnd`` that cannot arrive before their step starts."""
         if self.ideal:
             return 0
-        x = (t_send - rnd.t_sense + self.frame_d) / self.loop.dt
-        return min(self.loop.horizon, max(0, math.ceil(x - 1e-9)))
+        x = (t_send - rnd.t_sense + self.frame_d) / self.dt
+        return min(self.horizon, max(0, math.ceil(x - 1e-9)))
 
     # -- log ------------------------------------------------------------------------------------
     def _alloc_fields(self) -> dict:
@@ -165,19 +186,19 @@ class EdgeController:
         return a
 
     def _log(self, rnd: Round, xhat: np.ndarray, seq: np.ndarray, res, status: str) -> None:
-        t = self.loop.env.now
-        self.loop.log.write("/control/p1", t, {
+        t = self.port.env.now
+        self.port.log.write("/control/p1", t, {
             "t": t, "round": rnd.j, "xhat": xhat.tolist(), "n_samples": len(rnd.samples),
             "u_sequence": seq.tolist(), **self._alloc_fields(), "J": res.J, "slack": res.slack,
             "status": status, "iterations": res.iterations, "wall_solve_ms": res.wall_solve_ms})
 
     def _log_skipped(self, rnd: Round) -> None:
-        loop = self.loop
-        loop.p1_status["skipped"] = loop.p1_status.get("skipped", 0) + 1
-        if loop.log is None:
+        port = self.port
+        port.count("skipped")
+        if port.log is None:
             return
-        t = loop.env.now
-        loop.log.write("/control/p1", t, {
+        t = port.env.now
+        port.log.write("/control/p1", t, {
             "t": t, "round": rnd.j, "xhat": None, "n_samples": len(rnd.samples),
             "u_sequence": None, **self._alloc_fields(), "J": None, "slack": None,
             "status": "skipped", "iterations": None, "wall_solve_ms": None})

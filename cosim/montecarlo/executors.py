@@ -39,7 +39,7 @@ from typing import Any
 from cosim.montecarlo.worker import run_batch, warm_up
 
 #: modules the forkserver imports once, so that workers start warm
-PRELOAD = ("cosim.montecarlo.worker", "cosim.loop", "cosim.control.controller")
+PRELOAD = ("cosim.montecarlo.worker", "cosim.engine.loop")
 #: one BLAS / OpenMP thread per worker process
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 

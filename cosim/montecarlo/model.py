@@ -1,7 +1,7 @@
 """What the analytical model predicts at one sweep point, and the grids it is checked on.
 
 :func:`point_model` evaluates, once per point (in the parent process), the
-allocation in force (:func:`cosim.budget.design_allocation`) and from it, per
+allocation in force (from the point's :class:`~cosim.spec.LoopSpec`) and from it, per
 link: the design exponent theta_i [1/bit], the capacity C_i = C(theta_i, W_i)
 [bit/s], the arrival rate lambda_i [bit/s], the true decay rate theta*_i
 [1/bit] (C_i(theta*) = lambda_i), D_i,max [s], eps_i, the frame time [s], the
@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from cosim.budget import design_allocation, network_model
 from cosim.scenario import Scenario
+from cosim.spec import loop_spec
 from cosim.summary import SETTLING_FRACTION
 from cosim.theory import uplink_departure_rate
 
@@ -75,10 +75,10 @@ def _grid(d_ref: float, frame: float | None, checks: list[float]) -> list[float]
 
 def point_model(sc: Scenario) -> dict[str, Any]:
     """Predictions and grids of one sweep point (see the module docstring)."""
-    net = network_model(sc)
-    alloc, status = design_allocation(sc, net)
+    spec = loop_spec(sc)
+    net, alloc, status = spec.net_model, spec.alloc, spec.alloc_status
     up, dn = net.uplink, net.downlink
-    d0 = float(sc["network"]["cycle_deadline"])
+    d0 = spec.cycle_deadline
     links: dict[str, Any] = {}
     for name, model, w, lam, cap, eps, d_max in (
         ("uplink", up, alloc.W_u, alloc.lambda_u, alloc.C_u, alloc.eps_u, alloc.D_u_max),
@@ -95,8 +95,7 @@ def point_model(sc: Scenario) -> dict[str, Any]:
             except (ValueError, ZeroDivisionError):
                 theta_star = None
         frame = _num(model.frame_time(w)) if w else None
-        spec = sc["network"][name]
-        deadline = spec["deadline"] if spec["deadline"] is not None else d_max
+        deadline = getattr(spec, name).deadline
         d_max = _num(d_max)
         a = theta * cap if cap else None
         checks = _check_delays(a, d_max)
@@ -106,8 +105,8 @@ def point_model(sc: Scenario) -> dict[str, Any]:
             "eps": _num(eps), "D_max": d_max, "deadline": _num(deadline), "frame": frame,
             "check_d": checks, "grid": _grid(d_ref, frame, checks),
         }
-    period = float(sc["sensing"]["period"])
-    duration = float(sc["run"]["duration"])
+    period = spec.period
+    duration = spec.duration
     k = max(1, min(BLOCK_PERIODS, int(duration / period / MIN_BLOCKS + 1e-9)))
     tau = k * period
     thetas: list[dict[str, Any]] = []
@@ -131,9 +130,9 @@ def point_model(sc: Scenario) -> dict[str, Any]:
         "feasible": bool(alloc.feasible),
         "ks": net.ks,
         "duration": duration,
-        "dt": float(sc["plant"]["dt"]),
+        "dt": spec.dt,
         "period": period,
-        "x0": [float(v) for v in sc["plant"]["x0"]],
+        "x0": list(spec.x0),
         "eps_c": _num(alloc.eps_c),
         "log10_eps_c": _num(alloc.log10_eps_c),
         "D_c_max": _num(alloc.D_c_max),

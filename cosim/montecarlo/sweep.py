@@ -13,7 +13,7 @@ neither on the executor, the number of workers, the batching nor the order
 of completion.
 
 Engines: ``engine = "vector"`` runs the replications of open-loop scenarios on
-the vectorised engine (:func:`cosim.montecarlo.worker.run_replication_vector`),
+the vectorised engine (:mod:`cosim.engine.vector`),
 which gives the very same records and arrays as the SimPy loop (up to
 ``wall_*`` fields). The engine is therefore not part of a stored replication's
 key (scenario digest, point, rep): a store filled by one engine is reused by
@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from cosim.engine import check
 from cosim.montecarlo.analysis import analyse_point
 from cosim.montecarlo.executors import make_executor
 from cosim.montecarlo.model import point_model
@@ -38,6 +39,7 @@ from cosim.montecarlo.store import DEFAULT_STORE, Store, clean
 from cosim.montecarlo.worker import FAIL_ENV, parse_fail_spec
 from cosim.progress import ProgressBar
 from cosim.scenario import Scenario
+from cosim.spec import loop_spec
 
 #: attempts per replication that raised: the first and one retry
 MAX_ATTEMPTS = 2
@@ -107,17 +109,12 @@ def validate(
     """
     if reps < 1:
         raise ValueError("reps must be >= 1")
-    if engine not in ("simpy", "vector"):
-        raise ValueError(f"engine must be 'simpy' or 'vector', got {engine!r}")
     w0 = time.perf_counter()
     fail_text = os.environ.get(FAIL_ENV, "")
     parse_fail_spec(fail_text)  # refuse a malformed hook before anything runs
     points = prepare(sc)
-    if engine == "vector":
-        from cosim.network.vector import check_scenario
-
-        for _ov, psc in points:
-            check_scenario(psc)
+    for _ov, psc in points:  # refuse what the engine cannot run before anything runs
+        check(loop_spec(psc), engine)
     digest = sc.digest()
     root = int(sc["run"]["seed"])
     with Store(store) as st:

@@ -17,6 +17,7 @@ analytically (bandwidth) before any search.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, replace
 from functools import lru_cache
 
@@ -157,9 +158,11 @@ class Allocation:
     l_u: float = math.nan
     l_d: float = math.nan
 
-    def as_dict(self) -> dict:
-        """Plain dict (for JSON)."""
-        return asdict(self)
+    def as_dict(self, keys: Sequence[str] | None = None) -> dict:
+        """Plain dict (for JSON): every field, or only ``keys`` in that order."""
+        if keys is None:
+            return asdict(self)
+        return {k: getattr(self, k) for k in keys}
 
 
 def _log_expm1(x: float) -> float:

@@ -1,10 +1,11 @@
-"""One control loop wired into a SimPy environment.
+"""The SimPy engine: one control loop wired into a SimPy environment.
 
 Plant steps m at m T_d, sensing rounds j at j T_s (T_s = r T_d), the uplink
-and downlink :mod:`cosim.network.link` queues, the controller (closed loop)
-or the fixed-allocation releaser (open loop), and the actuator. Events at one
-instant follow the order of :mod:`cosim.events`. Every message of
-DESIGN.md section 4 goes to the :class:`~cosim.log.LogWriter` if one is given.
+and downlink :mod:`cosim.network.link` queues, the edge controller (closed
+loop) or the fixed-allocation releaser (open loop), and the actuator. Events
+at one instant follow the order of :mod:`cosim.events`. Every message of
+docs/model.md section 4 goes to the :class:`~cosim.log.LogWriter` if one is
+given. Everything the loop needs comes from its :class:`~cosim.spec.LoopSpec`.
 """
 
 from __future__ import annotations
@@ -18,39 +19,14 @@ import numpy as np
 import simpy
 
 from cosim import events
-from cosim.budget import design_allocation, network_model
+from cosim.control.controller import ControllerPort, EdgeController
+from cosim.engine.result import LINKS, ClosedRounds, LinkCounts, RunResult
 from cosim.network.ideal import IdealLink
 from cosim.network.link import Packet, make_link
-from cosim.scenario import Scenario
-from cosim.streams import component_rng, component_seed
-from cosim.summary import link_summary, loop_summary, settling_time
-from cosim.theory import agv_discrete
+from cosim.round import Round
+from cosim.spec import LinkSpec, LoopSpec
 
 INF = math.inf
-
-
-class Round:
-    """One sensing round j: its samples, its command packet and its fate."""
-
-    __slots__ = ("j", "t_sense", "m", "expected", "resolved", "samples", "any_drop",
-                 "t_ready", "command", "u_sequence", "t_delivered", "t_applied", "lost",
-                 "done")
-
-    def __init__(self, j: int, t_sense: float, m: int, expected: int) -> None:
-        self.j = j
-        self.t_sense = t_sense
-        self.m = m  # the plant step at which it was sensed
-        self.expected = expected
-        self.resolved = 0
-        self.samples: list[np.ndarray] = []
-        self.any_drop = False
-        self.t_ready = math.nan
-        self.command: Packet | None = None
-        self.u_sequence: list[float] | None = None
-        self.t_delivered = math.nan
-        self.t_applied: float | None = None
-        self.lost = False
-        self.done = False
 
 
 def _none_if_inf(x: float) -> float | None:
@@ -58,101 +34,94 @@ def _none_if_inf(x: float) -> float | None:
 
 
 class Loop:
-    """A scenario's loop, ready to :meth:`run`.
+    """The loop of ``spec``, ready to :meth:`run`.
 
     ``log``: a :class:`cosim.log.LogWriter` or None, flushed (chunk closed and
     fsynced) every ``flush_every`` wall-clock seconds so that a killed process
     loses at most that much; ``progress``: called with the simulated time (s)
     now and then.
 
-    After :meth:`run`, besides the summary: ``delays[link]`` and
-    ``departures[link]`` (delivered packets' delays and delivery times, s, in
-    delivery order), ``departed_bits[link]``, ``trajectory`` (X_m per plant
-    step, an (M+1, 3) list), ``commands`` (U_m per step), and per closed round
-    (in closing order) ``cycle_rounds``, ``cycle_times``, ``cycle_lost``,
-    ``cycle_any_drop`` and ``cycle_applied`` (s, None if never applied).
+    :meth:`run` returns a :class:`~cosim.engine.result.RunResult`; during the
+    run the loop keeps ``delays[link]`` and ``departures[link]`` (delivered
+    packets' delays and delivery times, s, in delivery order),
+    ``departed_bits[link]``, ``trajectory`` (X_m per plant step), ``commands``
+    (U_m per step) and per closed round (in closing order) ``cycle_rounds``,
+    ``cycle_times``, ``cycle_lost``, ``cycle_any_drop`` and ``cycle_applied``
+    (s, None if never applied).
     """
 
-    def __init__(self, sc: Scenario, *, seed: int | None = None, log: Any = None,
+    def __init__(self, spec: LoopSpec, *, log: Any = None,
                  progress: Callable[[float], None] | None = None,
                  flush_every: float = 1.0) -> None:
-        self.sc = sc
-        self.seed = int(sc["run"]["seed"] if seed is None else seed)
+        self.spec = spec
+        self.seed = spec.seed
         self.log = log
         self.progress = progress
         self.flush_every = flush_every
         self.env = simpy.Environment()
-        run, plant, sensing, ctl = sc["run"], sc["plant"], sc["sensing"], sc["control"]
-        self.closed = run["mode"] == "closed-loop"
-        self.duration = float(run["duration"])
-        self.dt = float(plant["dt"])
-        self.period = float(sensing["period"])
-        self.ratio = int(round(self.period / self.dt))
-        self.steps = int(math.floor(self.duration / self.dt + 1e-9))
+        self.closed = spec.closed
+        self.duration = spec.duration
+        self.dt = spec.dt
+        self.period = spec.period
+        self.ratio = spec.ratio
+        self.steps = spec.steps
         #: times closer than this [s] count as the same instant for the actuator
         self.simultaneous = 1e-9 * self.dt
-        self.ks = int(sensing["ks"])
-        self.sigma = float(sensing["sigma"])
-        self.beta = float(sensing["packet_bits"])
-        self.horizon = int(ctl["horizon"])
-        self.command_bits = self.horizon * float(ctl["command_bits"])
-        self.at, self.bt = agv_discrete(float(plant["varsigma"]), self.dt,
-                                        plant["discretization"])
-        self.x = np.array(plant["x0"], dtype=float)
+        self.ks = spec.ks
+        self.sigma = spec.sigma
+        self.horizon = spec.horizon
+        self.x = np.array(spec.x0, dtype=float)
         self.u = 0.0
-        self.net_model = network_model(sc)
-        self.alloc, self.alloc_status = design_allocation(sc, self.net_model)
-        if sc["network"]["ideal"]:
-            self.uplink = IdealLink(self.env, "uplink", on_depart=self._uplink_depart)
-            self.downlink = IdealLink(self.env, "downlink", on_depart=self._downlink_depart)
-        else:
-            self.uplink = self._make_link("uplink", self.alloc.W_u, self.alloc.D_u_max,
-                                          self._uplink_depart)
-            self.downlink = self._make_link("downlink", self.alloc.W_d, self.alloc.D_d_max,
-                                            self._downlink_depart)
-        self.sensor_rngs = [component_rng(self.seed, "sensor", i) for i in range(self.ks)]
+        self.uplink = self._make_link(spec.uplink, self._uplink_depart)
+        self.downlink = self._make_link(spec.downlink, self._downlink_depart)
+        self.sensor_rngs = [spec.rng("sensor", i) for i in range(self.ks)]
         self.rounds: dict[int, Round] = {}
         self.cycle_times: list[float | None] = []
         self.cycle_lost: list[bool] = []
         self.cycle_any_drop: list[bool] = []
         self.cycle_rounds: list[int] = []  # round index of each closed round, in close order
         self.cycle_applied: list[float | None] = []  # first time one of its commands was used
-        self.delays: dict[str, list[float]] = {"uplink": [], "downlink": []}
-        self.departures: dict[str, list[float]] = {"uplink": [], "downlink": []}
-        self.departed_bits: dict[str, list[float]] = {"uplink": [], "downlink": []}
+        self.delays: dict[str, list[float]] = {k: [] for k in LINKS}
+        self.departures: dict[str, list[float]] = {k: [] for k in LINKS}
+        self.departed_bits: dict[str, list[float]] = {k: [] for k in LINKS}
         self.trajectory: list[list[float]] = []
         self.commands: list[float] = []
         self.delivered_rounds: list[Round] = []  # commands at the device, oldest first
-        self.actuator = ctl["actuator"]
+        self.actuator = spec.control.actuator
         self.p1_status: dict[str, int] = {}
-        self.controller: Any = None  # set by the closed-loop controller
+        self.controller: EdgeController | None = None
         self.on_ready: Callable[[Round], None] = self._release_open_loop
         self._last_flush = time.perf_counter()
         if self.closed:
-            from cosim.control.controller import EdgeController
-
-            self.controller = EdgeController(self)
+            self.controller = EdgeController(spec, ControllerPort(
+                env=self.env, send_command=self.send_command, lose=self.lose,
+                apply_allocation=self._apply_allocation, count=self._count_status,
+                log=log))
             self.on_ready = self.controller.on_ready
         self.wall_seconds = math.nan
 
     # -- construction -----------------------------------------------------------------------
-    def _make_link(self, name: str, bandwidth: float, d_max: float,
-                   on_depart: Callable[[Packet, float, bool], None]):
-        sc = self.sc
-        net, spec = sc["network"], sc["network"][name]
-        deadline = spec["deadline"] if spec["deadline"] is not None else d_max
-        if math.isnan(deadline):
-            deadline = INF
+    def _make_link(self, ls: LinkSpec, on_depart: Callable[[Packet, float, bool], None]):
+        if ls.ideal:
+            return IdealLink(self.env, ls.name, on_depart=on_depart)
         return make_link(
-            self.env, name, service=spec["service"], bandwidth=bandwidth,
-            blocklength=int(net["blocklength"]), deadline=deadline, on_depart=on_depart,
-            snr=float(spec["snr"]), error_prob=float(spec["decoding_error"]),
-            fading=net["fading"], nakagami_m=float(net["nakagami_m"]),
-            rate_model=net["rate_model"], mu=spec["mu"], rate=spec["rate"],
-            fading_seed=component_seed(self.seed, f"{name}.fading"),
-            error_seed=component_seed(self.seed, f"{name}.errors"),
-            service_seed=component_seed(self.seed, f"{name}.service"),
-        )
+            self.env, ls.name, service=ls.service, bandwidth=ls.bandwidth,
+            blocklength=ls.blocklength, deadline=ls.deadline, on_depart=on_depart,
+            snr=ls.snr, error_prob=ls.error_prob, fading=ls.fading, nakagami_m=ls.nakagami_m,
+            rate_model=ls.rate_model, mu=ls.mu, rate=ls.rate, fading_seed=ls.fading_seed,
+            error_seed=ls.error_seed, service_seed=ls.service_seed)
+
+    # -- what the controller may do to the loop ---------------------------------------------
+    def _apply_allocation(self, w_u: float, w_d: float, d_u: float, d_d: float) -> None:
+        """Bandwidths [Hz] from each link's next frame on; deadlines [s] for packets
+        enqueued from now on."""
+        self.uplink.set_bandwidth(w_u)
+        self.downlink.set_bandwidth(w_d)
+        self.uplink.set_deadline(d_u)
+        self.downlink.set_deadline(d_d)
+
+    def _count_status(self, status: str) -> None:
+        self.p1_status[status] = self.p1_status.get(status, 0) + 1
 
     # -- sensing ----------------------------------------------------------------------------
     def _new_round(self, j: int, t: float, m: int) -> Round:
@@ -161,12 +130,13 @@ class Loop:
         return rnd
 
     def _sample(self, rnd: Round, sensor: int, t: float) -> None:
-        y = self.x + self.sensor_rngs[sensor].normal(0.0, self.sigma, 3) if self.sigma > 0 \
-            else self.x.copy()
+        x = self.x
+        y = x + self.sensor_rngs[sensor].normal(0.0, self.sigma, x.size) if self.sigma > 0 \
+            else x.copy()
         if self.log is not None:
             self.log.write("/sensing/sample", t, {"t": t, "sensor": sensor, "round": rnd.j,
                                                   "y": y.tolist()})
-        p = Packet(self.beta, (rnd, sensor, y))
+        p = Packet(self.spec.beta, (rnd, sensor, y))
         self.uplink.put(p)
 
     def _staggered(self, sensor: int):
@@ -188,7 +158,7 @@ class Loop:
 
     def _poisson(self):
         env = self.env
-        rng = component_rng(self.seed, "arrivals")
+        rng = self.spec.rng("arrivals")
         j = 0
         t = 0.0
         while True:
@@ -224,7 +194,7 @@ class Loop:
     def send_command(self, rnd: Round, u_sequence: list[float]) -> None:
         """Put round ``rnd``'s command packet (N gamma bits) on the downlink now."""
         rnd.u_sequence = u_sequence
-        p = Packet(self.command_bits, rnd)
+        p = Packet(self.spec.command_bits, rnd)
         rnd.command = p
         self.downlink.put(p)
 
@@ -275,7 +245,7 @@ class Loop:
 
     # -- actuator ---------------------------------------------------------------------------
     def _actuate(self, m: int) -> float:
-        """U_m from the delivered command sequences (DESIGN.md section 3, Actuator)."""
+        """U_m from the delivered command sequences (docs/model.md section 3, Actuator)."""
         t_now = self.env.now
         n = self.horizon
         chosen: Round | None = None
@@ -303,10 +273,10 @@ class Loop:
     # -- the clock --------------------------------------------------------------------------
     def _clock(self):
         env = self.env
-        sync = self.sc["sensing"]["phase"] == "synchronous"
-        periodic = self.sc["sensing"]["arrivals"] == "periodic"
+        sync = self.spec.phase == "synchronous"
+        periodic = self.spec.arrivals == "periodic"
         log = self.log
-        at, bt = self.at, self.bt
+        at, bt = self.spec.at, self.spec.bt
         for m in range(self.steps + 1):
             t = m * self.dt
             yield events.at_phase(env, t - env.now, events.PLANT)
@@ -333,13 +303,12 @@ class Loop:
             if self.progress is not None and m % 20 == 0:
                 self.progress(t)
 
-    def run(self) -> dict[str, Any]:
-        """Simulate ``run.duration`` seconds and return the summary."""
+    def run(self) -> RunResult:
+        """Simulate ``run.duration`` seconds and return the result."""
         env = self.env
-        sens = self.sc["sensing"]
-        if sens["arrivals"] == "poisson":
+        if self.spec.arrivals == "poisson":
             env.process(self._poisson())
-        elif sens["phase"] == "staggered":
+        elif self.spec.phase == "staggered":
             for i in range(self.ks):
                 env.process(self._staggered(i))
         clock = env.process(self._clock())
@@ -349,31 +318,36 @@ class Loop:
         for rnd in list(self.delivered_rounds):
             self._close_round(rnd)
         self.delivered_rounds = []
-        return self.summary()
+        return self.result()
+
+    def result(self) -> RunResult:
+        """What the run has measured so far (all of it after :meth:`run`)."""
+        counts = {name: LinkCounts(int(link.arrived), int(link.delivered), int(link.dropped),
+                                   int(link.queued_packets))
+                  for name, link in (("uplink", self.uplink), ("downlink", self.downlink))}
+        ct = np.array([math.nan if c is None else c for c in self.cycle_times], dtype=float)
+        lost = np.array(self.cycle_lost, dtype=bool)
+        any_drop = np.array(self.cycle_any_drop, dtype=bool)
+        rounds = ClosedRounds(
+            j=np.array(self.cycle_rounds, dtype=np.int64), cycle_time=ct, lost=lost,
+            any_drop=any_drop,
+            t_applied=np.array([math.nan if a is None else a for a in self.cycle_applied],
+                               dtype=float))
+        ctl = self.controller
+        return RunResult(
+            self.spec, counts=counts,
+            delays={k: np.array(v, dtype=float) for k, v in self.delays.items()},
+            departures={k: np.array(v, dtype=float) for k, v in self.departures.items()},
+            departed_bits={k: np.array(v, dtype=float) for k, v in self.departed_bits.items()},
+            cycle_delivered=ct[~np.isnan(ct)], n_rounds=len(ct), n_lost=int(lost.sum()),
+            n_any_drop=int(any_drop.sum()), rounds=rounds,
+            rounds_unresolved=len(self.rounds),
+            trajectory=np.array(self.trajectory, dtype=float).reshape(-1, len(self.spec.x0)),
+            commands=np.array(self.commands, dtype=float), p1_status=dict(self.p1_status),
+            solves=list(ctl.solves) if ctl is not None else [],
+            p_l=np.asarray(ctl.stage.p_l, dtype=float) if ctl is not None else None,
+            wall_seconds=self.wall_seconds)
 
     def summary(self) -> dict[str, Any]:
-        """The run's figures (DESIGN.md section 4, ``cosim run --json``)."""
-        links = {}
-        for name, link in (("uplink", self.uplink), ("downlink", self.downlink)):
-            links[name] = link_summary(self.delays[name], link.arrived, link.delivered,
-                                       link.dropped, link.queued_packets)
-        loop = loop_summary(self.cycle_times, self.cycle_lost, self.cycle_any_drop)
-        loop["rounds_unresolved"] = len(self.rounds)  # still in flight when the run ended
-        a = self.alloc
-        return {
-            "mode": self.sc["run"]["mode"],
-            "seed": self.seed,
-            "duration": self.duration,
-            **loop,
-            "final_state": self.x.tolist(),
-            "settling_time": settling_time([m * self.dt for m in range(len(self.trajectory))],
-                                           [x[0] for x in self.trajectory])
-            if self.closed else math.nan,
-            "p1_status": dict(self.p1_status),
-            "packets": {k: v["arrived"] for k, v in links.items()},
-            "links": links,
-            "predicted": {"W_u": a.W_u, "W_d": a.W_d, "eps_u": a.eps_u, "eps_d": a.eps_d,
-                          "eps_c": a.eps_c, "D_u_max": a.D_u_max, "D_d_max": a.D_d_max,
-                          "allocation": self.alloc_status},
-            "wall_seconds": self.wall_seconds,
-        }
+        """The run's figures so far (docs/model.md section 4, ``cosim run --json``)."""
+        return self.result().summary()

@@ -1,0 +1,56 @@
+"""The packet engines, as peers: the SimPy loop and the vectorised open-loop engine.
+
+Both take a :class:`~cosim.spec.LoopSpec` and return a
+:class:`~cosim.engine.result.RunResult`; :func:`run` dispatches, and
+:func:`check` says beforehand whether an engine can run a spec, so that the
+command line, the sweeps and the workers refuse the same things the same way.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from cosim.engine.result import RunResult
+from cosim.spec import LoopSpec
+
+#: engine names, default first
+ENGINES = ("simpy", "vector")
+
+__all__ = ["ENGINES", "EngineError", "RunResult", "check", "run"]
+
+
+class EngineError(ValueError):
+    """The chosen engine cannot run this scenario (a usage error: exit 2)."""
+
+
+def check(spec: LoopSpec, engine: str = "simpy", *, log: bool = False) -> None:
+    """Raise :class:`EngineError` (one line naming the key or option) unless ``engine``
+    can run ``spec`` (``log``: with an MCAP log)."""
+    if engine not in ENGINES:
+        raise EngineError(f"--engine: must be one of {', '.join(ENGINES)}, got {engine!r}")
+    if engine == "vector":
+        from cosim.engine.vector import vector_ready
+
+        if log:
+            raise EngineError("--out: the vector engine writes no log (use --engine simpy)")
+        why = vector_ready(spec)
+        if why is not None:
+            raise EngineError(why)
+
+
+def run(spec: LoopSpec, engine: str = "simpy", *, log: Any = None,
+        progress: Callable[[float], None] | None = None) -> RunResult:
+    """Simulate ``spec`` with ``engine`` ("simpy" or "vector"; see :func:`check`).
+
+    ``log`` (SimPy only): a :class:`cosim.log.LogWriter`; ``progress``: called
+    with the simulated time [s] now and then (SimPy only).
+    """
+    check(spec, engine, log=log is not None)
+    if engine == "vector":
+        from cosim.engine.vector import run_vector
+
+        return run_vector(spec)
+    from cosim.engine.loop import Loop
+
+    return Loop(spec, log=log, progress=progress).run()

@@ -1,0 +1,206 @@
+"""The loop spec: one immutable description of a loop, built from a scenario in one place.
+
+Every engine (the SimPy loop, the vector engine), the Monte Carlo worker and
+the model of a sweep point read a :class:`LoopSpec`; none of them re-derives
+times, counts, the allocation, deadlines or seeds from the scenario. Units:
+time in s, data in bit, bandwidth in Hz (docs/model.md sections 1-3).
+
+A scenario describes one loop today; :func:`loop_specs` returns a tuple so
+that several loops sharing one band fit without changing the engines' input.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from cosim.budget import design_allocation, network_model
+from cosim.scenario import Scenario
+from cosim.streams import component_rng, component_seed
+from cosim.theory import Allocation, NetworkModel, agv_discrete
+
+INF = math.inf
+
+
+def resolve_deadline(explicit: float | None, d_max: float) -> float:
+    """The deadline a link enforces [s, relative to enqueueing]: >= 0, or inf for none.
+
+    ``explicit`` is the link's ``deadline`` key (None when not given), ``d_max``
+    the allocation's D_i,max. The one rule for every engine: NaN (no deadline in
+    the model) is inf; a value <= 0, which the fallback allocation can produce as
+    D_0 - D_d, is 0: every packet misses, and is dropped at the first frame start
+    at or after its enqueueing.
+    """
+    d = float(d_max if explicit is None else explicit)
+    if math.isnan(d):
+        return INF
+    return d if d > 0 else 0.0
+
+
+@dataclass(frozen=True)
+class LinkSpec:
+    """One link (uplink or downlink) as every engine builds it.
+
+    ``bandwidth`` [Hz] and ``deadline`` [s] are those in force from t = 0 (the
+    joint P1 may change them during a run); ``service`` is "fading" (frame
+    service, section 2), "exponential" (``mu`` packets/s) or "deterministic"
+    (``rate`` bit/s); ``ideal``: lossless and zero-delay.
+    """
+
+    name: str
+    service: str
+    bandwidth: float
+    deadline: float
+    blocklength: int
+    snr: float
+    error_prob: float
+    fading: str
+    nakagami_m: float
+    rate_model: str
+    mu: float | None
+    rate: float | None
+    ideal: bool
+    fading_seed: np.random.SeedSequence = field(repr=False)
+    error_seed: np.random.SeedSequence = field(repr=False)
+    service_seed: np.random.SeedSequence = field(repr=False)
+
+
+@dataclass(frozen=True)
+class ControlSpec:
+    """The controller's constants: weights, P1's options, the estimator, the actuator."""
+
+    P: np.ndarray
+    R: Any
+    S: Any  # "dare" or a matrix
+    lyapunov: Any  # "dare" or a matrix
+    p1: str
+    stability_constraint: bool
+    slack_penalty: float
+    x_floor: float
+    compute_delay: Any  # seconds, or "measured"
+    estimator: str
+    actuator: str
+
+
+@dataclass(frozen=True)
+class LoopSpec:
+    """One loop: its clock, traffic, plant, controller, allocation and links.
+
+    Times: ``duration``, ``dt`` (T_d), ``period`` (T_s = ``ratio`` T_d), ``t_end``
+    (the last plant step, ``steps`` T_d) in s. Traffic: ``ks`` sensors of
+    ``beta``-bit packets, ``arrivals`` ("periodic" | "poisson"), ``phase``;
+    commands: ``horizon`` N per packet of ``command_bits`` = N gamma bits. The
+    plant is X_{m+1} = ``at`` X_m + ``bt`` U_m from ``x0``; sensors add
+    N(0, ``sigma``^2 I). ``alloc`` is the allocation in force before the first
+    solve (``alloc_status``: "optimal", "infeasible_fallback" or "fixed").
+    """
+
+    name: str
+    seed: int
+    mode: str
+    duration: float
+    dt: float
+    period: float
+    ratio: int
+    steps: int
+    ks: int
+    sigma: float
+    beta: float
+    arrivals: str
+    phase: str
+    horizon: int
+    command_bits: float
+    x0: tuple[float, ...]
+    at: np.ndarray = field(repr=False)
+    bt: np.ndarray = field(repr=False)
+    control: ControlSpec = field(repr=False)
+    net_model: NetworkModel = field(repr=False)
+    alloc: Allocation = field(repr=False)
+    alloc_status: str
+    ideal: bool
+    uplink: LinkSpec = field(repr=False)
+    downlink: LinkSpec = field(repr=False)
+    cycle_deadline: float
+
+    @property
+    def closed(self) -> bool:
+        """True in closed loop (a controller solves P1 every round)."""
+        return self.mode == "closed-loop"
+
+    @property
+    def t_end(self) -> float:
+        """Time [s] of the last plant step: the run ends after its actuator."""
+        return self.steps * self.dt
+
+    @property
+    def links(self) -> tuple[LinkSpec, LinkSpec]:
+        """(uplink, downlink)."""
+        return self.uplink, self.downlink
+
+    def rng(self, component: str, index: int = 0) -> np.random.Generator:
+        """The sequential random stream of ``component`` (e.g. "sensor", "arrivals")."""
+        return component_rng(self.seed, component, index)
+
+
+def _frozen(a: Any) -> np.ndarray:
+    arr = np.array(a, dtype=float)
+    arr.setflags(write=False)
+    return arr
+
+
+def _link_spec(sc: Scenario, seed: int, name: str, bandwidth: float, d_max: float) -> LinkSpec:
+    net, ln = sc["network"], sc["network"][name]
+    return LinkSpec(
+        name=name, service=ln["service"], bandwidth=float(bandwidth),
+        deadline=resolve_deadline(ln["deadline"], d_max),
+        blocklength=int(net["blocklength"]), snr=float(ln["snr"]),
+        error_prob=float(ln["decoding_error"]), fading=net["fading"],
+        nakagami_m=float(net["nakagami_m"]), rate_model=net["rate_model"],
+        mu=ln["mu"], rate=ln["rate"], ideal=bool(net["ideal"]),
+        fading_seed=component_seed(seed, f"{name}.fading"),
+        error_seed=component_seed(seed, f"{name}.errors"),
+        service_seed=component_seed(seed, f"{name}.service"),
+    )
+
+
+def loop_spec(sc: Scenario, seed: int | None = None) -> LoopSpec:
+    """The :class:`LoopSpec` of scenario ``sc``; ``seed`` overrides ``run.seed``."""
+    run, plant, sensing, ctl = sc["run"], sc["plant"], sc["sensing"], sc["control"]
+    seed = int(run["seed"] if seed is None else seed)
+    dt = float(plant["dt"])
+    period = float(sensing["period"])
+    duration = float(run["duration"])
+    at, bt = agv_discrete(float(plant["varsigma"]), dt, plant["discretization"])
+    net_model = network_model(sc)
+    alloc, status = design_allocation(sc, net_model)
+    horizon = int(ctl["horizon"])
+    control = ControlSpec(
+        P=_frozen(ctl["P"]), R=ctl["R"],
+        S=ctl["S"] if ctl["S"] == "dare" else _frozen(ctl["S"]),
+        lyapunov=ctl["lyapunov"] if ctl["lyapunov"] == "dare" else _frozen(ctl["lyapunov"]),
+        p1=ctl["p1"], stability_constraint=bool(ctl["stability_constraint"]),
+        slack_penalty=ctl["slack_penalty"], x_floor=ctl["x_floor"],
+        compute_delay=ctl["compute_delay"], estimator=sensing["estimator"],
+        actuator=ctl["actuator"])
+    return LoopSpec(
+        name="", seed=seed, mode=run["mode"], duration=duration, dt=dt, period=period,
+        ratio=int(round(period / dt)), steps=int(math.floor(duration / dt + 1e-9)),
+        ks=int(sensing["ks"]), sigma=float(sensing["sigma"]),
+        beta=float(sensing["packet_bits"]), arrivals=sensing["arrivals"],
+        phase=sensing["phase"], horizon=horizon,
+        command_bits=horizon * float(ctl["command_bits"]),
+        x0=tuple(float(v) for v in plant["x0"]), at=_frozen(at), bt=_frozen(bt),
+        control=control, net_model=net_model, alloc=alloc, alloc_status=status,
+        ideal=bool(sc["network"]["ideal"]),
+        uplink=_link_spec(sc, seed, "uplink", alloc.W_u, alloc.D_u_max),
+        downlink=_link_spec(sc, seed, "downlink", alloc.W_d, alloc.D_d_max),
+        cycle_deadline=float(sc["network"]["cycle_deadline"]),
+    )
+
+
+def loop_specs(sc: Scenario, seed: int | None = None) -> tuple[LoopSpec, ...]:
+    """Every loop of ``sc`` (one today), in the scenario's order."""
+    return (loop_spec(sc, seed),)
