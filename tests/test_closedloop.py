@@ -11,11 +11,11 @@ from scipy import stats
 
 from cosim import scenario
 from cosim.control.lqr import finite_horizon_lqr
-from cosim.log import LogReader
 from cosim.engine.loop import Loop
+from cosim.log import LogReader
 from cosim.round import Round
-from cosim.spec import loop_spec
 from cosim.runner import run_scenario
+from cosim.spec import loop_spec
 from cosim.theory import agv_discrete, dare_lyapunov
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -13,10 +13,10 @@ from mcap.reader import make_reader
 from scipy import stats
 
 from cosim import scenario
-from cosim.log import LogReader
 from cosim.engine.loop import Loop
-from cosim.spec import loop_spec
+from cosim.log import LogReader
 from cosim.runner import run_scenario
+from cosim.spec import loop_spec
 from cosim.theory import LinkModel, effective_capacity
 
 OPEN = {"run": {"mode": "open-loop"}}

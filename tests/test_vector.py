@@ -19,6 +19,7 @@ import pytest
 import simpy
 
 from cosim import scenario
+from cosim.engine import vector
 from cosim.engine.loop import Loop
 from cosim.network import lindley
 from cosim.network.lindley import (
@@ -31,7 +32,6 @@ from cosim.network.lindley import (
 )
 from cosim.network.link import FrameLink, Packet
 from cosim.network.service import FrameService
-from cosim.engine import vector
 from cosim.spec import loop_spec
 
 

@@ -26,8 +26,8 @@ from pathlib import Path
 import numpy as np
 
 from cosim import scenario
-from cosim.log import LogReader, LogWriter
 from cosim.engine.loop import Loop
+from cosim.log import LogReader, LogWriter
 from cosim.spec import loop_spec
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -34,9 +34,9 @@ import numpy as np
 
 from cosim import scenario
 from cosim.engine.loop import Loop
-from cosim.spec import loop_spec
-from cosim.network.service import FrameService
 from cosim.engine.vector import run_vector as _run_vector
+from cosim.network.service import FrameService
+from cosim.spec import loop_spec
 
 
 def build(args: argparse.Namespace, duration: float) -> scenario.Scenario:
