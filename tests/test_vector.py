@@ -24,12 +24,13 @@ from cosim.network import lindley
 from cosim.network.lindley import (
     FrameBits,
     FrameQueue,
+    ServerQueue,
     clamp_scan,
     drop_frames,
     first_frames,
     last_boundary,
 )
-from cosim.network.link import FrameLink, Packet
+from cosim.network.link import FrameLink, Packet, ServerLink
 from cosim.network.service import FrameService
 from cosim.network.vector import link_outcomes, run_vector
 
@@ -334,3 +335,94 @@ def test_frame_queue_against_frame_link_with_tiny_windows():
         else:
             assert math.isnan(t_out[seq])
     assert lindley.BIT_TOL == 1e-6
+
+
+# -- the deadline domain: d >= 0 or inf in every link of both engines ------------------------------
+
+
+def _simpy_outcomes(make_link, times, sizes, t_end):
+    """Put ``sizes`` at ``times`` on a SimPy link; its put times and ``seq -> (t_out, dropped)``."""
+    env = simpy.Environment()
+    got: dict[int, tuple[float, bool]] = {}
+    link = make_link(env, lambda p, t, dr: got.__setitem__(p.seq, (t, dr)))
+    put: list[float] = []
+
+    def src():
+        for t, b in zip(times.tolist(), sizes.tolist(), strict=True):
+            yield env.timeout(t - env.now)
+            put.append(link.put(Packet(b)).t_enqueue)
+
+    env.process(src())
+    env.run(until=t_end)
+    return np.array(put), got
+
+
+def _zero_deadline_times(tf: float) -> np.ndarray:
+    """Put times [s]: random, bursts at one instant, and exact frame starts (incl. t = 0)."""
+    rng = np.random.default_rng(11)
+    on_grid = np.array([0.0, tf, 5 * tf, 123 * tf, 800 * tf])
+    return np.sort(np.concatenate((rng.uniform(0, 9, 600), np.repeat(rng.uniform(0, 9, 20), 5),
+                                   on_grid)))
+
+
+def test_zero_deadline_drops_everything_on_a_frame_link_in_both_engines():
+    svc = FrameService(10.0, 100, 0.1, fading="rayleigh", fading_seed=3, error_seed=4,
+                       block_size=64)
+    w = 1e4
+    tf = 100 / w
+    times = _zero_deadline_times(tf)
+    sizes = np.random.default_rng(12).integers(100, 1500, times.size).astype(float)
+    t_end = 8.99537  # not a frame boundary: SimPy's run(until=...) is exclusive there
+    put, got = _simpy_outcomes(
+        lambda env, cb: FrameLink(env, "l", frames=svc, bandwidth=w, deadline=0.0, on_depart=cb),
+        times, sizes, t_end)
+    t_out, dropped = FrameQueue(svc, w, 0.0, t_end=t_end).run(put, sizes[:put.size])
+    assert len(got) > 500
+    for seq in range(put.size):
+        if seq in got:
+            assert (t_out[seq], bool(dropped[seq])) == got[seq], seq
+        else:
+            assert math.isnan(t_out[seq])
+    done = ~np.isnan(t_out)
+    assert done.sum() == len(got) and dropped[done].all()
+    # dropped at the first frame start at or after the put time
+    assert np.array_equal(t_out[done], first_frames(put, tf)[done] * tf)
+
+
+@pytest.mark.parametrize("kind", ["exponential", "deterministic"])
+def test_zero_deadline_drops_everything_on_a_server_in_both_engines(kind):
+    kw = {"mu": 50.0, "seed": 9} if kind == "exponential" else {"rate": 2e4}
+    times = _zero_deadline_times(0.01)
+    sizes = np.random.default_rng(13).integers(100, 1500, times.size).astype(float)
+    t_end = 8.99537
+    put, got = _simpy_outcomes(
+        lambda env, cb: ServerLink(env, "s", kind=kind, deadline=0.0, on_depart=cb, **kw),
+        times, sizes, t_end)
+    t_out, dropped = ServerQueue(kind, deadline=0.0, t_end=t_end, **kw).run(put,
+                                                                          sizes[:put.size])
+    assert len(got) == put.size > 500
+    assert [(float(t), bool(d)) for t, d in zip(t_out, dropped, strict=True)] == \
+        [got[seq] for seq in range(put.size)]
+    assert dropped.all() and np.array_equal(t_out, put)  # each dropped on arrival
+
+
+@pytest.mark.parametrize("bad", [-1e-9, -1.0, -math.inf, math.nan])
+def test_every_link_has_one_deadline_domain(bad):
+    svc = FrameService(10.0, 100, 0.1, fading="awgn", error_seed=4)
+    server = {"kind": "exponential", "mu": 50.0, "seed": 9}
+    msg = f"deadline must be >= 0 s or inf, got {float(bad)!r}"
+    builders = [
+        lambda d: FrameLink(simpy.Environment(), "l", frames=svc, bandwidth=1e4, deadline=d),
+        lambda d: ServerLink(simpy.Environment(), "s", deadline=d, **server),
+        lambda d: FrameQueue(svc, 1e4, d, t_end=1.0),
+        lambda d: ServerQueue(deadline=d, t_end=1.0, **server),
+    ]
+    for build in builders:
+        for good in (0.0, 0.02, math.inf):
+            assert build(good).deadline == good
+        with pytest.raises(ValueError) as err:
+            build(bad)
+        assert str(err.value) == msg
+    link = builders[0](0.0)
+    with pytest.raises(ValueError, match="deadline must be >= 0 s or inf"):
+        link.set_deadline(bad)

@@ -97,10 +97,9 @@ from cosim.network.service import (
     BIT_TOL,
     DEFAULT_BLOCK,
     FrameService,
-    as_seed_sequence,
+    check_deadline,
     server_stream,
 )
-from cosim.theory.fbl import fbl_rate, shannon_rate
 
 INF = math.inf
 
@@ -174,116 +173,27 @@ def last_boundary(t_end: float, tf: float) -> int:
 # -- frame bits at chosen frames -------------------------------------------------------------------
 
 
-class _Blocks:
-    """Counter blocks of one stream drawn per the :mod:`cosim.network.service` contract.
-
-    Block ``b`` is ``draw(Generator(Philox(key, counter=b << 128)), B)``; one
-    Philox is reused by setting its state (cheaper than building one per
-    block), and the last blocks are kept.
-    """
-
-    def __init__(self, seed: np.random.SeedSequence | int, kind: str, size: int,
-                 m: float = 1.0, keep: int = 8) -> None:
-        self.key = as_seed_sequence(seed, "seed").generate_state(2, np.uint64)
-        self.bg = np.random.Philox(key=self.key)
-        self.gen = np.random.Generator(self.bg)
-        self.kind, self.size, self.m = kind, int(size), float(m)
-        self.keep = keep
-        self.cache: dict[int, np.ndarray] = {}
-
-    def block(self, b: int) -> np.ndarray:
-        vals = self.cache.get(b)
-        if vals is not None:
-            return vals
-        self.bg.state = {
-            "bit_generator": "Philox",
-            "state": {"counter": np.array([0, 0, b & 0xFFFFFFFFFFFFFFFF, b >> 64],
-                                          dtype=np.uint64), "key": self.key},
-            "buffer": np.zeros(4, dtype=np.uint64), "buffer_pos": 4,
-            "has_uint32": 0, "uinteger": 0}
-        if self.kind == "exponential":
-            vals = self.gen.standard_exponential(self.size)
-        elif self.kind == "gamma":
-            vals = self.gen.gamma(self.m, 1.0 / self.m, self.size)
-        else:
-            vals = self.gen.random(self.size)
-        if len(self.cache) >= self.keep:
-            self.cache.pop(next(iter(self.cache)))
-        self.cache[b] = vals
-        return vals
-
-    def at(self, fr: np.ndarray, blk: np.ndarray, starts: list[int], ends: list[int]) -> np.ndarray:
-        """Values at the sorted indices ``fr`` (``blk = fr // B``, runs of one block given)."""
-        out = np.empty(fr.size)
-        size = self.size
-        for s, e in zip(starts, ends, strict=True):
-            b = int(blk[s])
-            out[s:e] = self.block(b)[fr[s:e] - b * size]
-        return out
-
-
 class FrameBits:
-    """Bits served by chosen frames of a :class:`FrameService`, bit for bit its :meth:`bits`.
+    """Bits served by chosen frames of a :class:`FrameService` at one bandwidth [Hz].
 
-    Fading gains and decoding-error uniforms are drawn by block exactly as the
-    service's counter streams draw them (``fading_seed`` / ``error_seed`` are
-    the service's seeds), but the rate is evaluated only at the frames asked
-    for, which is what makes idle frames cheap.
+    A view of :meth:`FrameService.bits_at` (so bit for bit its :meth:`bits`):
+    the rate is evaluated only at the frames asked for, which is what makes
+    idle frames cheap. ``fading_seed`` / ``error_seed`` are optional; if
+    given they must be the seeds ``frames`` was built with (ValueError).
     """
 
     def __init__(self, frames: FrameService, bandwidth: float,
                  fading_seed: np.random.SeedSequence | int | None = None,
                  error_seed: np.random.SeedSequence | int | None = None) -> None:
+        frames.check_seeds(fading_seed, error_seed)
         self.frames = frames
         self.bandwidth = float(bandwidth)
-        self.block = frames.block_size
-        self.n = float(frames.blocklength)
-        self.snr = frames.snr
-        self.e = frames.error_prob
-        self.rate_model = frames.rate_model
-        self.fading = frames.rate_model != "paper" and frames.fading != "awgn"
-        self.errors = frames.rate_model == "fbl"
-        self.const = math.nan
-        if frames.rate_model == "paper":
-            self.const = frames.paper_frame_bits(self.bandwidth)
-        elif not self.fading:
-            self.const = float(self.n * self._rate(np.array(self.snr)))
         self.serves = frames.serves(self.bandwidth)
-        self.typical = float(self.n * self._rate(np.array(self.snr))) \
-            if frames.rate_model != "paper" else self.const  # bits of a frame at g = 1
-        self._gain: _Blocks | None = None
-        self._err: _Blocks | None = None
-        if self.fading:
-            kind = "exponential" if frames.fading == "rayleigh" else "gamma"
-            self._gain = _Blocks(as_seed_sequence(fading_seed, "fading_seed"), kind,
-                                 self.block, frames.nakagami_m)
-        if self.errors:
-            self._err = _Blocks(as_seed_sequence(error_seed, "error_seed"), "uniform",
-                                self.block)
-
-    def _rate(self, snr: np.ndarray) -> np.ndarray:
-        if self.rate_model == "shannon":
-            return shannon_rate(snr)
-        return fbl_rate(snr, self.n, self.e)
+        self.typical = frames.nominal_bits(self.bandwidth)  # bits of a frame at g = 1
 
     def at(self, fr: np.ndarray) -> np.ndarray:
-        """Bits of frames ``fr`` (sorted, non-decreasing int64 array)."""
-        fr = np.asarray(fr, dtype=np.int64)
-        if fr.size == 0:
-            return np.empty(0)
-        if self._gain is None and self._err is None:
-            return np.full(fr.size, self.const)
-        blk = fr // self.block
-        cut = np.flatnonzero(blk[1:] != blk[:-1]) + 1
-        starts = [0, *cut.tolist()]
-        ends = [*cut.tolist(), int(fr.size)]
-        if self._gain is not None:
-            bits = self.n * self._rate(self.snr * self._gain.at(fr, blk, starts, ends))
-        else:
-            bits = np.full(fr.size, self.const)
-        if self._err is not None:
-            bits = np.where(self._err.at(fr, blk, starts, ends) >= self.e, bits, 0.0)
-        return bits
+        """Bits of frames ``fr`` (int64 array; cheapest non-decreasing)."""
+        return self.frames.bits_at(fr, self.bandwidth)
 
 
 # -- the clamp scan ------------------------------------------------------------------------------
@@ -323,8 +233,11 @@ _DELIVERED, _DROPPED, _UNRESOLVED = 0, 1, 2
 class FrameQueue:
     """FIFO bit queue served by the frames of ``frames`` at ``bandwidth`` Hz, deadline ``D`` s.
 
-    ``fading_seed`` / ``error_seed`` must be the seeds ``frames`` was built
-    with (needed for its fading and decoding-error draws). Tuning (results do
+    ``deadline`` (s, relative to enqueueing) is ``D >= 0`` or inf (none);
+    ``D = 0`` drops every packet at its first frame start (negative or NaN:
+    ValueError, as for every link). Frame bits come from
+    ``frames.bits_at``; ``fading_seed`` / ``error_seed`` are optional and, if
+    given, must be the seeds ``frames`` was built with. Tuning (results do
     not depend on it): ``gap`` (frames) splits clusters, ``margin`` (frames
     evaluated past a cluster's last arrival; default about 1.5 packets' worth
     at the SNR without fading), ``window_packets`` and ``window_span``
@@ -351,13 +264,12 @@ class FrameQueue:
     ) -> None:
         if not (bandwidth > 0 and math.isfinite(bandwidth)):
             raise ValueError(f"bandwidth must be a finite bandwidth > 0 Hz, got {bandwidth!r}")
-        if not deadline > 0:
-            raise ValueError(f"deadline must be > 0 s or inf, got {deadline!r}")
+        deadline = check_deadline(deadline)
         if margin is not None and not 1 <= margin <= gap:
             raise ValueError("need 1 <= margin <= gap (frames)")
         self.frames = frames
         self.bandwidth = float(bandwidth)
-        self.deadline = float(deadline)
+        self.deadline = deadline
         self.tf = float(frames.blocklength) / self.bandwidth
         self.t_end = float(t_end)
         self.last = last_boundary(self.t_end, self.tf)  # H: last frame boundary that counts
@@ -594,8 +506,9 @@ class ServerQueue:
 
     Same rules as :class:`cosim.network.link.ServerLink`: a head whose
     deadline precedes its completion is dropped when it reaches the head.
-    ``mu`` in packets/s, ``rate`` in bit/s, ``deadline`` relative (s),
-    ``t_end`` (s) the last instant at which events happen.
+    ``mu`` in packets/s, ``rate`` in bit/s, ``deadline`` relative (s, ``>= 0``
+    or inf; negative or NaN: ValueError), ``t_end`` (s) the last instant at
+    which events happen.
     """
 
     def __init__(
@@ -610,12 +523,11 @@ class ServerQueue:
         block_size: int = DEFAULT_BLOCK,
     ) -> None:
         self._stream = server_stream(kind, mu, rate, seed, block_size)
-        if not deadline > 0:
-            raise ValueError(f"deadline must be > 0 s or inf, got {deadline!r}")
+        deadline = check_deadline(deadline)
         self.kind = kind
         self.mu = mu
         self.rate = rate
-        self.deadline = float(deadline)
+        self.deadline = deadline
         self.t_end = float(t_end)
         self._seq = 0
         self._r = -INF  # time the last packet left (departure or drop)

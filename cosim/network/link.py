@@ -43,6 +43,7 @@ from cosim.network.service import (
     DEFAULT_BLOCK,
     NEVER,
     FrameService,
+    check_deadline,
     server_stream,
 )
 
@@ -91,18 +92,14 @@ class Packet:
 OnDepart = Callable[[Packet, float, bool], Any]
 
 
-def _check_deadline(d: float) -> float:
-    d = float(d)
-    if not d >= 0:
-        raise ValueError(f"deadline must be >= 0 s or inf, got {d!r}")
-    return d
-
-
 class Link:
     """Common part of a link: counters, deadlines, the callback and one pending wake-up.
 
     Subclasses implement ``_enqueue(packet, now)``, ``_advance(now)`` and
-    :meth:`set_bandwidth`.
+    :meth:`set_bandwidth`. Relative deadlines (s) are ``>= 0`` or inf (none),
+    the domain of every link of both engines
+    (:func:`~cosim.network.service.check_deadline`); ``0`` makes every packet
+    miss. Negative or NaN: ValueError.
     """
 
     def __init__(
@@ -119,7 +116,7 @@ class Link:
         self.name = name
         self.on_depart = on_depart
         self.bandwidth = bandwidth
-        self._rel_deadline = _check_deadline(deadline)
+        self._rel_deadline = check_deadline(deadline)
         self._priority = priority
         self._seq = 0
         self.arrived = 0
@@ -141,7 +138,7 @@ class Link:
 
     def set_deadline(self, deadline: float) -> None:
         """Relative deadline [s] for packets put from now on: ``deadline = t_enqueue + D``."""
-        self._rel_deadline = _check_deadline(deadline)
+        self._rel_deadline = check_deadline(deadline)
 
     def set_bandwidth(self, bandwidth: float) -> None:  # pragma: no cover - abstract
         raise NotImplementedError

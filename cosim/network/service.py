@@ -28,6 +28,13 @@ Bits served by frame ``k`` (gain ``g_k``, uniform ``u_k``):
 - ``"paper"``: ``S = paper_rate(W, snr, n, e) * n / W`` for every frame
   (the paper's eq. 6 times ``T_f``; fading and errors ignored), so it needs
   the bandwidth ``W``.
+
+This module is the one implementation of the contract: the SimPy link reads
+frames by range and bisection (:meth:`FrameService.finish_frame`), the vector
+queues read chosen frames (:meth:`FrameService.bits_at`), and a frame's bits
+depend only on its index, never on how it was read. See ``docs/model.md``.
+The module is one concept, that contract (its streams, the bits they give
+and the deadline domain of the links that consume them), hence its length.
 """
 
 from __future__ import annotations
@@ -39,6 +46,7 @@ from collections.abc import Callable
 import numpy as np
 from scipy import integrate
 
+from cosim.theory.capacity import FADINGS, RATE_MODELS
 from cosim.theory.fbl import fbl_rate, paper_rate, shannon_rate
 
 DEFAULT_BLOCK = 4096
@@ -50,9 +58,6 @@ finishes in that frame (absorbs float rounding of cumulative sums)."""
 
 NEVER = -1
 """Returned by :meth:`FrameService.finish_frame` when no frame ever serves a bit."""
-
-FADINGS = ("awgn", "rayleigh", "nakagami")
-RATE_MODELS = ("fbl", "shannon", "paper")
 
 Draw = Callable[[np.random.Generator, int], np.ndarray]
 
@@ -70,29 +75,53 @@ def as_seed_sequence(
     raise ValueError(f"{what} must be a numpy SeedSequence or an int, got {seed!r}")
 
 
+def check_deadline(deadline: float) -> float:
+    """A link's relative deadline [s] as a float: ``d >= 0``, or inf for none.
+
+    The one domain of every link of both engines (SimPy links and vector
+    queues). ``d = 0`` is allowed: every packet then misses its deadline.
+    Negative or NaN: ValueError.
+    """
+    d = float(deadline)
+    if not d >= 0:
+        raise ValueError(f"deadline must be >= 0 s or inf, got {d!r}")
+    return d
+
+
 class CounterStream:
     """Values indexed by a counter k = 0, 1, ..., drawn in Philox blocks keyed by block index.
 
     ``draw(rng, size)`` returns ``size`` float64 values; see the module
-    docstring for the exact block construction.
+    docstring for the exact block construction. Any set of indices can be
+    read (:meth:`at`, :meth:`values`, :meth:`value`); a value depends only on
+    its index, never on the order or grouping of the reads.
     """
 
-    __slots__ = ("_key", "_draw", "block_size", "_cache", "_cache_max")
+    __slots__ = ("_key", "_draw", "block_size", "_cache", "_cache_max", "_bitgen", "_gen")
 
     def __init__(
         self,
         seed: np.random.SeedSequence | int,
         draw: Draw,
         block_size: int = DEFAULT_BLOCK,
-        cache_blocks: int = 4,
+        cache_blocks: int = 8,
     ) -> None:
         if int(block_size) != block_size or block_size < 1:
             raise ValueError("block_size must be a positive integer")
         self._key = as_seed_sequence(seed, "seed").generate_state(2, np.uint64)
+        self._key.setflags(write=False)
         self._draw = draw
         self.block_size = int(block_size)
         self._cache: dict[int, np.ndarray] = {}
         self._cache_max = max(1, int(cache_blocks))
+        # One Philox repositioned per block (cheaper than building one); same draws as generator(b).
+        self._bitgen = np.random.Philox(key=self._key)
+        self._gen = np.random.Generator(self._bitgen)
+
+    @property
+    def key(self) -> np.ndarray:
+        """The Philox key (two uint64 words, read-only) derived from the seed."""
+        return self._key
 
     def generator(self, b: int) -> np.random.Generator:
         """The generator of block ``b`` (fresh, positioned at the block's first draw)."""
@@ -102,9 +131,17 @@ class CounterStream:
         """Values of indices ``[b*B, (b+1)*B)`` (read-only array, cached)."""
         vals = self._cache.get(b)
         if vals is None:
+            b = int(b)
             if b < 0:
                 raise ValueError("block index must be >= 0")
-            vals = np.asarray(self._draw(self.generator(b), self.block_size), dtype=float)
+            # The state of Philox(key, counter=b << 128) before its first draw.
+            self._bitgen.state = {
+                "bit_generator": "Philox",
+                "state": {"counter": np.array([0, 0, b & 0xFFFFFFFFFFFFFFFF, b >> 64],
+                                              dtype=np.uint64), "key": self._key},
+                "buffer": np.zeros(4, dtype=np.uint64), "buffer_pos": 4,
+                "has_uint32": 0, "uinteger": 0}
+            vals = np.asarray(self._draw(self._gen, self.block_size), dtype=float)
             vals.setflags(write=False)
             if len(self._cache) >= self._cache_max:
                 self._cache.pop(next(iter(self._cache)))
@@ -119,6 +156,45 @@ class CounterStream:
         """Value of index ``k`` as a Python float."""
         b, j = divmod(k, self.block_size)
         return float(self.block(b)[j])
+
+    def at(self, indices: np.ndarray) -> np.ndarray:
+        """Values of the given indices (any order, repeats allowed) as a new float64 array.
+
+        Identical to reading them one by one with :meth:`value`; cheapest when
+        ``indices`` is non-decreasing (one slice per block touched).
+        """
+        idx = np.asarray(indices, dtype=np.int64).ravel()
+        if idx.size == 0:
+            return np.empty(0)
+        if int(idx.min()) < 0:
+            raise ValueError("indices must be >= 0")
+        if idx.size > 1 and bool((idx[1:] < idx[:-1]).any()):
+            order = np.argsort(idx, kind="stable")
+            out = np.empty(idx.size)
+            out[order] = self._at_sorted(idx[order], _BlockRuns(idx[order], self.block_size))
+            return out
+        return self._at_sorted(idx, _BlockRuns(idx, self.block_size))
+
+    def _at_sorted(self, idx: np.ndarray, runs: _BlockRuns) -> np.ndarray:
+        """Values at non-decreasing ``idx`` split into per-block ``runs``."""
+        out = np.empty(idx.size)
+        size = self.block_size
+        for b, s, e in zip(runs.blocks, runs.starts, runs.ends, strict=True):
+            out[s:e] = self.block(b)[idx[s:e] - b * size]
+        return out
+
+
+class _BlockRuns:
+    """Runs of non-decreasing indices that fall in one block: ``idx[starts[i]:ends[i]]``."""
+
+    __slots__ = ("blocks", "starts", "ends")
+
+    def __init__(self, idx: np.ndarray, size: int) -> None:
+        blk = idx // size
+        cut = np.flatnonzero(blk[1:] != blk[:-1]) + 1
+        self.starts = [0, *cut.tolist()]
+        self.ends = [*cut.tolist(), int(idx.size)]
+        self.blocks = blk[self.starts].tolist()
 
 
 def _gather(block: Callable[[int], np.ndarray], size: int, k0: int, k1: int) -> np.ndarray:
@@ -258,6 +334,59 @@ class FrameService:
     def bits(self, k0: int, k1: int, bandwidth: float | None = None) -> np.ndarray:
         """Bits served by frames ``[k0, k1)`` (float64 array; 0 for a decoding error)."""
         return _gather(lambda b: self._block_bits(b, bandwidth), self.block_size, k0, k1)
+
+    def bits_at(self, frames: np.ndarray, bandwidth: float | None = None) -> np.ndarray:
+        """Bits served by the given frames (any order), identical to :meth:`bits` at them.
+
+        The rate is evaluated only at those frames, so frames never asked for
+        cost nothing beyond their block's draws. Cheapest when ``frames`` is
+        non-decreasing.
+        """
+        fr = np.asarray(frames, dtype=np.int64).ravel()
+        if fr.size and int(fr.min()) < 0:
+            raise ValueError("frame indices must be >= 0")
+        if self.rate_model == "paper":
+            return np.full(fr.size, self.paper_frame_bits(bandwidth))
+        if fr.size == 0:
+            return np.empty(0)
+        if self._gain is None and self._err is None:
+            return np.full(fr.size, self._awgn_bits)
+        if fr.size > 1 and bool((fr[1:] < fr[:-1]).any()):
+            order = np.argsort(fr, kind="stable")
+            out = np.empty(fr.size)
+            out[order] = self.bits_at(fr[order], bandwidth)
+            return out
+        runs = _BlockRuns(fr, self.block_size)  # the streams share the block size
+        if self._gain is not None:
+            bits = self._n * self._rate(self.snr * self._gain._at_sorted(fr, runs))
+        else:
+            bits = np.full(fr.size, self._awgn_bits)
+        if self._err is not None:
+            bits = np.where(self._err._at_sorted(fr, runs) >= self.error_prob, bits, 0.0)
+        return bits
+
+    def nominal_bits(self, bandwidth: float | None = None) -> float:
+        """Bits of an error-free frame at gain 1 (``"paper"``: its constant frame bits)."""
+        if self.rate_model == "paper":
+            return self.paper_frame_bits(bandwidth)
+        return self._awgn_bits
+
+    def check_seeds(
+        self,
+        fading_seed: np.random.SeedSequence | int | None = None,
+        error_seed: np.random.SeedSequence | int | None = None,
+    ) -> None:
+        """ValueError unless each seed given is the one its stream was built with.
+
+        A seed of a stream this service does not draw (or None) is not checked.
+        """
+        for what, seed, stream in (("fading_seed", fading_seed, self._gain),
+                                   ("error_seed", error_seed, self._err)):
+            if seed is None or stream is None:
+                continue
+            key = as_seed_sequence(seed, what).generate_state(2, np.uint64)
+            if not np.array_equal(key, stream.key):
+                raise ValueError(f"{what} is not the seed this FrameService was built with")
 
     def cumulative_bits(self, k0: int, k1: int, bandwidth: float | None = None) -> np.ndarray:
         """Inclusive cumulative sum of :meth:`bits`: entry i = bits of frames k0..k0+i.

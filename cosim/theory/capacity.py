@@ -37,7 +37,9 @@ from cosim.theory._checks import (
 from cosim.theory.fbl import dispersion, fbl_rate, paper_rate, qinv
 
 FADINGS = ("rayleigh", "awgn", "nakagami")
+"""Fading laws of the power gain (the one definition; the network layer imports it)."""
 RATE_MODELS = ("fbl", "shannon", "paper")
+"""Per-frame rate formulas (the one definition; the network layer imports it)."""
 
 _PANELS = 24
 _NODES = 24
