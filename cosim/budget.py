@@ -25,15 +25,10 @@ from cosim.theory import (
 def link_model(sc: Scenario, link: str) -> LinkModel:
     """The :class:`LinkModel` of ``link`` ("uplink" or "downlink")."""
     net, ln = sc["network"], sc["network"][link]
-    return LinkModel(
-        snr=float(ln["snr"]),
-        blocklength=float(net["blocklength"]),
-        error_prob=float(ln["decoding_error"]),
-        theta=float(ln["theta"]),
-        fading=net["fading"],
-        nakagami_m=float(net["nakagami_m"]),
-        rate_model=net["rate_model"],
-    )
+    return LinkModel(snr=float(ln["snr"]), blocklength=float(net["blocklength"]),
+                     error_prob=float(ln["decoding_error"]), theta=float(ln["theta"]),
+                     fading=net["fading"], nakagami_m=float(net["nakagami_m"]),
+                     rate_model=net["rate_model"])
 
 
 def network_model(sc: Scenario, ks: int | None = None) -> NetworkModel:

@@ -406,7 +406,7 @@ def test_validate_vector_engine_stores_the_simpy_records(tmp_path):
     assert ra["replications"] == rb["replications"] == 2
     sa, sb = _stored(a), _stored(b)
     assert sa.keys() == sb.keys()
-    from cosim.montecarlo.worker import unpack_arrays
+    from cosim.montecarlo.codec import unpack_arrays
 
     for key in sa:
         _same(sa[key]["record"], sb[key]["record"])

@@ -79,10 +79,10 @@ def _queue(ls: LinkSpec, t_end: float):
     if ls.ideal:
         return _IdealQueue()
     if ls.service == "fading":
-        seeds = {"fading_seed": ls.fading_seed, "error_seed": ls.error_seed}
         frames = FrameService(ls.snr, ls.blocklength, ls.error_prob, fading=ls.fading,
-                              nakagami_m=ls.nakagami_m, rate_model=ls.rate_model, **seeds)
-        return FrameQueue(frames, ls.bandwidth, ls.deadline, t_end=t_end, **seeds)
+                              nakagami_m=ls.nakagami_m, rate_model=ls.rate_model,
+                              fading_seed=ls.fading_seed, error_seed=ls.error_seed)
+        return FrameQueue(frames, ls.bandwidth, ls.deadline, t_end=t_end)
     return ServerQueue(ls.service, mu=ls.mu, rate=ls.rate, seed=ls.service_seed,
                        deadline=ls.deadline, t_end=t_end)
 

@@ -48,13 +48,13 @@ from typing import Any
 import numpy as np
 from scipy.special import logsumexp
 
+from cosim.montecarlo.codec import unpack_arrays
 from cosim.montecarlo.stats import (
     bootstrap_ci,
     make_verdict,
     proportion,
     quantile_ci,
 )
-from cosim.montecarlo.worker import unpack_arrays
 
 LINKS = ("uplink", "downlink")
 EPS_BOUND = {"uplink": "eps_u", "downlink": "eps_d"}

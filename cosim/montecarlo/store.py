@@ -13,7 +13,7 @@ Tables:
 * ``replication(hash, point, rep, seed, status, attempts, record, arrays,
   error, cosim_version, wall_seconds)``, primary key (hash, point, rep):
   ``status`` "ok" or "failed"; ``record`` JSON; ``arrays`` a zlib blob
-  (:func:`cosim.montecarlo.worker.pack_arrays`).
+  (:func:`cosim.montecarlo.codec.pack_arrays`).
 
 Every batch is written in one transaction as it completes (WAL journal), so
 a killed sweep keeps what it finished and loses nothing else; an "ok" row is

@@ -28,18 +28,17 @@ process exits on the first attempt); POINT or REP may be ``*``.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import time
 import traceback
-import zlib
 from typing import Any
 
 import numpy as np
 
 from cosim import __version__
 from cosim.engine import RunResult, run
+from cosim.montecarlo.codec import pack_arrays
 from cosim.montecarlo.model import SETTLE_FRACTION, SLACK_TOL
 from cosim.scenario import Scenario, from_json
 from cosim.spec import LoopSpec, loop_spec
@@ -77,22 +76,6 @@ def _inject(spec: list[tuple[int | None, int | None, str]], point: int, rep: int
                     os._exit(17)
                 raise InjectedFailure(f"injected failure at point {point} rep {rep} "
                                       f"attempt {attempt} ({FAIL_ENV})")
-
-
-def pack_arrays(arrays: dict[str, Any]) -> bytes:
-    """zlib-compressed JSON of a dict of float lists (NaN as null)."""
-    clean = {k: [None if (v is None or not math.isfinite(v)) else v for v in vals]
-             for k, vals in arrays.items()}
-    return zlib.compress(json.dumps(clean, separators=(",", ":")).encode(), 6)
-
-
-def unpack_arrays(blob: bytes | None) -> dict[str, np.ndarray]:
-    """Inverse of :func:`pack_arrays` (null becomes NaN)."""
-    if not blob:
-        return {}
-    raw = json.loads(zlib.decompress(blob).decode())
-    return {k: np.array([math.nan if v is None else v for v in vals], dtype=float)
-            for k, vals in raw.items()}
 
 
 def _none_if_nan(x: float) -> float | None:

@@ -13,20 +13,22 @@ def as_float(x, name: str) -> np.ndarray:
         raise ValueError(f"{name} must be numeric, got {x!r}") from exc
 
 
+def _finite_at_least(x, name: str, low: float, message: str) -> np.ndarray:
+    """``x`` as a float array, every entry finite and >= ``low``; else ValueError(message)."""
+    a = as_float(x, name)
+    if np.any(~np.isfinite(a)) or np.any(a < low):
+        raise ValueError(message)
+    return a
+
+
 def check_snr(snr) -> np.ndarray:
     """Linear SNR, finite and >= 0."""
-    a = as_float(snr, "snr")
-    if np.any(~np.isfinite(a)) or np.any(a < 0):
-        raise ValueError("snr must be a finite linear SNR >= 0")
-    return a
+    return _finite_at_least(snr, "snr", 0.0, "snr must be a finite linear SNR >= 0")
 
 
 def check_blocklength(n) -> np.ndarray:
     """Blocklength in channel uses, >= 1."""
-    a = as_float(n, "blocklength")
-    if np.any(~np.isfinite(a)) or np.any(a < 1):
-        raise ValueError("blocklength must be >= 1 channel use")
-    return a
+    return _finite_at_least(n, "blocklength", 1.0, "blocklength must be >= 1 channel use")
 
 
 def check_probability(p, name: str) -> np.ndarray:
@@ -39,10 +41,7 @@ def check_probability(p, name: str) -> np.ndarray:
 
 def check_bandwidth(w) -> np.ndarray:
     """Bandwidth in Hz, finite and >= 0."""
-    a = as_float(w, "bandwidth")
-    if np.any(~np.isfinite(a)) or np.any(a < 0):
-        raise ValueError("bandwidth must be a finite bandwidth >= 0 Hz")
-    return a
+    return _finite_at_least(w, "bandwidth", 0.0, "bandwidth must be a finite bandwidth >= 0 Hz")
 
 
 def check_nonzero_theta(theta) -> np.ndarray:
