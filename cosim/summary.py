@@ -88,3 +88,64 @@ def settling_time(times: Sequence[float], positions: Sequence[float],
         return float(times[0])
     k = int(outside[-1]) + 1
     return float(times[k]) if k < len(times) else math.nan
+
+
+JITTER_WINDOW = 5.0
+"""s: :func:`jitter_rms` is taken over the last JITTER_WINDOW seconds of a run."""
+
+
+def _signed_error(positions: Sequence[float] | np.ndarray, target: float) -> np.ndarray:
+    """Position error [m] signed so that the initial error is >= 0 (overshoot is < 0)."""
+    x = np.asarray(positions, dtype=float) - target
+    return -x if x.size and x[0] < 0 else x
+
+
+def overshoot(positions: Sequence[float] | np.ndarray, target: float = 0.0) -> float:
+    """How far [m] the position goes past ``target`` [m], away from its start (0 if never)."""
+    e = _signed_error(positions, target)
+    return float(max(0.0, -np.min(e))) if e.size else math.nan
+
+
+def time_to_fraction(times: Sequence[float], positions: Sequence[float] | np.ndarray,
+                     fraction: float = 0.5, target: float = 0.0) -> float:
+    """First time [s] at which the error to ``target`` is below ``fraction`` of the initial one.
+
+    With x0 = 100 m, target 0 and fraction 1/2: the first time the position is below
+    50 m. NaN if it never gets there.
+    """
+    e = _signed_error(positions, target)
+    if e.size == 0:
+        return math.nan
+    i = np.flatnonzero(e < fraction * e[0])
+    return float(times[int(i[0])]) if i.size else math.nan
+
+
+def jitter_rms(times: Sequence[float], positions: Sequence[float] | np.ndarray,
+               window: float = JITTER_WINDOW, target: float = 0.0) -> float:
+    """RMS error [m] of the position around ``target`` over the last ``window`` s.
+
+    ``times`` [s] uniformly spaced; the last round(window / dt) + 1 samples (the
+    whole run if it is shorter).
+    """
+    x = np.asarray(positions, dtype=float) - target
+    if x.size == 0:
+        return math.nan
+    dt = float(times[1]) - float(times[0]) if x.size > 1 else math.inf
+    n = max(1, min(x.size, int(round(window / dt)) + 1)) if math.isfinite(dt) else 1
+    tail = x[-n:]
+    return float(np.sqrt(np.mean(tail**2)))
+
+
+def trajectory_metrics(times: Sequence[float], positions: Sequence[float] | np.ndarray,
+                       target: float = 0.0, window: float = JITTER_WINDOW) -> dict[str, float]:
+    """What a position trajectory shows besides its settling time (``times`` in s, positions in m).
+
+    ``overshoot`` [m] (:func:`overshoot`), ``time_to_half`` [s] (first time the error
+    is below half the initial one, :func:`time_to_fraction`; NaN if never) and
+    ``jitter_rms`` [m] (RMS error over the last ``window`` s, :func:`jitter_rms`).
+    """
+    return {
+        "overshoot": overshoot(positions, target),
+        "time_to_half": time_to_fraction(times, positions, 0.5, target),
+        "jitter_rms": jitter_rms(times, positions, window, target),
+    }

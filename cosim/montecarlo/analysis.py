@@ -252,11 +252,17 @@ def _bands(arrs: list[dict[str, np.ndarray]], dt: float) -> dict[str, np.ndarray
     if not traj:
         return None
     m = min(t.size for t in traj)
-    x = np.vstack([t[:m] for t in traj])
+    return bands(np.vstack([t[:m] for t in traj]), dt)
+
+
+def bands(x: np.ndarray, dt: float) -> dict[str, Any]:
+    """Median and 10-90 % band over replications of positions ``x`` [m], (replications,
+    plant steps) with step ``dt`` [s]: ``t`` [s], ``q10``, ``q50``, ``q90``, ``n`` and the
+    same quantiles of |x| under ``abs``."""
     q10, q50, q90 = np.quantile(x, [0.1, 0.5, 0.9], axis=0)
     a10, a50, a90 = np.quantile(np.abs(x), [0.1, 0.5, 0.9], axis=0)
-    return {"t": np.arange(m) * dt, "q10": q10, "q50": q50, "q90": q90, "n": x.shape[0],
-            "abs": {"q10": a10, "q50": a50, "q90": a90}}
+    return {"t": np.arange(x.shape[1]) * dt, "q10": q10, "q50": q50, "q90": q90,
+            "n": x.shape[0], "abs": {"q10": a10, "q50": a50, "q90": a90}}
 
 
 def _predicted(model: dict[str, Any]) -> dict[str, Any]:

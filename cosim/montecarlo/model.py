@@ -25,7 +25,6 @@ import numpy as np
 
 from cosim.budget import design_allocation, network_model
 from cosim.scenario import Scenario
-from cosim.summary import SETTLING_FRACTION
 from cosim.theory import uplink_departure_rate
 
 #: predicted violation levels at which Pr{D > d} is checked (besides D_max/2 and D_max)
@@ -35,8 +34,6 @@ GRID_SPAN = 3.0
 #: departure blocks: tau = BLOCK_PERIODS T_s, shortened so a replication has >= MIN_BLOCKS
 BLOCK_PERIODS = 10
 MIN_BLOCKS = 4
-#: share of |x0 position| defining the settling band
-SETTLE_FRACTION = SETTLING_FRACTION  # the same settling rule as cosim run and replay
 #: a P1 slack at or below this [J] counts as "the inequality held"
 SLACK_TOL = 1e-9
 

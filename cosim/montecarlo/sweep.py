@@ -10,7 +10,12 @@ Seeds: replication ``r`` of point ``i`` runs with root seed
 :func:`replication_seed` ``(run.seed, i, r)``, from
 ``numpy.random.SeedSequence(run.seed, spawn_key=(i, r))``, so results depend
 neither on the executor, the number of workers, the batching nor the order
-of completion.
+of completion. With ``seeding = "common"`` (used by ``tools/reproduce_paper.py``)
+replication ``r`` of every point runs with root seed ``run.seed + r`` instead
+(:func:`common_seed`): common random numbers across the points, so that
+differences between points are not seed noise. A store refuses to mix the two:
+a stored replication whose seed is not the one the sweep would use raises
+ValueError.
 
 Engines: ``engine = "vector"`` runs the replications of open-loop scenarios on
 the vectorised engine (:func:`cosim.montecarlo.worker.run_replication_vector`),
@@ -54,6 +59,16 @@ def replication_seed(root: int, point: int, rep: int) -> int:
     return int(ss.generate_state(1, np.uint64)[0] >> np.uint64(1))
 
 
+def common_seed(root: int, point: int, rep: int) -> int:
+    """The root seed of replication ``rep`` of any point with common random numbers."""
+    return int(root) + int(rep)
+
+
+#: seeding name -> seed of (run.seed, point, rep)
+SEEDINGS: dict[str, Callable[[int, int, int], int]] = {
+    "spawn": replication_seed, "common": common_seed}
+
+
 def auto_batch_size(n_tasks: int, workers: int) -> int:
     """Replications per batch: about eight batches per worker (so that the last
     batches balance the load), at most MAX_BATCH."""
@@ -91,6 +106,7 @@ def validate(
     progress: bool | None = None,
     on_batch: Callable[[int], None] | None = None,
     engine: str = "simpy",
+    seeding: str = "spawn",
 ) -> dict[str, Any]:
     """Run (or resume) the validation of ``sc`` with ``reps`` replications per point.
 
@@ -103,12 +119,16 @@ def validate(
     ``overrides``, ``replications``, ``failed``, ``predicted``, ``measured``,
     ``verdicts``) and ``engine``. ``on_batch(n_stored)`` is called after each stored
     batch. ``engine``: ``"simpy"`` or ``"vector"`` (open-loop points only; ValueError
-    naming ``run.mode`` otherwise).
+    naming ``run.mode`` otherwise). ``seeding``: ``"spawn"`` (:func:`replication_seed`)
+    or ``"common"`` (:func:`common_seed`), see the module docstring.
     """
     if reps < 1:
         raise ValueError("reps must be >= 1")
     if engine not in ("simpy", "vector"):
         raise ValueError(f"engine must be 'simpy' or 'vector', got {engine!r}")
+    if seeding not in SEEDINGS:
+        raise ValueError(f"seeding must be one of {', '.join(SEEDINGS)}, got {seeding!r}")
+    seed_of = SEEDINGS[seeding]
     w0 = time.perf_counter()
     fail_text = os.environ.get(FAIL_ENV, "")
     parse_fail_spec(fail_text)  # refuse a malformed hook before anything runs
@@ -127,6 +147,7 @@ def validate(
         models = [stored[i] if i in stored else json.loads(json.dumps(clean(point_model(psc))))
                   for i, (_ov, psc) in enumerate(points)]
         status = st.statuses(digest)
+        _check_seeds(st, digest, len(points), root, seed_of)
         todo: dict[int, list[int]] = {}
         reused = 0
         for i in range(len(points)):
@@ -155,7 +176,7 @@ def validate(
                 for i, rs in todo.items():
                     for k in range(0, len(rs), size):
                         payloads.append(_payload(points[i][1], models[i], i, [
-                            (r, replication_seed(root, i, r), 1) for r in rs[k:k + size]],
+                            (r, seed_of(root, i, r), 1) for r in rs[k:k + size]],
                             fail_text, engine))
                 _drive(ex, payloads, st, digest, counts, bar, reused, on_batch)
             except BaseException:
@@ -193,6 +214,18 @@ def validate(
         "wall_startup_seconds": t_start,
         "points": out_points,
     }
+
+
+def _check_seeds(st: Store, digest: str, n_points: int, root: int,
+                 seed_of: Callable[[int, int, int], int]) -> None:
+    """ValueError if a stored ok replication of ``digest`` ran with another seed."""
+    for i in range(n_points):
+        for rec, _ in st.records(digest, i, with_arrays=False):
+            want = seed_of(root, i, int(rec["rep"]))
+            if int(rec["seed"]) != want:
+                raise ValueError(
+                    f"{st.path}: replication {rec['rep']} of point {i} is stored with seed "
+                    f"{rec['seed']}, this sweep's seeding gives {want}; use another store")
 
 
 def _payload(psc: Scenario, model: dict[str, Any], point: int, tasks: list[tuple[int, int, int]],

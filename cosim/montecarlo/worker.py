@@ -38,9 +38,9 @@ from typing import Any
 import numpy as np
 
 from cosim import __version__
-from cosim.montecarlo.model import SETTLE_FRACTION, SLACK_TOL
+from cosim.montecarlo.model import SLACK_TOL
 from cosim.scenario import Scenario, from_json
-from cosim.summary import settling_time
+from cosim.summary import SETTLING_FRACTION, settling_time, trajectory_metrics
 
 FAIL_ENV = "COSIM_FAIL_REPS"
 
@@ -294,11 +294,13 @@ def _reduce(sc: Scenario, model: dict[str, Any], point: int, rep: int, seed: int
     control = {
         "J": cost,
         "settling_time": _none_if_nan(settling_time(np.arange(pos.size) * model["dt"], pos,
-                                                    SETTLE_FRACTION)),
+                                                    SETTLING_FRACTION)),
         "final_error": float(abs(pos[-1])),
         "final_state": [float(v) for v in traj[-1]],
         "p1_status": p1_status,
     }
+    control.update({k: _none_if_nan(v) for k, v in
+                    trajectory_metrics(np.arange(pos.size) * model["dt"], pos).items()})
     arrays["position"] = [float(v) for v in pos]
     arrays["lyapunov_drift"] = drift
     arrays["held"] = held_flags

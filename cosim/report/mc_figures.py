@@ -13,6 +13,9 @@
 * :func:`trajectory_figure`: Fig. 3-style bands: median and 10-90 % spread of
   the position over replications, one colour per sweep value (linear, and
   |position| on a log axis to show the approach to 0).
+* :func:`seed_panel_figure`: a Fig. 3 panel as ``tools/reproduce_paper.py``
+  draws it: the same bands, a zoom on the target after settling, and the
+  jitter of every seed per sweep value beside the uplink sample drop rate.
 
 Units on the axes: delays and cycle times in ms, time in s, position in m.
 """
@@ -301,6 +304,15 @@ def sweep_figure(points: list[dict[str, Any]], models: list[dict[str, Any]],
     return _png(fig)
 
 
+def draw_band(ax: Any, t: np.ndarray, band: dict[str, Any], colour: Any,
+              label: str | None = None, alpha: float = 0.2, lw: float = 1.6,
+              ls: str = "-") -> None:
+    """The 10-90 % band (``band["q10"]`` to ``band["q90"]``, shaded) and the median
+    ``band["q50"]`` (line) against ``t``."""
+    ax.fill_between(t, band["q10"], band["q90"], color=colour, alpha=alpha, lw=0)
+    ax.plot(t, band["q50"], color=colour, lw=lw, ls=ls, label=label)
+
+
 def trajectory_figure(points: list[dict[str, Any]], parameter: str | None,
                       label: str | None) -> bytes:
     """Median and 10-90 % band of the position over replications, per point (PNG)."""
@@ -315,9 +327,8 @@ def trajectory_figure(points: list[dict[str, Any]], parameter: str | None,
         c = cmap(0.9 * i / max(1, len(points) - 1)) if many else cmap(i)
         name = f"{label or parameter} = {_fmt_x(v)}" if parameter else "position"
         for ax, tr in ((axes[0], band), (axes[1], band["abs"])):
-            ax.fill_between(band["t"], tr["q10"], tr["q90"], color=c, alpha=0.2, lw=0)
-            ax.plot(band["t"], tr["q50"], color=c, lw=1.6,
-                    label=f"{name} (n = {band['n']})" if ax is axes[0] else None)
+            draw_band(ax, band["t"], tr, c,
+                      label=f"{name} (n = {band['n']})" if ax is axes[0] else None)
     axes[0].axhline(0, color="#444", lw=0.8)
     axes[0].set_ylabel("position (m)")
     axes[0].set_title("AGV position: median and 10-90 % band over replications", fontsize=10)
@@ -328,4 +339,73 @@ def trajectory_figure(points: list[dict[str, Any]], parameter: str | None,
     for ax in axes:
         ax.set_xlabel("time (s)")
         ax.grid(True, alpha=0.3)
+    return _png(fig)
+
+
+def seed_panel_figure(values: list[dict[str, Any]], *, duration: float, settle_band: float,
+                      jitter_window: float, value_axis: str, legend_title: str,
+                      title: str) -> bytes:
+    """A Fig. 3 panel (PNG): positions, a zoom on the target 0 m, jitter per value.
+
+    ``values``, per sweep value: ``band`` (:func:`cosim.montecarlo.analysis.bands`),
+    ``label`` (legend), ``tick`` (axis tick), ``settling_time`` [s] (median; inf if
+    not settled), ``jitter`` (RMS position [m] of each seed), ``jitter_median`` [m]
+    and ``drop_rate`` (uplink sample drop rate, 0-1). ``duration`` [s] of the runs,
+    ``settle_band`` [m] (dotted line), ``jitter_window`` [s] (axis label).
+    """
+    fig, (ax, az, aj) = plt.subplots(1, 3, figsize=(16, 4.8), dpi=DPI,
+                                     gridspec_kw={"width_ratios": [1.0, 1.15, 0.75]})
+    cmap = plt.get_cmap("tab10")
+    finite = [v["settling_time"] for v in values if math.isfinite(v["settling_time"])]
+    # the zoom starts once every value has settled (or at half the run)
+    t_zoom = min(duration / 2, max(finite) + 1.0) if finite else duration / 2
+    t_ylim = min(t_zoom + 2.0, duration * 0.75)  # y range from the jitter, not the tail
+    styles = ["-", "--", "-.", ":"]
+    zoom_max = 0.0
+    for k, v in enumerate(values):
+        c = cmap(k % 10)
+        b = v["band"]
+        for a in (ax, az):
+            draw_band(a, b["t"], b, c, label=v["label"], alpha=0.15, lw=1.4,
+                      ls=styles[k % len(styles)])
+        sel = b["t"] >= t_ylim
+        if sel.any():
+            zoom_max = max(zoom_max, float(np.max(np.abs(np.concatenate(
+                [b["q10"][sel], b["q90"][sel]])))))
+    for a in (ax, az):
+        a.axhline(0.0, color="k", lw=0.7, ls="--")
+        a.set_xlabel("time t (s)")
+        a.grid(alpha=0.3)
+    ax.axhline(settle_band, color="grey", lw=0.8, ls=":")
+    ax.set_ylabel("position (m)")
+    ax.set_xlim(0, duration)
+    ax.set_title(f"position trajectory (target 0 m; dotted: {settle_band:g} m settling band)",
+                 fontsize=9)
+    ax.legend(title=legend_title, fontsize=7.5, title_fontsize=8, loc="upper right",
+              framealpha=0.9)
+    az.set_xlim(t_zoom, duration)
+    ylim = 1.3 * zoom_max if zoom_max > 0 else 1.0
+    az.set_ylim(-ylim, ylim)
+    az.set_ylabel("position (m), zoomed")
+    az.set_title(f"zoom on the target 0 m from t = {t_zoom:.1f} s: jitter and overshoot "
+                 "(band: 10-90 % over seeds)", fontsize=9)
+    # per value: jitter of each seed (dots), its median (bar) and the sample drop rate
+    xs = np.arange(len(values))
+    for k, v in enumerate(values):
+        c = cmap(k % 10)
+        aj.bar(k, v["jitter_median"], color=c, alpha=0.55, width=0.6)
+        aj.plot([k] * len(v["jitter"]), v["jitter"], "o", color=c, ms=3.5, mec="k", mew=0.4)
+    aj.set_xticks(xs, [v["tick"] for v in values], rotation=45 if len(xs) > 5 else 0,
+                  fontsize=8)
+    aj.set_xlabel(value_axis)
+    aj.set_ylabel(f"RMS position over the last {jitter_window:g} s (m)")
+    aj.set_title("jitter per value (bar: median, dots: seeds)\nline: uplink sample drop rate",
+                 fontsize=9)
+    aj.grid(axis="y", alpha=0.3)
+    ad = aj.twinx()
+    ad.plot(xs, [100 * v["drop_rate"] for v in values], "k.-", lw=1, ms=5)
+    ad.set_ylabel("sample drop rate (%)")
+    ad.set_ylim(0, 100)
+    fig.suptitle(title, fontsize=9.5)
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
     return _png(fig)
