@@ -17,7 +17,7 @@ import pytest
 
 from cosim import scenario
 from cosim.montecarlo.sweep import validate
-from cosim.montecarlo.worker import unpack_arrays
+from cosim.montecarlo.codec import unpack_arrays
 from cosim.summary import (
     JITTER_WINDOW,
     jitter_rms,

@@ -25,7 +25,7 @@ import numpy as np
 
 from cosim.budget import bounds_report
 from cosim.montecarlo.analysis import bands
-from cosim.montecarlo.worker import unpack_arrays
+from cosim.montecarlo.codec import unpack_arrays
 from cosim.scenario import Scenario
 from cosim.summary import quantile
 
