@@ -17,7 +17,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy import stats
 
-from cosim.network.link import FrameLink, Packet, ServerLink, make_link
+from cosim.network.link import FrameLink, make_link
+from cosim.network.packet import Packet
+from cosim.network.server import ServerLink
 from cosim.network.service import BIT_TOL, FrameService
 
 # -- helpers ---------------------------------------------------------------------------------------

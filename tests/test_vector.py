@@ -25,13 +25,15 @@ from cosim.network import lindley
 from cosim.network.lindley import (
     FrameBits,
     FrameQueue,
-    ServerQueue,
     clamp_scan,
     drop_frames,
     first_frames,
     last_boundary,
 )
-from cosim.network.link import FrameLink, Packet, ServerLink
+from cosim.network.link import FrameLink
+from cosim.network.packet import Packet
+from cosim.network.server import ServerLink
+from cosim.network.server_queue import ServerQueue
 from cosim.network.service import FrameService
 from cosim.spec import loop_spec
 

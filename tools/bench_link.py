@@ -24,7 +24,8 @@ import time
 import numpy as np
 import simpy
 
-from cosim.network.link import FrameLink, Packet
+from cosim.network.link import FrameLink
+from cosim.network.packet import Packet
 from cosim.network.service import FrameService
 
 N, SNR, ERR, BITS = 200, 20.0, 1e-3, 1000

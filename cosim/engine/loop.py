@@ -22,7 +22,8 @@ from cosim import events
 from cosim.control.controller import ControllerPort, EdgeController
 from cosim.engine.result import LINKS, ClosedRounds, LinkCounts, RunResult
 from cosim.network.ideal import IdealLink
-from cosim.network.link import Packet, make_link
+from cosim.network.link import make_link
+from cosim.network.packet import Packet
 from cosim.round import Round
 from cosim.spec import LinkSpec, LoopSpec
 

@@ -45,7 +45,8 @@ import numpy as np
 
 from cosim.engine.arrivals import chunks, resume_times
 from cosim.engine.result import LINKS, ClosedRounds, LinkCounts, RunResult
-from cosim.network.lindley import FrameQueue, ServerQueue
+from cosim.network.lindley import FrameQueue
+from cosim.network.server_queue import ServerQueue
 from cosim.network.service import FrameService
 from cosim.spec import LinkSpec, LoopSpec
 

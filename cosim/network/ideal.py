@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from cosim.network.link import OnDepart, Packet
+from cosim.network.packet import OnDepart, Packet
 
 
 class IdealLink:

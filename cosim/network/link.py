@@ -1,4 +1,4 @@
-"""One link: a FIFO bit queue served frame by frame (SimPy), and verification servers.
+"""The frame link: a FIFO bit queue served frame by frame (SimPy), and ``make_link``.
 
 Units: time in s, data in bit, bandwidth in Hz, deadlines in s.
 
@@ -18,223 +18,28 @@ over cumulative frame bits (:meth:`FrameService.finish_frame`); drops are
 ordered by deadline in a heap, each packet's drop time fixed arithmetically
 from the frame grid when it is put (and recomputed if the bandwidth changes).
 
-All link events are scheduled with priority ``URGENT`` by default, so at one
-instant deliveries and drops come before ordinary timeouts (DESIGN.md section
-3, "Events at one instant"); at an instant, deliveries come before drops.
-``on_depart(packet, t_depart, dropped)`` is called with ``env.now ==
-t_depart`` after the link's state is updated, so it may call :meth:`put`,
-:meth:`set_bandwidth` or :meth:`set_deadline` on any link.
+Events and the ``on_depart`` callback follow the rules shared by every link
+(:mod:`cosim.network.packet`). :func:`make_link` builds a scenario link's
+:class:`FrameLink` or verification :class:`~cosim.network.server.ServerLink`.
 """
 
 from __future__ import annotations
 
 import math
-from collections import deque
-from collections.abc import Callable
 from heapq import heappop, heappush
-from typing import Any
 
 import numpy as np
 import simpy
-from simpy.events import URGENT, Event
+from simpy.events import URGENT
 
-from cosim.network.service import (
-    BIT_TOL,
-    DEFAULT_BLOCK,
-    NEVER,
-    FrameService,
-    check_deadline,
-    server_stream,
-)
+from cosim.network.counter import DEFAULT_BLOCK
+from cosim.network.packet import INF, Link, OnDepart, Packet, check_bandwidth
+from cosim.network.server import ServerLink
+from cosim.network.service import BIT_TOL, NEVER, FrameService
 
-INF = math.inf
 SERVICES = ("fading", "exponential", "deterministic")
 
-__all__ = ["Packet", "Link", "FrameLink", "ServerLink", "make_link", "SERVICES"]
-
-
-class Packet:
-    """One packet. The caller sets ``bits`` (> 0) and ``meta``; :meth:`Link.put` sets the rest.
-
-    ``seq``: per-link counter from 0; ``t_enqueue``, ``t_depart``: s;
-    ``deadline``: absolute time (s) by which it must be delivered (inf = none);
-    ``dropped``: set when it leaves. ``meta`` is opaque (round, sensor, ...).
-    """
-
-    __slots__ = ("bits", "meta", "seq", "t_enqueue", "deadline", "t_depart", "dropped",
-                 "_ka", "_td", "_gone")
-
-    def __init__(self, bits: float, meta: Any = None) -> None:
-        if not bits > 0:
-            raise ValueError(f"packet bits must be > 0, got {bits!r}")
-        self.bits = bits
-        self.meta = meta
-        self.seq = -1
-        self.t_enqueue = math.nan
-        self.deadline = INF
-        self.t_depart = math.nan
-        self.dropped = False
-        self._ka = 0  # FrameLink: first frame at whose start the packet is queued
-        self._td = INF  # FrameLink: drop time under the current frame grid
-        self._gone = False
-
-    @property
-    def delay(self) -> float:
-        """``t_depart - t_enqueue`` [s] (nan while queued)."""
-        return self.t_depart - self.t_enqueue
-
-    def __repr__(self) -> str:
-        return (f"Packet(seq={self.seq}, bits={self.bits}, t_enqueue={self.t_enqueue}, "
-                f"deadline={self.deadline}, t_depart={self.t_depart}, dropped={self.dropped}, "
-                f"meta={self.meta!r})")
-
-
-OnDepart = Callable[[Packet, float, bool], Any]
-
-
-class Link:
-    """Common part of a link: counters, deadlines, the callback and one pending wake-up.
-
-    Subclasses implement ``_enqueue(packet, now)``, ``_advance(now)`` and
-    :meth:`set_bandwidth`. Relative deadlines (s) are ``>= 0`` or inf (none),
-    the domain of every link of both engines
-    (:func:`~cosim.network.service.check_deadline`); ``0`` makes every packet
-    miss. Negative or NaN: ValueError.
-    """
-
-    def __init__(
-        self,
-        env: simpy.Environment,
-        name: str,
-        *,
-        bandwidth: float | None,
-        deadline: float = INF,
-        on_depart: OnDepart | None = None,
-        priority: int = URGENT,
-    ) -> None:
-        self.env = env
-        self.name = name
-        self.on_depart = on_depart
-        self.bandwidth = bandwidth
-        self._rel_deadline = check_deadline(deadline)
-        self._priority = priority
-        self._seq = 0
-        self.arrived = 0
-        self.delivered = 0
-        self.dropped = 0
-        self.arrived_bits = 0.0
-        self.delivered_bits = 0.0
-        self.dropped_bits = 0.0
-        self._q: deque[Packet] = deque()
-        self._timer: Event | None = None
-        self._timer_at = INF
-
-    # -- public API ------------------------------------------------------------------------
-
-    @property
-    def deadline(self) -> float:
-        """Relative deadline [s] given to packets put from now on (inf = none)."""
-        return self._rel_deadline
-
-    def set_deadline(self, deadline: float) -> None:
-        """Relative deadline [s] for packets put from now on: ``deadline = t_enqueue + D``."""
-        self._rel_deadline = check_deadline(deadline)
-
-    def set_bandwidth(self, bandwidth: float) -> None:  # pragma: no cover - abstract
-        raise NotImplementedError
-
-    def put(self, packet: Packet) -> Packet:
-        """Enqueue ``packet`` now (its arrival): sets seq, t_enqueue and deadline; returns it."""
-        now = self.env.now
-        packet.seq = self._seq
-        self._seq += 1
-        packet.t_enqueue = now
-        packet.deadline = now + self._rel_deadline
-        self.arrived += 1
-        self.arrived_bits += packet.bits
-        self._enqueue(packet, now)
-        return packet
-
-    def queued(self) -> list[Packet]:
-        """Packets still queued (FIFO order), e.g. to report them at the end of a run."""
-        return [p for p in self._q if not p._gone]
-
-    @property
-    def queued_packets(self) -> int:
-        """Number of packets still queued."""
-        return self.arrived - self.delivered - self.dropped
-
-    @property
-    def queued_bits(self) -> float:
-        """Bits of the packets still queued (whole packets, served part included)."""
-        return float(sum(p.bits for p in self._q if not p._gone))
-
-    def stats(self) -> dict[str, float]:
-        """Counters: arrived / delivered / dropped / queued, in packets and in bits."""
-        return {
-            "arrived": self.arrived,
-            "delivered": self.delivered,
-            "dropped": self.dropped,
-            "queued_packets": self.queued_packets,
-            "arrived_bits": self.arrived_bits,
-            "delivered_bits": self.delivered_bits,
-            "dropped_bits": self.dropped_bits,
-            "queued_bits": self.queued_bits,
-        }
-
-    def __repr__(self) -> str:
-        return (f"{type(self).__name__}({self.name!r}, arrived={self.arrived}, "
-                f"delivered={self.delivered}, dropped={self.dropped})")
-
-    # -- machinery ---------------------------------------------------------------------------
-
-    def _enqueue(self, packet: Packet, now: float) -> None:  # pragma: no cover - abstract
-        raise NotImplementedError
-
-    def _advance(self, now: float) -> None:  # pragma: no cover - abstract
-        raise NotImplementedError
-
-    def _finish(self, p: Packet, t: float, dropped: bool) -> None:
-        """Record that ``p`` left at ``t`` (== env.now) and call ``on_depart``."""
-        p.t_depart = t
-        p.dropped = dropped
-        p._gone = True
-        if dropped:
-            self.dropped += 1
-            self.dropped_bits += p.bits
-        else:
-            self.delivered += 1
-            self.delivered_bits += p.bits
-        cb = self.on_depart
-        if cb is not None:
-            cb(p, t, dropped)
-
-    def _wake_at(self, t: float) -> None:
-        """Make sure ``_advance`` runs at exactly ``t`` (unless a wake-up is due earlier)."""
-        if t >= self._timer_at:
-            return
-        env = self.env
-        now = env.now
-        delay = t - now
-        if now + delay != t:  # SimPy stores now + delay: make it exactly t
-            while now + delay < t:
-                delay = math.nextafter(delay, INF)
-            while now + delay > t:
-                delay = math.nextafter(delay, -INF)
-        ev = Event(env)
-        ev._ok = True
-        ev._value = None
-        ev.callbacks.append(self._on_wake)
-        env.schedule(ev, self._priority, delay)
-        self._timer = ev
-        self._timer_at = t
-
-    def _on_wake(self, ev: Event) -> None:
-        if ev is not self._timer:
-            return  # superseded by an earlier wake-up
-        self._timer = None
-        self._timer_at = INF
-        self._advance(self.env.now)
+__all__ = ["FrameLink", "make_link", "SERVICES"]
 
 
 class FrameLink(Link):
@@ -256,7 +61,7 @@ class FrameLink(Link):
         on_depart: OnDepart | None = None,
         priority: int = URGENT,
     ) -> None:
-        bandwidth = _check_bandwidth(bandwidth)
+        bandwidth = check_bandwidth(bandwidth)
         super().__init__(env, name, bandwidth=bandwidth, deadline=deadline,
                          on_depart=on_depart, priority=priority)
         if env.now != 0:
@@ -346,7 +151,7 @@ class FrameLink(Link):
         frame (they do not depend on W, except for ``rate_model = "paper"``,
         whose head-of-line packet is re-planned).
         """
-        bandwidth = _check_bandwidth(bandwidth)
+        bandwidth = check_bandwidth(bandwidth)
         now = self.env.now
         k_now = self.frame_at(now)
         new_epoch = k_now + 1 != self._ke
@@ -483,94 +288,6 @@ class FrameLink(Link):
         t = td if td < tx else tx
         if t < INF:
             self._wake_at(t)
-
-
-class ServerLink(Link):
-    """Single FIFO server for verification (``service = "exponential"`` or ``"deterministic"``).
-
-    ``"exponential"``: service times i.i.d. Exp(``mu``) [mu in packets/s], the
-    draw of packet ``seq`` being index ``seq`` of a :class:`CounterStream` on
-    ``seed``. ``"deterministic"``: fluid service at ``rate`` bit/s, service
-    time ``bits / rate`` (departures in a busy period are computed as its start
-    plus cumulative bits / rate). Deadline rule: when a packet reaches the head
-    of the line, it is dropped then if its deadline is earlier than its
-    completion time. ``bandwidth`` is recorded only (it does not change the
-    service).
-    """
-
-    def __init__(
-        self,
-        env: simpy.Environment,
-        name: str,
-        *,
-        kind: str,
-        mu: float | None = None,
-        rate: float | None = None,
-        seed: np.random.SeedSequence | int | None = None,
-        bandwidth: float | None = None,
-        deadline: float = INF,
-        on_depart: OnDepart | None = None,
-        priority: int = URGENT,
-        block_size: int = DEFAULT_BLOCK,
-    ) -> None:
-        super().__init__(env, name, bandwidth=bandwidth, deadline=deadline,
-                         on_depart=on_depart, priority=priority)
-        self._stream = server_stream(kind, mu, rate, seed, block_size)
-        self.kind = kind
-        self.mu = mu
-        self.rate = rate
-        self._exp = kind == "exponential"
-        self._t_evt = INF  # time of the head's departure or drop
-        self._evt_drop = False
-        self._busy_t0 = 0.0  # deterministic: start of the busy period ...
-        self._busy_bits = 0.0  # ... and bits served in it so far
-
-    def set_bandwidth(self, bandwidth: float) -> None:
-        """Record a bandwidth [Hz]; verification servers ignore it."""
-        self.bandwidth = _check_bandwidth(bandwidth)
-
-    def _enqueue(self, p: Packet, now: float) -> None:
-        self._q.append(p)
-        if len(self._q) == 1:
-            self._busy_t0 = now
-            self._busy_bits = 0.0
-            self._start_head(now)
-            self._wake_at(self._t_evt)
-
-    def _start_head(self, now: float) -> None:
-        q = self._q
-        if not q:
-            self._t_evt = INF
-            return
-        p = q[0]
-        if self._exp:
-            c = now + self._stream.value(p.seq) / self.mu
-        else:
-            c = self._busy_t0 + (self._busy_bits + p.bits) / self.rate
-        if p.deadline < c:
-            self._t_evt, self._evt_drop = now, True
-        else:
-            self._t_evt, self._evt_drop = c, False
-
-    def _advance(self, now: float) -> None:
-        q = self._q
-        while q and self._t_evt <= now:
-            t = self._t_evt
-            dropped = self._evt_drop
-            p = q.popleft()
-            if not dropped:
-                self._busy_bits += p.bits
-            self._start_head(t)
-            self._finish(p, t, dropped)
-        if q:
-            self._wake_at(self._t_evt)
-
-
-def _check_bandwidth(w: float) -> float:
-    w = float(w)
-    if not (w > 0 and math.isfinite(w)):
-        raise ValueError(f"bandwidth must be a finite bandwidth > 0 Hz, got {w!r}")
-    return w
 
 
 def make_link(

@@ -3,22 +3,10 @@
 Units: bits per frame; a frame is ``n = blocklength`` channel uses and lasts
 ``T_f = n / W`` seconds at bandwidth ``W`` Hz; ``snr`` is linear.
 
-Stream definition (the contract a second engine follows to regenerate the very
-same frames). A stream is a :class:`numpy.random.SeedSequence` ``s`` and a
-block size ``B`` (default :data:`DEFAULT_BLOCK`). Its Philox key is
-``s.generate_state(2, numpy.uint64)``. Block ``b`` holds the values of
-indices ``[b*B, (b+1)*B)`` and is drawn, in one call, by::
-
-    rng = numpy.random.Generator(numpy.random.Philox(key=key, counter=b << 128))
-    values = draw(rng, B)
-
-The block index sits in the upper 128 bits of Philox's 256-bit counter, which
-it increments from the low word as it draws, so blocks never overlap. The
-draws are: fading ``"rayleigh"``: ``rng.standard_exponential(B)`` (g ~
-Exp(1)); ``"nakagami"``: ``rng.gamma(m, 1/m, B)``; ``"awgn"``: none (g = 1);
-decoding errors: ``rng.random(B)`` (u ~ U[0, 1)); exponential service times
-(:class:`cosim.network.link.ServerLink`): ``rng.standard_exponential(B)``
-indexed by packet ``seq``.
+Frames draw their gains and decoding errors from the counter-based streams of
+:mod:`cosim.network.counter` (whose docstring defines the streams: the
+contract a second engine follows to regenerate the very same frames), frame
+``k`` being index ``k`` of each stream.
 
 Bits served by frame ``k`` (gain ``g_k``, uniform ``u_k``):
 
@@ -29,28 +17,23 @@ Bits served by frame ``k`` (gain ``g_k``, uniform ``u_k``):
   (the paper's eq. 6 times ``T_f``; fading and errors ignored), so it needs
   the bandwidth ``W``.
 
-This module is the one implementation of the contract: the SimPy link reads
+This module is the one implementation of frame bits: the SimPy link reads
 frames by range and bisection (:meth:`FrameService.finish_frame`), the vector
 queues read chosen frames (:meth:`FrameService.bits_at`), and a frame's bits
 depend only on its index, never on how it was read. See ``docs/model.md``.
-The module is one concept, that contract (its streams, the bits they give
-and the deadline domain of the links that consume them), hence its length.
 """
 
 from __future__ import annotations
 
 import math
 from bisect import bisect_left
-from collections.abc import Callable
 
 import numpy as np
 from scipy import integrate
 
+from cosim.network.counter import DEFAULT_BLOCK, BlockRuns, CounterStream, as_seed_sequence, gather
 from cosim.theory.capacity import FADINGS, RATE_MODELS
 from cosim.theory.fbl import fbl_rate, paper_rate, shannon_rate
-
-DEFAULT_BLOCK = 4096
-"""Frames (or packets) per counter block."""
 
 BIT_TOL = 1e-6
 """Bits: a packet needing at most this many more bits than a frame offers
@@ -58,21 +41,6 @@ finishes in that frame (absorbs float rounding of cumulative sums)."""
 
 NEVER = -1
 """Returned by :meth:`FrameService.finish_frame` when no frame ever serves a bit."""
-
-Draw = Callable[[np.random.Generator, int], np.ndarray]
-
-
-def as_seed_sequence(
-    seed: np.random.SeedSequence | int | None, what: str
-) -> np.random.SeedSequence:
-    """``seed`` as a SeedSequence (an int is its entropy); ValueError if None."""
-    if seed is None:
-        raise ValueError(f"{what} is required (a numpy SeedSequence or an int)")
-    if isinstance(seed, np.random.SeedSequence):
-        return seed
-    if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
-        return np.random.SeedSequence(int(seed))
-    raise ValueError(f"{what} must be a numpy SeedSequence or an int, got {seed!r}")
 
 
 def check_deadline(deadline: float) -> float:
@@ -86,130 +54,6 @@ def check_deadline(deadline: float) -> float:
     if not d >= 0:
         raise ValueError(f"deadline must be >= 0 s or inf, got {d!r}")
     return d
-
-
-class CounterStream:
-    """Values indexed by a counter k = 0, 1, ..., drawn in Philox blocks keyed by block index.
-
-    ``draw(rng, size)`` returns ``size`` float64 values; see the module
-    docstring for the exact block construction. Any set of indices can be
-    read (:meth:`at`, :meth:`values`, :meth:`value`); a value depends only on
-    its index, never on the order or grouping of the reads.
-    """
-
-    __slots__ = ("_key", "_draw", "block_size", "_cache", "_cache_max", "_bitgen", "_gen")
-
-    def __init__(
-        self,
-        seed: np.random.SeedSequence | int,
-        draw: Draw,
-        block_size: int = DEFAULT_BLOCK,
-        cache_blocks: int = 8,
-    ) -> None:
-        if int(block_size) != block_size or block_size < 1:
-            raise ValueError("block_size must be a positive integer")
-        self._key = as_seed_sequence(seed, "seed").generate_state(2, np.uint64)
-        self._key.setflags(write=False)
-        self._draw = draw
-        self.block_size = int(block_size)
-        self._cache: dict[int, np.ndarray] = {}
-        self._cache_max = max(1, int(cache_blocks))
-        # One Philox repositioned per block (cheaper than building one); same draws as generator(b).
-        self._bitgen = np.random.Philox(key=self._key)
-        self._gen = np.random.Generator(self._bitgen)
-
-    @property
-    def key(self) -> np.ndarray:
-        """The Philox key (two uint64 words, read-only) derived from the seed."""
-        return self._key
-
-    def generator(self, b: int) -> np.random.Generator:
-        """The generator of block ``b`` (fresh, positioned at the block's first draw)."""
-        return np.random.Generator(np.random.Philox(key=self._key, counter=int(b) << 128))
-
-    def block(self, b: int) -> np.ndarray:
-        """Values of indices ``[b*B, (b+1)*B)`` (read-only array, cached)."""
-        vals = self._cache.get(b)
-        if vals is None:
-            b = int(b)
-            if b < 0:
-                raise ValueError("block index must be >= 0")
-            # The state of Philox(key, counter=b << 128) before its first draw.
-            self._bitgen.state = {
-                "bit_generator": "Philox",
-                "state": {"counter": np.array([0, 0, b & 0xFFFFFFFFFFFFFFFF, b >> 64],
-                                              dtype=np.uint64), "key": self._key},
-                "buffer": np.zeros(4, dtype=np.uint64), "buffer_pos": 4,
-                "has_uint32": 0, "uinteger": 0}
-            vals = np.asarray(self._draw(self._gen, self.block_size), dtype=float)
-            vals.setflags(write=False)
-            if len(self._cache) >= self._cache_max:
-                self._cache.pop(next(iter(self._cache)))
-            self._cache[b] = vals
-        return vals
-
-    def values(self, k0: int, k1: int) -> np.ndarray:
-        """Values of indices ``[k0, k1)`` as a new float64 array."""
-        return _gather(self.block, self.block_size, k0, k1)
-
-    def value(self, k: int) -> float:
-        """Value of index ``k`` as a Python float."""
-        b, j = divmod(k, self.block_size)
-        return float(self.block(b)[j])
-
-    def at(self, indices: np.ndarray) -> np.ndarray:
-        """Values of the given indices (any order, repeats allowed) as a new float64 array.
-
-        Identical to reading them one by one with :meth:`value`; cheapest when
-        ``indices`` is non-decreasing (one slice per block touched).
-        """
-        idx = np.asarray(indices, dtype=np.int64).ravel()
-        if idx.size == 0:
-            return np.empty(0)
-        if int(idx.min()) < 0:
-            raise ValueError("indices must be >= 0")
-        if idx.size > 1 and bool((idx[1:] < idx[:-1]).any()):
-            order = np.argsort(idx, kind="stable")
-            out = np.empty(idx.size)
-            out[order] = self._at_sorted(idx[order], _BlockRuns(idx[order], self.block_size))
-            return out
-        return self._at_sorted(idx, _BlockRuns(idx, self.block_size))
-
-    def _at_sorted(self, idx: np.ndarray, runs: _BlockRuns) -> np.ndarray:
-        """Values at non-decreasing ``idx`` split into per-block ``runs``."""
-        out = np.empty(idx.size)
-        size = self.block_size
-        for b, s, e in zip(runs.blocks, runs.starts, runs.ends, strict=True):
-            out[s:e] = self.block(b)[idx[s:e] - b * size]
-        return out
-
-
-class _BlockRuns:
-    """Runs of non-decreasing indices that fall in one block: ``idx[starts[i]:ends[i]]``."""
-
-    __slots__ = ("blocks", "starts", "ends")
-
-    def __init__(self, idx: np.ndarray, size: int) -> None:
-        blk = idx // size
-        cut = np.flatnonzero(blk[1:] != blk[:-1]) + 1
-        self.starts = [0, *cut.tolist()]
-        self.ends = [*cut.tolist(), int(idx.size)]
-        self.blocks = blk[self.starts].tolist()
-
-
-def _gather(block: Callable[[int], np.ndarray], size: int, k0: int, k1: int) -> np.ndarray:
-    """Concatenate ``block(b)`` slices covering indices ``[k0, k1)``."""
-    k0, k1 = int(k0), int(k1)
-    if k0 < 0 or k1 < k0:
-        raise ValueError(f"need 0 <= k0 <= k1, got [{k0}, {k1})")
-    out = np.empty(k1 - k0)
-    pos = k0
-    while pos < k1:
-        b, j = divmod(pos, size)
-        take = min(size - j, k1 - pos)
-        out[pos - k0 : pos - k0 + take] = block(b)[j : j + take]
-        pos += take
-    return out
 
 
 class FrameService:
@@ -333,7 +177,7 @@ class FrameService:
 
     def bits(self, k0: int, k1: int, bandwidth: float | None = None) -> np.ndarray:
         """Bits served by frames ``[k0, k1)`` (float64 array; 0 for a decoding error)."""
-        return _gather(lambda b: self._block_bits(b, bandwidth), self.block_size, k0, k1)
+        return gather(lambda b: self._block_bits(b, bandwidth), self.block_size, k0, k1)
 
     def bits_at(self, frames: np.ndarray, bandwidth: float | None = None) -> np.ndarray:
         """Bits served by the given frames (any order), identical to :meth:`bits` at them.
@@ -356,7 +200,7 @@ class FrameService:
             out = np.empty(fr.size)
             out[order] = self.bits_at(fr[order], bandwidth)
             return out
-        runs = _BlockRuns(fr, self.block_size)  # the streams share the block size
+        runs = BlockRuns(fr, self.block_size)  # the streams share the block size
         if self._gain is not None:
             bits = self._n * self._rate(self.snr * self._gain._at_sorted(fr, runs))
         else:
