@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from cosim import scenario
-from cosim.montecarlo.sweep import validate
 from cosim.montecarlo.codec import unpack_arrays
+from cosim.montecarlo.sweep import validate
 from cosim.summary import (
     JITTER_WINDOW,
     jitter_rms,

@@ -6,8 +6,9 @@ It computes, for an open-loop loop spec (``run.mode = "open-loop"``), the same
 per-packet outcomes as the SimPy engine (:class:`cosim.engine.loop.Loop`):
 which packets of the uplink and of the downlink are delivered or dropped, and
 when, and from them the same :class:`~cosim.engine.result.RunResult`. The
-queues are solved by :mod:`cosim.network.lindley` (the frame-level Lindley
-recursion with deadlines as a clamp scan; see its docstring), the arrivals by
+frame queues are solved by :mod:`cosim.network.lindley` (the frame-level
+Lindley recursion with deadlines as a clamp scan; see its docstring), the
+verification servers by :mod:`cosim.network.server_queue`, the arrivals by
 :mod:`cosim.engine.arrivals`; the wiring is the loop's:
 
 * **Frames**: each link's :class:`~cosim.network.service.FrameService` is built

@@ -6,7 +6,9 @@ fixed bandwidth and a fixed relative deadline ``D`` (open-loop mode); it
 reproduces the same per-packet outcomes from the same frame bits
 (:class:`~cosim.network.service.FrameService` drawn by frame index) without a
 per-packet Python loop. The verification servers' counterpart is
-:class:`cosim.network.server_queue.ServerQueue`.
+:class:`cosim.network.server_queue.ServerQueue`. The module is one concept,
+the frame-level recursion and the frame-grid arithmetic it rests on, hence
+its length.
 
 Frame link: the algorithm
 -------------------------
