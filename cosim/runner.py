@@ -7,18 +7,24 @@ write, and a second signal while the log is being finished is ignored;
 :class:`Interrupted` carries the exit status (130 or 143). A SIGKILL-ed run
 leaves ``RUN.mcap.part``, readable up to its last flush (the loop flushes
 every second of wall time).
+
+:func:`verify_log` re-runs a logged scenario and seed and compares the two
+logs (``cosim replay --verify``).
 """
 
 from __future__ import annotations
 
+import os
 import signal
+import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from cosim import __version__
+from cosim.errors import EngineError, LogError, LogPathError, ScenarioError, UsageError
 from cosim.progress import ProgressBar
-from cosim.scenario import Scenario
+from cosim.scenario import Scenario, from_json
 
 
 class Interrupted(BaseException):
@@ -93,14 +99,6 @@ class _GuardedLog:
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._writer, name)
-
-
-class EngineError(ValueError):
-    """The chosen engine cannot run this scenario (a usage error: exit 2)."""
-
-
-class LogPathError(ValueError):
-    """The log file cannot be created (a bad ``--out``)."""
 
 
 def default_log_path(sc: Scenario, seed: int) -> Path:
@@ -207,3 +205,48 @@ def run_scenario(
         summary["log"] = str(out)
     return summary
 
+
+# --- verification by re-run ---------------------------------------------------------------
+
+
+def verify_log(path: str) -> tuple[int, str]:
+    """Re-run the logged scenario and seed and compare; (exit status, one line).
+
+    0: identical; 1: a difference, or a log from another cosim version.
+    :raises UsageError: the scenario measures compute delay (machine dependent).
+    :raises LogError: a bad log.
+    """
+    from cosim.log.accumulator import logged_value
+    from cosim.log.compare import compare_logs
+    from cosim.log.reader import LogReader
+
+    reader = LogReader(path)
+    meta = reader.metadata
+    if logged_value(meta["scenario"], "control.compute_delay", 0.0) == "measured":
+        raise UsageError(f"--verify: {path} was run with control.compute_delay = 'measured' "
+                         "(wall-clock solve times), so a re-run cannot reproduce it")
+    if meta["cosim_version"] != __version__:
+        return 1, (f"not verified: {path} was written by cosim {meta['cosim_version']}, this is "
+                   f"cosim {__version__} (a re-run only reproduces a log of the same version)")
+    try:
+        sc = from_json(reader.raw_metadata["scenario"])
+    except ScenarioError as exc:
+        raise LogError(f"{path}: the logged scenario is not valid ({exc})") from None
+    with tempfile.TemporaryDirectory(prefix="cosim-verify-") as tmp:
+        out = os.path.join(tmp, "rerun.mcap")
+        progress = Progress(float(sc["run"]["duration"]), label="re-running")
+        try:
+            run_scenario(sc, seed=meta["seed"], out=out, progress=progress,
+                         handle_signals=True)
+        except Interrupted as exc:
+            return exc.status, "not verified: interrupted"
+        finally:
+            progress.close()
+        ok, _, line = compare_logs(path, out)
+        if not ok:
+            rerun_versions = LogReader(out).metadata["versions"]
+            changed = [f"{k} {v} vs {rerun_versions.get(k)}" for k, v in
+                       meta["versions"].items() if rerun_versions.get(k) != v]
+            if changed:
+                line += f" (package versions differ: {', '.join(changed)})"
+    return (0 if ok else 1), line

@@ -21,9 +21,8 @@ from typing import Any
 
 import numpy as np
 
-
-class ScenarioError(ValueError):
-    """Bad scenario input; ``str(err)`` is one line naming the dotted key."""
+from cosim.errors import ScenarioError
+from cosim.fmt import literal as _fmt
 
 
 @dataclass(frozen=True)
@@ -153,10 +152,6 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "label": Key("str", None, "", "label of the sweep in figures", optional=True),
     },
 }
-
-
-def _fmt(v: Any) -> str:
-    return json.dumps(v) if not isinstance(v, float) else repr(v)
 
 
 def _number(key: str, v: Any, spec: Key) -> float:

@@ -286,7 +286,7 @@ def test_cmd_validate_bad_arguments(tmp_path):
     ns = argparse.Namespace(scenario=TABLE1, reps=0, executor=None, workers=None,
                             scheduler=None, store=str(tmp_path / "s.sqlite"), report=None,
                             batch_size=None, overrides=[], json=True)
-    from cosim.montecarlo.cli import cmd_validate
+    from cosim.cli.validate import cmd_validate
 
     with pytest.raises(UsageError, match="--reps"):
         cmd_validate(ns)
@@ -310,7 +310,7 @@ def test_help_texts_format():
 
 
 def test_cmd_validate_json(tmp_path, capsys):
-    from cosim.montecarlo.cli import cmd_validate
+    from cosim.cli.validate import cmd_validate
 
     ns = argparse.Namespace(scenario=FIG3A, reps=1, executor=None, workers=2, scheduler=None,
                             store=str(tmp_path / "s.sqlite"), report=None, batch_size=None,
@@ -379,8 +379,8 @@ def _same(a, b, path=""):
 
 @pytest.mark.parametrize("overrides", [OPEN_DROPS, OPEN_LOST], ids=["drops", "lost"])
 def test_vector_replication_equals_simpy(overrides):
+    from cosim.jsonsafe import clean
     from cosim.montecarlo.model import point_model
-    from cosim.montecarlo.store import clean
     from cosim.montecarlo.worker import run_replication, run_replication_vector
 
     sc = scenario.load(TABLE1, overrides)

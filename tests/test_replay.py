@@ -28,8 +28,9 @@ from mcap.writer import Writer
 
 from cosim import __version__
 from cosim.cli import UsageError, build_parser
+from cosim.cli.replay import cmd_replay
 from cosim.log import LogError, LogReader, LogWriter
-from cosim.replay import Thinned, cmd_replay
+from cosim.log.accumulator import Thinned
 
 ROOT = Path(__file__).resolve().parents[1]
 TABLE1 = str(ROOT / "scenarios" / "paper-table1.toml")

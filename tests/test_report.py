@@ -35,7 +35,7 @@ def store(tmp_path_factory):
 @pytest.fixture(scope="module")
 def fig3a_report(store, tmp_path_factory):
     """``cosim validate FIG3A --reps 2 --report DIR`` (through cmd_validate)."""
-    from cosim.montecarlo.cli import cmd_validate
+    from cosim.cli.validate import cmd_validate
 
     out = tmp_path_factory.mktemp("fig3a-report")
     ns = argparse.Namespace(scenario=FIG3A, reps=N, executor=None, workers=2, scheduler=None,
@@ -89,7 +89,7 @@ def test_validate_report_for_calibrated_fig3a(fig3a_report):
 
 
 def test_report_command_for_the_whole_store(store, fig3a_report, tmp_path):
-    from cosim.montecarlo.cli import cmd_report
+    from cosim.cli.validate import cmd_report
 
     out = tmp_path / "rep"
     assert cmd_report(argparse.Namespace(store=str(store), out=str(out), scenario=None)) == 0
@@ -126,7 +126,7 @@ def test_report_of_one_scenario_by_hash(store, fig3a_report, tmp_path):
 
 def test_report_missing_store_is_a_usage_error(tmp_path):
     from cosim.cli import UsageError
-    from cosim.montecarlo.cli import cmd_report
+    from cosim.cli.validate import cmd_report
 
     with pytest.raises(UsageError, match="no such file"):
         cmd_report(argparse.Namespace(store=str(tmp_path / "nope.sqlite"),

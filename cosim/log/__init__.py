@@ -5,6 +5,10 @@
 - :class:`LogReader`, :func:`read_metadata`, :func:`iter_messages` read them
   back (also from a truncated file); :class:`LogError` reports bad files.
 - :data:`TOPIC_SCHEMAS` is the topic -> JSON Schema table.
+- :mod:`cosim.log.accumulator` computes a run's figures from its log in one
+  streaming pass (``cosim replay``); :mod:`cosim.log.compare` compares two logs
+  message by message (``cosim replay --verify``).
+- :func:`sanitize` is :func:`cosim.jsonsafe.clean` (NaN/inf -> null, numpy -> plain).
 """
 
 from .reader import LogError, LogReader, iter_messages, read_metadata

@@ -27,6 +27,8 @@ from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
 from mcap.stream_reader import breakup_chunk
 
+from cosim.errors import LogError
+
 __all__ = ["LogError", "LogReader", "iter_messages", "read_metadata"]
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -37,13 +39,6 @@ _MESSAGE_PREFIX = struct.Struct("<HIQ")  # channel_id, sequence, log_time [ns]
 
 #: One decoded message: (topic, log time [ns], message).
 LogMessage = tuple[str, int, dict[str, Any]]
-
-
-class LogError(ValueError):
-    """The file is missing, not MCAP, corrupt, or lacks the cosim metadata.
-
-    ``str(err)`` is one line naming the file and what is wrong.
-    """
 
 
 def _one_line(path: str, what: str, exc: BaseException | None = None) -> LogError:

@@ -22,6 +22,8 @@ from typing import IO, Any
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
+from cosim.jsonsafe import clean
+
 from .schemas import TOPIC_SCHEMAS, schema_bytes, schema_name
 
 __all__ = ["LogWriter", "PART_SUFFIX", "encode_message", "package_versions", "sanitize"]
@@ -97,50 +99,8 @@ _strict_encode = _make_strict_encoder()
 _LENIENT = json.JSONEncoder(allow_nan=True, separators=(",", ":"), default=_default)
 
 
-_PLAIN = frozenset({int, str, bool, type(None)})
-
-
-def sanitize(obj: Any) -> Any:
-    """A copy of ``obj`` with NaN/+-inf replaced by ``None`` and numpy made plain.
-
-    Walks dicts, lists and tuples (tuples become lists); numpy arrays are
-    converted with ``.tolist()`` and numpy scalars with ``.item()`` first.
-    Flat containers of plain scalars are handled without recursion.
-    """
-    tp = type(obj)
-    if tp is float:
-        return obj if obj - obj == 0.0 else None  # inf - inf and nan - nan are nan
-    if tp is dict:
-        out = {}
-        for key, v in obj.items():
-            tv = type(v)
-            if tv is float:
-                out[key] = v if v - v == 0.0 else None
-            elif tv in _PLAIN:
-                out[key] = v
-            else:
-                out[key] = sanitize(v)
-        return out
-    if tp is list or tp is tuple:
-        return [
-            (v if v - v == 0.0 else None)
-            if type(v) is float
-            else (v if type(v) in _PLAIN else sanitize(v))
-            for v in obj
-        ]
-    if tp in _PLAIN:
-        return obj
-    if isinstance(obj, np.ndarray):
-        return sanitize(obj.tolist())
-    if isinstance(obj, np.generic):
-        return sanitize(obj.item())
-    if isinstance(obj, float):  # other float subclasses
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, Mapping):
-        return sanitize(dict(obj))
-    if isinstance(obj, list | tuple | set | frozenset):
-        return sanitize(list(obj))
-    return obj
+#: The name this module has always exported for :func:`cosim.jsonsafe.clean`.
+sanitize = clean
 
 
 def encode_message(msg: Mapping[str, Any]) -> bytes:
@@ -153,7 +113,7 @@ def encode_message(msg: Mapping[str, Any]) -> bytes:
     try:
         return _strict_encode(msg).encode()
     except ValueError:
-        return _strict_encode(sanitize(msg)).encode()
+        return _strict_encode(clean(msg)).encode()
 
 
 #: After a message of a channel needed sanitising, the next this many messages of
@@ -271,13 +231,13 @@ class LogWriter:
         dirty = self._dirty[cid]
         if dirty:
             self._dirty[cid] = dirty - 1
-            data = _strict_encode(sanitize(msg)).encode()
+            data = _strict_encode(clean(msg)).encode()
         else:
             try:
                 data = _strict_encode(msg).encode()
             except ValueError:
                 self._dirty[cid] = _DIRTY_RUN
-                data = _strict_encode(sanitize(msg)).encode()
+                data = _strict_encode(clean(msg)).encode()
         ns = round(t * 1e9)
         if ns < 0:
             raise ValueError(f"log time must be >= 0 s, got t = {t!r} on {topic}")

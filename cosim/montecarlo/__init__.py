@@ -6,7 +6,8 @@ in SQLite so that an interrupted sweep resumes (:mod:`~cosim.montecarlo.store`),
 pooled and judged bound by bound with 95 % intervals
 (:mod:`~cosim.montecarlo.analysis`, :mod:`~cosim.montecarlo.stats`).
 Entry point: :func:`validate`. The names below are imported on first use, so
-that ``import cosim.montecarlo.cli`` (done by every ``cosim`` command) stays light.
+that importing a submodule (``cosim.cli.validate`` imports ``cosim.montecarlo.store`` for
+every ``cosim`` command) stays light.
 """
 
 from __future__ import annotations

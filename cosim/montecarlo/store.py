@@ -24,7 +24,6 @@ again (and replaced if it succeeds) when the sweep is run again.
 from __future__ import annotations
 
 import json
-import math
 import sqlite3
 import time
 from collections.abc import Iterable
@@ -32,6 +31,8 @@ from pathlib import Path
 from typing import Any
 
 from cosim import __version__
+from cosim.errors import StoreError
+from cosim.jsonsafe import clean
 
 DEFAULT_STORE = "runs/validate.sqlite"
 
@@ -48,21 +49,6 @@ CREATE TABLE IF NOT EXISTS replication (
     cosim_version TEXT, wall_seconds REAL,
     PRIMARY KEY (hash, point, rep));
 """
-
-
-def clean(x: Any) -> Any:
-    """JSON-safe copy: NaN and infinity become None (JSON null), tuples become lists."""
-    if isinstance(x, dict):
-        return {k: clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [clean(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
-
-
-class StoreError(Exception):
-    """The store file cannot be opened or is not a cosim validation store."""
 
 
 class Store:

@@ -31,10 +31,11 @@ from typing import Any
 
 import numpy as np
 
+from cosim.jsonsafe import clean
 from cosim.montecarlo.analysis import analyse_point
 from cosim.montecarlo.executors import make_executor
 from cosim.montecarlo.model import point_model
-from cosim.montecarlo.store import DEFAULT_STORE, Store, clean
+from cosim.montecarlo.store import DEFAULT_STORE, Store
 from cosim.montecarlo.worker import FAIL_ENV, parse_fail_spec
 from cosim.progress import ProgressBar
 from cosim.scenario import Scenario

@@ -20,12 +20,12 @@ from __future__ import annotations
 import base64
 import html
 import json
-import math
 import os
 import time
 from pathlib import Path
 from typing import Any
 
+from cosim.fmt import num
 from cosim.montecarlo.analysis import analyse_point
 from cosim.montecarlo.store import Store
 from cosim.report import mc_figures
@@ -60,13 +60,8 @@ _NOTE = (
 
 
 def _g(x: Any, digits: int = 3) -> str:
-    if x is None or (isinstance(x, float) and math.isnan(x)):
-        return "n/a"
-    if isinstance(x, float):
-        if math.isinf(x):
-            return "inf" if x > 0 else "-inf"
-        return f"{x:.{digits}g}"
-    return str(x)
+    """A number of the report's tables: 3 significant digits unless told."""
+    return num(x, digits)
 
 
 def _at(v: dict[str, Any]) -> str:

@@ -30,6 +30,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter  # noqa: E402
 
+from cosim.fmt import num  # noqa: E402
 from cosim.montecarlo.stats import clopper_pearson  # noqa: E402
 
 VERDICT_COLOURS = {"holds": "#2a9d3f", "violated": "#d62728", "inconclusive": "#8c8c8c"}
@@ -200,10 +201,6 @@ def _sweep_x(points: list[dict[str, Any]], parameter: str | None) -> list[Any]:
     return [f"point {i}" for i in range(len(points))]
 
 
-def _fmt_x(v: Any) -> str:
-    return f"{v:g}" if isinstance(v, float) else str(v)
-
-
 def _prob_series(ax: Any, x: np.ndarray, est: list[float], lo: list[float], hi: list[float],
                  bottom: float, colour: str, label: str) -> None:
     est_a, lo_a, hi_a = (np.asarray([np.nan if v is None else v for v in vals], dtype=float)
@@ -293,7 +290,7 @@ def sweep_figure(points: list[dict[str, Any]], models: list[dict[str, Any]],
     ax.set_ylabel("cycle time (ms)")
     for ax in axes:
         ax.set_xticks(x)
-        ax.set_xticklabels([_fmt_x(v) for v in xv], fontsize=8)
+        ax.set_xticklabels([num(v, 6) for v in xv], fontsize=8)
         ax.set_xlim(-0.5, len(points) - 0.5)
         ax.set_xlabel(label or parameter or "sweep point")
         ax.grid(True, which="major", alpha=0.3)
@@ -313,7 +310,7 @@ def trajectory_figure(points: list[dict[str, Any]], parameter: str | None,
         if band is None:
             continue
         c = cmap(0.9 * i / max(1, len(points) - 1)) if many else cmap(i)
-        name = f"{label or parameter} = {_fmt_x(v)}" if parameter else "position"
+        name = f"{label or parameter} = {num(v, 6)}" if parameter else "position"
         for ax, tr in ((axes[0], band), (axes[1], band["abs"])):
             ax.fill_between(band["t"], tr["q10"], tr["q90"], color=c, alpha=0.2, lw=0)
             ax.plot(band["t"], tr["q50"], color=c, lw=1.6,

@@ -1,8 +1,8 @@
-"""``cosim validate`` and ``cosim report``: argument parsers and commands.
+"""``cosim validate`` and ``cosim report``: argument parsers, commands, text output.
 
 Wired into :mod:`cosim.cli` by ``add_validate_parser(sub)`` and
 ``add_report_parser(sub)``. Bad arguments raise
-:class:`cosim.cli.UsageError` (exit status 2, one line).
+:class:`~cosim.errors.UsageError` (exit status 2, one line).
 
 Environment: ``COSIM_FAIL_REPS`` injects failures for tests (see
 :mod:`cosim.montecarlo.worker`).
@@ -11,12 +11,15 @@ Environment: ``COSIM_FAIL_REPS`` injects failures for tests (see
 from __future__ import annotations
 
 import argparse
-import math
+import os
 import signal
 import sys
 from pathlib import Path
 from typing import Any
 
+from cosim.cli.output import print_json
+from cosim.errors import StoreError, UsageError
+from cosim.fmt import num
 from cosim.montecarlo.store import DEFAULT_STORE
 
 
@@ -64,12 +67,6 @@ def add_report_parser(subparsers: Any) -> argparse.ArgumentParser:
     return r
 
 
-def _usage(msg: str) -> Exception:
-    from cosim.cli import UsageError
-
-    return UsageError(msg)
-
-
 class _Terminated(Exception):
     pass
 
@@ -77,30 +74,27 @@ class _Terminated(Exception):
 def cmd_validate(args: argparse.Namespace) -> int:
     """``cosim validate``: run or resume the validation, print and report it."""
     from cosim import scenario
-    from cosim.montecarlo.store import StoreError
     from cosim.montecarlo.sweep import validate
     from cosim.montecarlo.worker import FAIL_ENV, parse_fail_spec
 
     if args.reps is None or args.reps < 1:
-        raise _usage("--reps: must be >= 1")
+        raise UsageError("--reps: must be >= 1")
     if args.workers is not None and args.workers < 1:
-        raise _usage("--workers: must be >= 1")
+        raise UsageError("--workers: must be >= 1")
     if args.batch_size is not None and args.batch_size < 1:
-        raise _usage("--batch-size: must be >= 1")
+        raise UsageError("--batch-size: must be >= 1")
     executor = args.executor or ("dask" if args.scheduler else "local")
     if args.scheduler and executor != "dask":
-        raise _usage("--scheduler: needs --executor dask")
-    import os
-
+        raise UsageError("--scheduler: needs --executor dask")
     try:
         parse_fail_spec(os.environ.get(FAIL_ENV))
     except ValueError as exc:
-        raise _usage(str(exc)) from None
+        raise UsageError(str(exc)) from None
     if executor == "dask":
         from importlib.util import find_spec
 
         if find_spec("distributed") is None:
-            raise _usage("--executor dask: needs dask[distributed] (pip install 'cosim[dask]')")
+            raise UsageError("--executor dask: needs dask[distributed] (pip install 'cosim[dask]')")
     sc = scenario.load(args.scenario, args.overrides)
     engine = getattr(args, "engine", None) or "simpy"
     if engine == "vector":
@@ -109,10 +103,10 @@ def cmd_validate(args: argparse.Namespace) -> int:
         for ov, psc in prepare(sc):
             if psc["run"]["mode"] != "open-loop":
                 where = f" (sweep point {ov})" if ov else ""
-                raise _usage(f"--engine vector: runs open-loop scenarios only, run.mode is "
+                raise UsageError(f"--engine vector: runs open-loop scenarios only, run.mode is "
                              f"{psc['run']['mode']!r}{where} (use --engine simpy)")
     if Path(args.store).is_dir():
-        raise _usage(f"--store: {args.store} is a directory")
+        raise UsageError(f"--store: {args.store} is a directory")
 
     def _term(signum: int, frame: Any) -> None:  # noqa: ARG001
         raise _Terminated()
@@ -128,10 +122,10 @@ def cmd_validate(args: argparse.Namespace) -> int:
               "same command again to resume", file=sys.stderr)
         return status
     except StoreError as exc:
-        raise _usage(f"--store: {exc}") from None
+        raise UsageError(f"--store: {exc}") from None
     except OSError as exc:
         if args.scheduler:
-            raise _usage(f"--scheduler: cannot reach {args.scheduler} ({exc})") from None
+            raise UsageError(f"--scheduler: cannot reach {args.scheduler} ({exc})") from None
         raise
     finally:
         signal.signal(signal.SIGTERM, old)
@@ -144,8 +138,6 @@ def cmd_validate(args: argparse.Namespace) -> int:
         print(("cosim: " + where) if args.json else where,
               file=sys.stderr if args.json else sys.stdout)
     if args.json:
-        from cosim.cli import print_json
-
         print_json(res)
     else:
         print_validation(res)
@@ -154,27 +146,18 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 def cmd_report(args: argparse.Namespace) -> int:
     """``cosim report``: write the report of every scenario in a store."""
-    from cosim.montecarlo.store import StoreError
     from cosim.report.html import write_report
 
     if not Path(args.store).is_file():
-        raise _usage(f"STORE: {args.store}: no such file")
+        raise UsageError(f"STORE: {args.store}: no such file")
     try:
         paths = write_report(args.store, args.out, scenario=args.scenario)
     except StoreError as exc:
-        raise _usage(f"STORE: {exc}") from None
+        raise UsageError(f"STORE: {exc}") from None
     except LookupError as exc:
-        raise _usage(f"--scenario: {exc}") from None
+        raise UsageError(f"--scenario: {exc}") from None
     print(f"report written to {paths['html']} and {paths['markdown']}")
     return 0
-
-
-def _g(x: Any) -> str:
-    if x is None or (isinstance(x, float) and math.isnan(x)):
-        return "n/a"
-    if isinstance(x, float):
-        return f"{x:.3g}"
-    return str(x)
 
 
 def print_validation(res: dict[str, Any]) -> None:
@@ -193,19 +176,23 @@ def print_validation(res: dict[str, Any]) -> None:
               f"{t['inconclusive']} inconclusive")
         for v in pt["verdicts"]:
             where = " ".join(x for x in (v.get("link") or "", _at(v)) if x)
-            print(f"    {v['bound']:<16} {where:<28} predicted {_g(v['predicted']):>9}  "
-                  f"measured {_g(v['measured']):>9}  [{_g(v['ci_low'])}, {_g(v['ci_high'])}]"
+            print(f"    {v['bound']:<16} {where:<28} predicted {num(v['predicted'], 3):>9}  "
+                  f"measured {num(v['measured'], 3):>9}  "
+                  f"[{num(v['ci_low'], 3)}, {num(v['ci_high'], 3)}]"
                   f"  {v['verdict']}")
+
+
+#: Where a verdict is taken, by bound: ``d`` a delay [ms], ``theta`` the decay rate [1/bit].
+_WHERE = {
+    "delay_violation": "d={ms} ms ({label})",
+    "departure_eb": "theta={at} ({label})",
+    "cycle_time": "d={ms} ms",
+}
 
 
 def _at(v: dict[str, Any]) -> str:
     at = v.get("at")
     if at is None:
         return ""
-    if v["bound"] == "delay_violation":
-        return f"d={at * 1e3:.3g} ms ({v['theta']})"
-    if v["bound"] == "departure_eb":
-        return f"theta={at:.3g} ({v['theta']})"
-    if v["bound"] == "cycle_time":
-        return f"d={at * 1e3:.3g} ms"
-    return f"at {at:g}"
+    where = _WHERE.get(v["bound"], "at {g}")
+    return where.format(ms=f"{at * 1e3:.3g}", at=f"{at:.3g}", g=f"{at:g}", label=v.get("theta"))

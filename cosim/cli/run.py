@@ -1,8 +1,4 @@
-"""The ``cosim`` command line.
-
-Bad input ends with exit status 2 and one line ``cosim: error: ...`` naming
-the dotted key or argument; nothing is left half-written.
-"""
+"""``cosim bounds``, ``cosim run`` and ``cosim keys``: parsers, commands, text output."""
 
 from __future__ import annotations
 
@@ -10,21 +6,14 @@ import argparse
 import json
 import math
 import sys
-from collections.abc import Sequence
-from typing import Any, NoReturn
+from typing import Any
 
-from cosim import __version__
-from cosim.log import LogError
-from cosim.scenario import ScenarioError
+from cosim.cli.output import print_json
+from cosim.errors import EngineError, LogPathError, UsageError
+from cosim.fmt import si
 
-
-class UsageError(Exception):
-    """A bad command-line argument (exit status 2)."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:  # one line, no usage dump
-        raise UsageError(f"{self.prog}: {message}")
+__all__ = ["add_bounds_parser", "add_keys_parser", "add_run_parser", "cmd_bounds", "cmd_keys",
+           "cmd_run"]
 
 
 def _scenario_args(p: argparse.ArgumentParser) -> None:
@@ -35,19 +24,18 @@ def _scenario_args(p: argparse.ArgumentParser) -> None:
                         "(e.g. network.bandwidth_total=1e6 for 1 MHz); repeatable")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of every subcommand."""
-    p = _Parser(prog="cosim", description="Network-control co-simulator of wireless "
-                "industrial control loops (finite-blocklength links, P1 receding horizon).")
-    p.add_argument("--version", action="version", version=f"cosim {__version__}")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
-
+def add_bounds_parser(sub: Any) -> argparse.ArgumentParser:
+    """Register ``cosim bounds`` on the ``cosim`` subparsers."""
     b = sub.add_parser("bounds", help="analytical delay/loss bounds and the network-stage "
                        "allocation of a scenario")
     _scenario_args(b)
     b.add_argument("--json", action="store_true", help="print one JSON object (SI units)")
     b.set_defaults(func=cmd_bounds)
+    return b
 
+
+def add_run_parser(sub: Any) -> argparse.ArgumentParser:
+    """Register ``cosim run`` on the ``cosim`` subparsers."""
     r = sub.add_parser("run", help="simulate a scenario at packet level and log it to MCAP")
     _scenario_args(r)
     r.add_argument("--seed", type=int, default=None, help="root seed (default: run.seed)")
@@ -59,32 +47,20 @@ def build_parser() -> argparse.ArgumentParser:
                         "open-loop only, no log; default: simpy)")
     r.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     r.set_defaults(func=cmd_run)
+    return r
 
-    from cosim.replay import add_parser as add_replay_parser
 
-    add_replay_parser(sub)
-
-    from cosim.montecarlo.cli import add_report_parser, add_validate_parser
-
-    add_validate_parser(sub)
-    add_report_parser(sub)
-
+def add_keys_parser(sub: Any) -> argparse.ArgumentParser:
+    """Register ``cosim keys`` on the ``cosim`` subparsers."""
     k = sub.add_parser("keys", help="list every scenario key with its default and unit")
     k.set_defaults(func=cmd_keys)
-    return p
+    return k
 
 
 def cmd_run(args: argparse.Namespace) -> int:
     """``cosim run``: one packet-level simulation."""
     from cosim import scenario
-    from cosim.runner import (
-        EngineError,
-        Interrupted,
-        LogPathError,
-        Progress,
-        default_log_path,
-        run_scenario,
-    )
+    from cosim.runner import Interrupted, Progress, default_log_path, run_scenario
 
     sc = scenario.load(args.scenario, args.overrides)
     seed = int(sc["run"]["seed"] if args.seed is None else args.seed)
@@ -122,7 +98,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def _print_run(s: dict[str, Any]) -> None:
     def f(x: Any, unit: str = "s") -> str:
-        return _si(x, unit) if isinstance(x, (int, float)) else "n/a"
+        return si(x, unit) if isinstance(x, (int, float)) else "n/a"
 
     print(f"cosim run: {s['mode']}, seed {s['seed']}, {s['duration']:g} s simulated in "
           f"{s['wall_seconds']:.2f} s wall")
@@ -140,9 +116,9 @@ def _print_run(s: dict[str, Any]) -> None:
     print(f"  final state: position {x[0]:.4g} m, velocity {x[1]:.4g} m/s, "
           f"acceleration {x[2]:.4g} m/s^2{settled}")
     p = s["predicted"]
-    print(f"  predicted ({p['allocation']}): W_u {_si(p['W_u'], 'Hz')}, W_d {_si(p['W_d'], 'Hz')},"
+    print(f"  predicted ({p['allocation']}): W_u {si(p['W_u'], 'Hz')}, W_d {si(p['W_d'], 'Hz')},"
           f" eps_u {p['eps_u']:.3g}, eps_d {p['eps_d']:.3g}, eps_c {p['eps_c']:.3g}, "
-          f"D_u,max {_si(p['D_u_max'], 's')}, D_d,max {_si(p['D_d_max'], 's')}")
+          f"D_u,max {si(p['D_u_max'], 's')}, D_d,max {si(p['D_d_max'], 's')}")
     if s["p1_status"]:
         print("  P1 status: " + ", ".join(f"{k} {v}" for k, v in s["p1_status"].items()))
 
@@ -159,32 +135,6 @@ def cmd_keys(args: argparse.Namespace) -> int:
     return 0
 
 
-def _clean(x: Any) -> Any:
-    """JSON-safe: NaN and infinity become null."""
-    if isinstance(x, dict):
-        return {k: _clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
-
-
-def print_json(obj: Any) -> None:
-    """Print ``obj`` as JSON with NaN/inf as null."""
-    print(json.dumps(_clean(obj), indent=2, allow_nan=False))
-
-
-def _si(x: float, unit: str) -> str:
-    if x is None or (isinstance(x, float) and not math.isfinite(x)):
-        return "n/a" if x is None or math.isnan(x) else ("inf " + unit)
-    for factor, prefix in ((1e9, "G"), (1e6, "M"), (1e3, "k"), (1.0, ""), (1e-3, "m"),
-                           (1e-6, "u")):
-        if abs(x) >= factor or factor == 1e-6:
-            return f"{x / factor:.4g} {prefix}{unit}"
-    return f"{x:.4g} {unit}"
-
-
 def cmd_bounds(args: argparse.Namespace) -> int:
     """``cosim bounds``: Theorem 1-2 quantities and the allocation in force."""
     from cosim import scenario
@@ -197,48 +147,31 @@ def cmd_bounds(args: argparse.Namespace) -> int:
         return 0
     feas = "feasible" if rep["feasible"] else f"INFEASIBLE ({rep['reason']})"
     rows = [
-        ("uplink arrival rate lambda_u", _si(rep["lambda_u"], "bit/s")),
-        ("downlink arrival rate lambda_d", _si(rep["lambda_d"], "bit/s")),
+        ("uplink arrival rate lambda_u", si(rep["lambda_u"], "bit/s")),
+        ("downlink arrival rate lambda_d", si(rep["lambda_d"], "bit/s")),
         ("uplink capacity c_u at theta_u", f"{rep['c_u']:.4f} bit/s/Hz"),
         ("downlink capacity c_d at theta_d", f"{rep['c_d']:.4f} bit/s/Hz"),
         ("uplink decay rate theta*_u", f"{rep['theta_star_u']:.4g} 1/bit"),
-        ("minimum bandwidths W_u, W_d", f"{_si(rep['W_u_min'], 'Hz')}, "
-                                        f"{_si(rep['W_d_min'], 'Hz')}"),
+        ("minimum bandwidths W_u, W_d", f"{si(rep['W_u_min'], 'Hz')}, "
+                                        f"{si(rep['W_d_min'], 'Hz')}"),
         ("knee k_s* (largest feasible k_s)", f"{rep['ks_knee']}"),
         ("network stage", feas),
-        (f"allocation ({rep['allocation']})", f"W_u = {_si(rep['W_u'], 'Hz')}, "
-                                              f"W_d = {_si(rep['W_d'], 'Hz')}"),
+        (f"allocation ({rep['allocation']})", f"W_u = {si(rep['W_u'], 'Hz')}, "
+                                              f"W_d = {si(rep['W_d'], 'Hz')}"),
         ("loss eps_u, eps_d", f"{rep['eps_u']:.3g}, {rep['eps_d']:.3g}"),
         ("loop loss eps_c", f"{rep['eps_c']:.3g} (log10 = {rep['log10_eps_c']:.2f})"),
-        ("delay bounds D_u, D_d", f"{_si(rep['D_u_max'], 's')}, {_si(rep['D_d_max'], 's')}"),
-        ("cycle time bound D_c,max", f"{_si(rep['D_c_max'], 's')} (D_0 = "
-                                     f"{_si(rep['D_0'], 's')})"),
-        ("frame lengths T_f,u, T_f,d", f"{_si(rep['frame_u'], 's')}, "
-                                       f"{_si(rep['frame_d'], 's')}"),
-        ("uplink batch clearance", _si(rep["batch_clearance_u"], "s")
+        ("delay bounds D_u, D_d", f"{si(rep['D_u_max'], 's')}, {si(rep['D_d_max'], 's')}"),
+        ("cycle time bound D_c,max", f"{si(rep['D_c_max'], 's')} (D_0 = "
+                                     f"{si(rep['D_0'], 's')})"),
+        ("frame lengths T_f,u, T_f,d", f"{si(rep['frame_u'], 's')}, "
+                                       f"{si(rep['frame_d'], 's')}"),
+        ("uplink batch clearance", si(rep["batch_clearance_u"], "s")
          + ("  (> D_u,max: synchronous batches will be dropped)"
             if rep["uplink_deadline_below_batch"] else "")),
     ]
     width = max(len(r[0]) for r in rows)
-    print(f"cosim bounds: {sc.source}  (k_s = {rep['ks']}, W_0 = {_si(rep['W_0'], 'Hz')}, "
+    print(f"cosim bounds: {sc.source}  (k_s = {rep['ks']}, W_0 = {si(rep['W_0'], 'Hz')}, "
           f"rate model {rep['rate_model']})")
     for name, val in rows:
         print(f"  {name:<{width}}  {val}")
     return 0
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the console script; returns the exit status."""
-    try:
-        args = build_parser().parse_args(argv)
-        return int(args.func(args) or 0)
-    except (UsageError, ScenarioError, LogError) as exc:
-        print(f"cosim: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("cosim: interrupted", file=sys.stderr)
-        return 130
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

@@ -1,0 +1,41 @@
+"""The exceptions that cross module boundaries, in one leaf module.
+
+Each is also importable from the module that raises it (``cosim.scenario.
+ScenarioError``, ``cosim.log.LogError``, ...). ``str(err)`` is always one
+line; the command line (:mod:`cosim.cli`) prints it as ``cosim: error: ...``
+and exits with status 2.
+
+This module imports nothing from cosim, so that any module may import it.
+"""
+
+from __future__ import annotations
+
+__all__ = ["EngineError", "LogError", "LogPathError", "ScenarioError", "StoreError",
+           "UsageError"]
+
+
+class UsageError(Exception):
+    """A bad command-line argument (exit status 2)."""
+
+
+class ScenarioError(ValueError):
+    """Bad scenario input; ``str(err)`` is one line naming the dotted key."""
+
+
+class LogError(ValueError):
+    """The file is missing, not MCAP, corrupt, or lacks the cosim metadata.
+
+    ``str(err)`` is one line naming the file and what is wrong.
+    """
+
+
+class StoreError(Exception):
+    """The store file cannot be opened or is not a cosim validation store."""
+
+
+class EngineError(ValueError):
+    """The chosen engine cannot run this scenario (a usage error: exit 2)."""
+
+
+class LogPathError(ValueError):
+    """The log file cannot be created (a bad ``--out``)."""

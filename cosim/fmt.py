@@ -1,0 +1,57 @@
+"""Number formatting of the text outputs: SI prefixes and short numbers.
+
+:func:`si` writes a quantity with an SI prefix (``3.951 ms``, ``891.4 kHz``),
+:func:`num` a dimensionless number (``0.05263``, ``1.3e-111``), :func:`literal`
+a value as the user wrote it (in error messages). None and NaN are ``n/a``.
+
+This module imports nothing from cosim.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+__all__ = ["literal", "num", "si"]
+
+_PREFIXES = ((1e9, "G"), (1e6, "M"), (1e3, "k"), (1.0, ""), (1e-3, "m"), (1e-6, "u"))
+
+
+def _missing(x: Any) -> bool:
+    return x is None or (isinstance(x, float) and math.isnan(x))
+
+
+def si(x: Any, unit: str = "s") -> str:
+    """``x`` [``unit``] with an SI prefix from G to u, 4 significant digits.
+
+    Times of 1 s and more keep 6 digits (``12.3456 s``: a simulated time, not
+    a delay); 0 is ``0 unit``, infinity ``inf unit``, None and NaN ``n/a``.
+    """
+    if _missing(x):
+        return "n/a"
+    if isinstance(x, float) and math.isinf(x):
+        return f"{'-' if x < 0 else ''}inf {unit}"
+    if x == 0:
+        return f"0 {unit}"
+    if unit == "s" and abs(x) >= 1:
+        return f"{x:.6g} s"
+    factor, prefix = next((p for p in _PREFIXES if abs(x) >= p[0]), _PREFIXES[-1])
+    return f"{x / factor:.4g} {prefix}{unit}"
+
+
+def num(x: Any, digits: int = 4) -> str:
+    """A float with ``digits`` significant digits (``inf``, ``-inf``), other values by ``str``.
+
+    None and NaN are ``n/a``.
+    """
+    if _missing(x):
+        return "n/a"
+    if isinstance(x, float):
+        return f"{x:.{digits}g}"
+    return str(x)
+
+
+def literal(v: Any) -> str:
+    """A value as it would be written in TOML/JSON (floats by ``repr``), for error messages."""
+    return repr(v) if isinstance(v, float) else json.dumps(v, default=str)
