@@ -12,16 +12,13 @@ from collections.abc import Callable
 from typing import Any
 
 from cosim.engine.result import RunResult
+from cosim.errors import EngineError
 from cosim.spec import LoopSpec
 
 #: engine names, default first
 ENGINES = ("simpy", "vector")
 
 __all__ = ["ENGINES", "EngineError", "RunResult", "check", "run"]
-
-
-class EngineError(ValueError):
-    """The chosen engine cannot run this scenario (a usage error: exit 2)."""
 
 
 def check(spec: LoopSpec, engine: str = "simpy", *, log: bool = False) -> None:

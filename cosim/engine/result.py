@@ -18,11 +18,9 @@ import numpy as np
 
 from cosim.spec import LoopSpec
 from cosim.summary import link_summary, loop_summary, settling_time
+from cosim.theory import PREDICTED_KEYS
 
 LINKS = ("uplink", "downlink")
-
-#: the allocation fields reported as ``predicted`` in a run's summary
-PREDICTED_KEYS = ("W_u", "W_d", "eps_u", "eps_d", "eps_c", "D_u_max", "D_d_max")
 
 
 @dataclass(frozen=True)

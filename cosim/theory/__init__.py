@@ -5,6 +5,7 @@ bandwidth in Hz, delays in s. See DESIGN.md section 2.
 """
 
 from cosim.theory.allocation import (
+    PREDICTED_KEYS,
     Allocation,
     LinkModel,
     NetworkModel,
@@ -32,7 +33,7 @@ from cosim.theory.stability import (
 )
 
 __all__ = [
-    "Allocation", "LinkModel", "NetworkModel", "agv_continuous", "agv_discrete",
+    "PREDICTED_KEYS", "Allocation", "LinkModel", "NetworkModel", "agv_continuous", "agv_discrete",
     "capacity_per_hz", "dare_lyapunov", "decay_rate", "delay_bound", "dispersion",
     "downlink_arrival_rate", "effective_capacity", "fallback_allocation", "fbl_rate", "knee",
     "log_loop_loss", "loop_loss", "lqr_gain", "mean_frame_bits", "network_stage", "paper_rate",

@@ -136,6 +136,10 @@ class NetworkModel:
         return replace(self, ks=int(ks))
 
 
+#: the fields of an allocation that a run reports as its prediction (``predicted``)
+PREDICTED_KEYS = ("W_u", "W_d", "eps_u", "eps_d", "eps_c", "D_u_max", "D_d_max")
+
+
 @dataclass
 class Allocation:
     """A network-stage solution; deadlines in s, bandwidths in Hz, rates in bit/s."""
