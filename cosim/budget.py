@@ -54,7 +54,7 @@ def design_allocation(sc: Scenario, net: NetworkModel | None = None) -> tuple[Al
     """The allocation before the first solve and its status.
 
     Closed loop: the network-stage optimum ("optimal"), or the fallback of
-    DESIGN.md section 2 ("infeasible_fallback"). Open loop: the fixed
+    docs/model.md section 2 ("infeasible_fallback"). Open loop: the fixed
     allocation of ``[network.uplink]`` / ``[network.downlink]`` ("fixed"),
     each missing part taken from the network stage.
     """
@@ -98,7 +98,7 @@ def _fixed_allocation(sc: Scenario, net: NetworkModel, best: Allocation) -> Allo
 
 
 def bounds_report(sc: Scenario) -> dict[str, Any]:
-    """Everything ``cosim bounds --json`` prints (SI units, see DESIGN.md section 4)."""
+    """Everything ``cosim bounds --json`` prints (SI units, see docs/model.md section 4)."""
     net = network_model(sc)
     alloc, status = design_allocation(sc, net)
     best = network_stage(net)

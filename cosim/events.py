@@ -1,6 +1,6 @@
 """Ordering of simultaneous events.
 
-At one instant the loop's events happen in this order (DESIGN.md section 3):
+At one instant the loop's events happen in this order (docs/model.md section 3):
 link deliveries and drops; the plant update; the sensors sampling; the
 controller; the actuator. SimPy orders events of equal time by priority, then
 by insertion; link deliveries and drops use priority 0 (URGENT), ordinary

@@ -1,9 +1,9 @@
-"""Tests of cosim.theory.allocation: the network stage of P1 (DESIGN.md sections 2 and 5).
+"""Tests of cosim.theory.allocation: the network stage of P1 (docs/model.md sections 2 and 5).
 
 The network stage is solved a second time here, independently, with CasADi +
-IPOPT in the formulation of DESIGN.md ("Network stage, how to solve it"), and
+IPOPT in the formulation of docs/model.md ("Network stage, how to solve it"), and
 checked by a brute-force grid; knees and reasons are checked against the
-values of DESIGN.md section 5 and against hand computations.
+values of docs/model.md section 5 and against hand computations.
 """
 
 from __future__ import annotations

@@ -225,7 +225,7 @@ def test_staggered_sensors_sample_the_current_plant_step(tmp_path):
 
 def test_a_delivery_on_the_step_grid_counts_for_that_step():
     """Frames of 1/300 s meet the 50 ms step grid; a command whose float delivery time lands
-    a hair after m T_d is still applied at step m (DESIGN: a delivery at a step's instant
+    a hair after m T_d is still applied at step m (docs/model.md: a delivery at a step's instant
     counts for it)."""
     for actuator in ("fresh-only", "buffer"):
         sc = scenario.from_dict({

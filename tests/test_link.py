@@ -1,7 +1,7 @@
 """Links against independent truth: queueing theory, hand-computed frames, a naive reference.
 
 The naive reference (:func:`reference_frames`) walks the frame grid one frame
-at a time, exactly as DESIGN.md section 3 words it; the links must reproduce
+at a time, exactly as docs/model.md section 3 words it; the links must reproduce
 it to the float, while doing no per-frame work themselves.
 """
 

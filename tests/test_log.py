@@ -1,4 +1,4 @@
-"""Tests of cosim.log: MCAP writer, schemas and reader (DESIGN.md section 4)."""
+"""Tests of cosim.log: MCAP writer, schemas and reader (docs/model.md section 4)."""
 
 from __future__ import annotations
 

@@ -2,7 +2,7 @@
 
 References: the backward-Riccati finite-horizon LQR (cosim.control.lqr) for
 the unconstrained problem, and cosim.theory.stability.stability_terms for the
-slack of Theorem 3 (DESIGN.md section 2, "P1" and "Which commands are free").
+slack of Theorem 3 (docs/model.md section 2, "P1" and "Which commands are free").
 """
 
 from __future__ import annotations

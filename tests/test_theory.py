@@ -1,7 +1,7 @@
-"""Tests of cosim.theory against independent truth (DESIGN.md sections 2 and 4).
+"""Tests of cosim.theory against independent truth (docs/model.md sections 2 and 4).
 
 Every reference value here is computed in this file from the formulas of
-DESIGN.md section 2, written out again with math, scipy.stats.norm.isf,
+docs/model.md section 2, written out again with math, scipy.stats.norm.isf,
 scipy.integrate.quad, mpmath and scipy.signal; nothing is compared with the
 code under test except where a property (monotonicity, linearity, shapes)
 is the point.
@@ -710,7 +710,7 @@ def test_stability_terms_against_hand_trace(seed):
 
 
 def test_stability_noise_term_below_floor():
-    # |xhat| < x_floor: DESIGN.md's term (sigma^2/n)(Bt'P_L Bt) U^2 / x_floor^2
+    # |xhat| < x_floor: docs/model.md's term (sigma^2/n)(Bt'P_L Bt) U^2 / x_floor^2
     at, bt = agv_discrete(VS, TD)
     p_l = dare_lyapunov(at, bt, P_COST, R_COST)
     b = np.asarray(bt).reshape(3)
@@ -725,5 +725,5 @@ def test_stability_noise_term_below_floor():
     kx = u * (xhat @ x) / xf**2
     nxt = at @ x + b * kx
     assert f1_0 == pytest.approx(nxt @ p_l @ nxt - (at @ x) @ p_l @ (at @ x), rel=1e-9)
-    # near X = 0 the noise keeps F1 > F2 (DESIGN.md): the inequality cannot hold
+    # near X = 0 the noise keeps F1 > F2 (docs/model.md): the inequality cannot hold
     assert f1 > f2

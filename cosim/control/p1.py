@@ -1,4 +1,4 @@
-"""The control stage of P1 ("two-stage", DESIGN.md section 2): one NLP in U per cycle.
+"""The control stage of P1 ("two-stage", docs/model.md section 2): one NLP in U per cycle.
 
 The NLP is built once per scenario with CasADi ``nlpsol`` + IPOPT; everything
 that changes from cycle to cycle is data:

@@ -1,4 +1,4 @@
-"""MCAP logging of simulation runs (DESIGN.md section 4, "MCAP log").
+"""MCAP logging of simulation runs (docs/model.md section 4, "MCAP log").
 
 - :class:`LogWriter` writes JSON messages with ``jsonschema`` schemas, one
   channel per topic, log time = simulated time [ns].

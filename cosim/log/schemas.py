@@ -1,4 +1,4 @@
-"""JSON Schemas (draft 2020-12) of the MCAP log topics (DESIGN.md section 4).
+"""JSON Schemas (draft 2020-12) of the MCAP log topics (docs/model.md section 4).
 
 Every message is a JSON object; every field is required and carries a
 ``description`` that states its unit (``s``, ``bit``, ``Hz``, ``bit/s``, ``1``

@@ -156,7 +156,7 @@ def ratio(measured: float, predicted: float) -> float | None:
 def make_verdict(bound: str, predicted: float, measured: float, ci_low: float, ci_high: float,
                  *, link: str | None = None, at: float | None = None, sense: str = "upper",
                  **extra: Any) -> dict[str, Any]:
-    """One verdict record (DESIGN.md section 4): bound, link, at, predicted, measured,
+    """One verdict record (docs/model.md section 4): bound, link, at, predicted, measured,
     ci_low, ci_high, ratio (measured / predicted), sense and verdict, plus ``extra`` fields."""
     rec: dict[str, Any] = {
         "bound": bound, "link": link, "at": at, "predicted": predicted, "measured": measured,

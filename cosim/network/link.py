@@ -2,7 +2,7 @@
 
 Units: time in s, data in bit, bandwidth in Hz, deadlines in s.
 
-Semantics of :class:`FrameLink` (DESIGN.md section 3). Frames run back to back
+Semantics of :class:`FrameLink` (docs/model.md section 3). Frames run back to back
 on the link's own clock from t = 0; frame ``k`` starts at ``t_e + (k - k_e)
 T_f`` where ``(t_e, k_e)`` is the start of the current bandwidth epoch and
 ``T_f = n / W``. At each frame start, packets put at or before that instant are

@@ -1,7 +1,7 @@
 """The analytical model: pure functions, numpy broadcasting, SI units.
 
 Rates in bit per channel use (fbl) or bit/s (capacities), theta in 1/bit,
-bandwidth in Hz, delays in s. See DESIGN.md section 2.
+bandwidth in Hz, delays in s. See docs/model.md section 2.
 """
 
 from cosim.theory.allocation import (
