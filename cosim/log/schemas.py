@@ -140,6 +140,21 @@ DOWNLINK_PACKET = _object(
     _packet_fields(uplink=False),
 )
 
+#: the allocation in force, logged with every solve: field -> description [unit]
+_ALLOCATION_FIELDS = {
+    "W_u": "uplink bandwidth [Hz]",
+    "W_d": "downlink bandwidth [Hz]",
+    "eps_u": "uplink violation probability [1]",
+    "eps_d": "downlink violation probability [1]",
+    "eps_c": "loop loss probability 1-(1-eps_u)(1-eps_d) [1]",
+    "D_u_max": "uplink delay bound [s]",
+    "D_d_max": "downlink delay bound [s]",
+    "C_u": "uplink effective capacity at theta_u [bit/s]",
+    "C_d": "downlink effective capacity at theta_d [bit/s]",
+    "lambda_u": "uplink arrival rate [bit/s]",
+    "lambda_d": "downlink arrival rate [bit/s]",
+}
+
 CONTROL_P1 = _object(
     "cosim.ControlP1",
     "One solve (or skip) of problem P1 by the controller for one sensing round.",
@@ -152,17 +167,7 @@ CONTROL_P1 = _object(
             f"command sequence; entry k is for plant step m_j + k [{_U}]; null if none",
             nullable=True,
         ),
-        "W_u": _num("uplink bandwidth [Hz]", nullable=True),
-        "W_d": _num("downlink bandwidth [Hz]", nullable=True),
-        "eps_u": _num("uplink violation probability [1]", nullable=True),
-        "eps_d": _num("downlink violation probability [1]", nullable=True),
-        "eps_c": _num("loop loss probability 1-(1-eps_u)(1-eps_d) [1]", nullable=True),
-        "D_u_max": _num("uplink delay bound [s]", nullable=True),
-        "D_d_max": _num("downlink delay bound [s]", nullable=True),
-        "C_u": _num("uplink effective capacity at theta_u [bit/s]", nullable=True),
-        "C_d": _num("downlink effective capacity at theta_d [bit/s]", nullable=True),
-        "lambda_u": _num("uplink arrival rate [bit/s]", nullable=True),
-        "lambda_d": _num("downlink arrival rate [bit/s]", nullable=True),
+        **{k: _num(desc, nullable=True) for k, desc in _ALLOCATION_FIELDS.items()},
         "J": _num("optimal cost of P1 [1] (units of the quadratic cost)", nullable=True),
         "slack": _num("slack of the stability inequality [1] (units of F1, F2)", nullable=True),
         "status": {

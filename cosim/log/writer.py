@@ -263,12 +263,18 @@ class LogWriter:
         self._file.flush()
         os.fsync(self._file.fileno())
 
-    def close(self) -> None:
-        """Write the summary and footer, fsync, and rename to the final path."""
+    def _end(self) -> bool:
+        """Mark the log finished; False if it already was (close and abort run once)."""
         if self._closed:
-            return
+            return False
         self._closed = True
         self._channels = {}  # a later write() goes through _channel(), which refuses
+        return True
+
+    def close(self) -> None:
+        """Write the summary and footer, fsync, and rename to the final path."""
+        if not self._end():
+            return
         try:
             self._writer.finish()
             self._file.flush()
@@ -283,10 +289,8 @@ class LogWriter:
 
     def abort(self) -> None:
         """Stop writing and delete the partial file; nothing is left behind."""
-        if self._closed:
+        if not self._end():
             return
-        self._closed = True
-        self._channels = {}  # a later write() goes through _channel(), which refuses
         try:
             self._file.close()
         finally:

@@ -60,6 +60,12 @@ def replication_figures(record: dict[str, Any], arrays: dict[str, np.ndarray]) -
     }
 
 
+
+def _median_of(key: str, doc: str) -> property:
+    """A read-only property: :meth:`PointRuns.median_all` of record ``key``."""
+    return property(lambda self: self.median_all(key), doc=doc)
+
+
 @dataclass
 class PointRuns:
     """The ok replications of one sweep point, ordered by seed.
@@ -97,25 +103,11 @@ class PointRuns:
         v = self.per_seed(key)
         return float(np.median(v)) if v else math.nan
 
-    @property
-    def settling(self) -> float:
-        """Median settling time [s] over seeds (inf if most seeds never settle)."""
-        return self.median_all("settling_time")
-
-    @property
-    def t_half(self) -> float:
-        """Median over seeds of the time [s] to get half way to the target."""
-        return self.median_all("time_to_half")
-
-    @property
-    def overshoot(self) -> float:
-        """Median overshoot past the target [m] over seeds."""
-        return self.median_all("overshoot")
-
-    @property
-    def jitter(self) -> float:
-        """Median jitter RMS [m] over seeds."""
-        return self.median_all("jitter_rms")
+    settling = _median_of("settling_time", "Median settling time [s] over seeds "
+                          "(inf if most seeds never settle).")
+    t_half = _median_of("time_to_half", "Median time [s] to get half way to the target.")
+    overshoot = _median_of("overshoot", "Median overshoot past the target [m] over seeds.")
+    jitter = _median_of("jitter_rms", "Median jitter RMS [m] over seeds.")
 
     @property
     def p1_status(self) -> dict[str, int]:
