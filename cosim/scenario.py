@@ -5,7 +5,8 @@ so a file lists only what it changes. ``load(path, overrides)`` returns a
 :class:`Scenario` whose ``data`` is the fully resolved nested dict; it
 serialises to JSON (``to_json``) with infinity written as the string "inf".
 Any problem raises :class:`ScenarioError` whose message starts with the
-dotted key at fault.
+dotted key at fault. One concept, the scenario schema and its validation
+(docs/model.md section 4), hence its length.
 """
 
 from __future__ import annotations
