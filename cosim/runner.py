@@ -19,9 +19,8 @@ import signal
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from cosim import __version__
 from cosim.errors import (  # noqa: F401 - EngineError, LogPathError re-exported
     EngineError,
     LogError,
@@ -31,6 +30,10 @@ from cosim.errors import (  # noqa: F401 - EngineError, LogPathError re-exported
 )
 from cosim.progress import ProgressBar
 from cosim.scenario import Scenario, from_json
+from cosim.version import __version__
+
+if TYPE_CHECKING:
+    from cosim.engine.result import RunResult
 
 
 class Interrupted(BaseException):
@@ -140,7 +143,25 @@ def run_scenario(
 
     ``engine``: "simpy" (the event-driven loop, any scenario, logs) or "vector"
     (open-loop scenarios only, no log); :class:`EngineError` if it cannot run ``sc``.
+    The summary has ``log`` (the path) when a log was written.
     """
+    summary = simulate_scenario(sc, seed=seed, out=out, progress=progress,
+                                handle_signals=handle_signals, engine=engine).summary()
+    if out is not None:
+        summary["log"] = str(out)
+    return summary
+
+
+def simulate_scenario(
+    sc: Scenario,
+    *,
+    seed: int | None = None,
+    out: str | Path | None = None,
+    progress: Callable[[float], None] | None = None,
+    handle_signals: bool = False,
+    engine: str = "simpy",
+) -> RunResult:
+    """:func:`run_scenario`, returning the engine's whole :class:`~cosim.engine.RunResult`."""
     from cosim import engine as engines
     from cosim.engine.loop import Loop
     from cosim.spec import loop_spec
@@ -148,7 +169,7 @@ def run_scenario(
     if engine != "simpy":
         spec = loop_spec(sc, seed)
         engines.check(spec, engine, log=out is not None)
-        return engines.run(spec, engine).summary()
+        return engines.run(spec, engine)
     seed = int(sc["run"]["seed"] if seed is None else seed)
     old: dict[int, Any] = {}
     guard = _SignalGuard()
@@ -180,7 +201,7 @@ def run_scenario(
             guard.check()
         log: Any = _GuardedLog(writer, guard) if handle_signals and writer is not None else writer
         loop = Loop(loop_spec(sc, seed), log=log, progress=progress)
-        summary = loop.run().summary()
+        result = loop.run()
         guard.closing = True  # a signal from here on cannot cut the log's summary/footer
         if writer is not None:
             writer.close()
@@ -202,9 +223,7 @@ def run_scenario(
     finally:
         for s, h in old.items():
             signal.signal(s, h)
-    if writer is not None:
-        summary["log"] = str(out)
-    return summary
+    return result
 
 
 # --- verification by re-run ---------------------------------------------------------------

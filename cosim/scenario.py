@@ -15,7 +15,7 @@ import hashlib
 import json
 import math
 import tomllib
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -428,8 +428,12 @@ def _cross_checks(v: dict[str, Any], given: dict[str, Any]) -> None:
         raise ScenarioError("sweep.parameter: required with sweep.values")
 
 
-def load(path: str | Path, overrides: Iterable[str] = ()) -> Scenario:
-    """Read a TOML scenario and apply ``--set`` style overrides."""
+Overrides = Iterable[str] | Mapping[str, Any]
+"""``--set`` strings (``dotted.key=value``, TOML syntax) or a mapping of dotted keys to values."""
+
+
+def load(path: str | Path, overrides: Overrides = ()) -> Scenario:
+    """Read a TOML scenario and apply overrides (``--set`` strings or a mapping)."""
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
@@ -444,15 +448,28 @@ def load(path: str | Path, overrides: Iterable[str] = ()) -> Scenario:
     return resolve(_apply_overrides(_flatten(raw), overrides), str(p))
 
 
-def from_dict(raw: dict[str, Any], overrides: Iterable[str] = ()) -> Scenario:
+def from_dict(raw: dict[str, Any], overrides: Overrides = ()) -> Scenario:
     """A scenario from a nested dict (as TOML would give), for tests and the API."""
     return resolve(_apply_overrides(_flatten(raw), overrides))
 
 
-def _apply_overrides(flat: dict[str, Any], overrides: Iterable[str]) -> dict[str, Any]:
-    """Apply ``--set`` strings; an override of snr (snr_db) replaces a given snr_db (snr)."""
+def _override_items(overrides: Overrides) -> Iterable[tuple[str, Any]]:
+    if isinstance(overrides, Mapping):
+        for key, value in overrides.items():
+            if key not in KEYS:
+                raise ScenarioError(f"{key}: unknown key (in overrides)")
+            yield key, value
+        return
+    if isinstance(overrides, str):
+        raise ScenarioError(f"overrides: expected a list of dotted.key=value strings or a "
+                            f"mapping, got the string {overrides!r}")
     for text_override in overrides:
-        key, value = parse_override(text_override)
+        yield parse_override(text_override)
+
+
+def _apply_overrides(flat: dict[str, Any], overrides: Overrides) -> dict[str, Any]:
+    """Apply overrides; an override of snr (snr_db) replaces a given snr_db (snr)."""
+    for key, value in _override_items(overrides):
         for link in ("uplink", "downlink"):
             p = f"network.{link}."
             if key == p + "snr_db":

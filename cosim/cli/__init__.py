@@ -17,10 +17,10 @@ import sys
 from collections.abc import Sequence
 from typing import NoReturn
 
-from cosim import __version__
 from cosim.cli import replay, run, validate
 from cosim.cli.output import print_json
 from cosim.errors import LogError, ScenarioError, UsageError
+from cosim.version import __version__
 
 __all__ = ["UsageError", "build_parser", "main", "print_json"]
 

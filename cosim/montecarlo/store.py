@@ -30,9 +30,9 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from cosim import __version__
 from cosim.errors import StoreError
 from cosim.jsonsafe import clean
+from cosim.version import __version__
 
 DEFAULT_STORE = "runs/validate.sqlite"
 

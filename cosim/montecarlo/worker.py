@@ -36,13 +36,13 @@ from typing import Any
 
 import numpy as np
 
-from cosim import __version__
 from cosim.engine import RunResult, run
 from cosim.montecarlo.codec import pack_arrays
 from cosim.montecarlo.model import SLACK_TOL
 from cosim.scenario import Scenario, from_json
 from cosim.spec import LoopSpec, loop_spec
 from cosim.summary import SETTLING_FRACTION, settling_time, trajectory_metrics
+from cosim.version import __version__
 
 FAIL_ENV = "COSIM_FAIL_REPS"
 

@@ -1,0 +1,151 @@
+"""The Python API: what the command line does, as functions for notebooks and scripts.
+
+Units are SI throughout (s, bit, Hz, bit/s; docs/model.md section 1). Bad
+input raises :class:`cosim.ScenarioError` (the error that ``cosim`` turns
+into exit status 2, with the same one-line message); an engine that cannot
+run a scenario raises :class:`cosim.errors.EngineError`.
+
+::
+
+    import cosim
+
+    sc = cosim.load_scenario("scenarios/paper-table1.toml", {"sensing.ks": 5})
+    run = cosim.simulate(sc, seed=2)
+    run.summary["loss_rate"], run.trajectory[-1]      # the dict of `cosim run --json`
+    cosim.bounds(sc)["ks_knee"]                        # the dict of `cosim bounds --json`
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cosim.jsonsafe import clean
+from cosim.scenario import Overrides, Scenario, from_dict, load
+
+__all__ = ["Simulation", "bounds", "load_scenario", "replay", "simulate", "validate"]
+
+ScenarioLike = Scenario | str | os.PathLike | Mapping[str, Any]
+
+
+def load_scenario(source: ScenarioLike, overrides: Overrides = ()) -> Scenario:
+    """A validated scenario from a TOML path, a nested dict (as TOML gives) or a Scenario.
+
+    ``overrides``: a mapping of dotted keys to values (``{"sensing.ks": 12}``)
+    or a list of ``--set`` strings (``["sensing.ks=12"]``).
+    """
+    if isinstance(source, Scenario):
+        if not overrides:
+            return source
+        return from_dict(_nested(source.data), overrides)
+    if isinstance(source, Mapping):
+        return from_dict(dict(source), overrides)
+    return load(Path(source), overrides)
+
+
+def _nested(data: dict[str, Any]) -> dict[str, Any]:
+    """A resolved scenario's data as a raw nested dict (snr_db dropped: snr is resolved)."""
+    out = {k: (_nested(v) if isinstance(v, dict) else v) for k, v in data.items()}
+    for link in ("uplink", "downlink"):
+        out.get("network", {}).get(link, {}).pop("snr_db", None)
+    return out
+
+
+class Simulation:
+    """One simulated run (see :func:`simulate`).
+
+    ``summary``: the dict of ``cosim run --json`` (NaN and inf as None).
+    Arrays (SI units): ``t`` (plant step times, s), ``trajectory`` (X_m per
+    step, steps x n), ``commands`` (U_m applied per step); per link in
+    ``delays[link]`` and ``departures[link]`` the delivered packets' delays and
+    delivery times (s, delivery order); per closed round, in closing order,
+    ``rounds`` (index j), ``cycle_times`` (s, NaN if lost) and ``lost``.
+    ``result`` is the engine's :class:`~cosim.engine.RunResult`.
+    """
+
+    def __init__(self, result: Any, summary: dict[str, Any]) -> None:
+        self.result = result
+        self.summary = summary
+        spec = result.spec
+        self.trajectory: np.ndarray = np.asarray(result.trajectory)
+        self.t: np.ndarray = np.arange(len(self.trajectory)) * spec.dt
+        self.commands: np.ndarray = np.asarray(result.commands)
+        self.delays: dict[str, np.ndarray] = dict(result.delays)
+        self.departures: dict[str, np.ndarray] = dict(result.departures)
+        rounds = result.rounds
+        self.rounds: np.ndarray = rounds.j
+        self.cycle_times: np.ndarray = rounds.cycle_time
+        self.lost: np.ndarray = rounds.lost
+
+    def __repr__(self) -> str:
+        s = self.summary
+        return (f"Simulation({s['mode']}, seed {s['seed']}, {s['duration']:g} s, "
+                f"{s['rounds']} rounds, loss rate {s['loss_rate']})")
+
+
+def simulate(scenario: ScenarioLike, *, seed: int | None = None,
+             log: str | os.PathLike | None = None, engine: str = "simpy") -> Simulation:
+    """Simulate a scenario at packet level (``cosim run``) and return a :class:`Simulation`.
+
+    ``seed`` overrides ``run.seed``; ``log``: an MCAP file to write (``.mcap``),
+    None for none; ``engine``: "simpy" or "vector" (open loop only, no log).
+    """
+    from cosim.errors import UsageError
+    from cosim.runner import simulate_scenario
+
+    sc = load_scenario(scenario)
+    if seed is not None and seed < 0:
+        raise UsageError("seed: must be >= 0")
+    out = None if log is None else str(log)
+    if out is not None and not out.endswith(".mcap"):
+        raise UsageError(f"log: the log file must end in .mcap, got {out!r}")
+    result = simulate_scenario(sc, seed=seed, out=out, engine=engine)
+    summary = result.summary()
+    if out is not None:
+        summary["log"] = out
+    return Simulation(result, clean(summary))
+
+
+def bounds(scenario: ScenarioLike) -> dict[str, Any]:
+    """The analytical model at a scenario: the dict of ``cosim bounds --json``."""
+    from cosim.budget import bounds_report
+
+    return clean(bounds_report(load_scenario(scenario)))
+
+
+def replay(path: str | os.PathLike) -> dict[str, Any]:
+    """A log's figures, from its messages: the dict of ``cosim replay --json``."""
+    from cosim.log.accumulator import replay_log
+
+    summary, _ = replay_log(str(path))
+    return clean(summary)
+
+
+def validate(scenario: ScenarioLike, *, reps: int, executor: str = "local",
+             workers: int | None = None, scheduler: str | None = None,
+             store: str | os.PathLike | None = None, engine: str = "simpy",
+             report: str | os.PathLike | None = None) -> dict[str, Any]:
+    """Monte Carlo validation (``cosim validate``): the dict of ``cosim validate --json``.
+
+    ``reps`` replications of every sweep point, on a local process pool
+    (``workers``, default one per core) or Dask (``scheduler`` address, or a
+    LocalCluster); results go to the SQLite ``store`` (default
+    ``runs/validate.sqlite``) and are reused when run again; ``report``: a
+    folder for ``index.html`` and ``summary.md``.
+    """
+    from cosim.montecarlo.store import DEFAULT_STORE
+    from cosim.montecarlo.sweep import validate as run_validation
+
+    sc = load_scenario(scenario)
+    store = str(store) if store is not None else DEFAULT_STORE
+    res = run_validation(sc, reps, executor=executor, workers=workers, scheduler=scheduler,
+                         store=store, engine=engine, progress=False)
+    if report is not None:
+        from cosim.report.html import write_report
+
+        write_report(store, str(report), scenario=res["scenario_hash"], reps=reps)
+    return clean(res)

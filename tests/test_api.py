@@ -1,0 +1,126 @@
+"""The Python API (cosim.load_scenario, simulate, bounds, replay, validate) against the CLI."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import cosim
+
+ROOT = Path(__file__).resolve().parents[1]
+TABLE1 = str(ROOT / "scenarios" / "paper-table1.toml")
+SHORT = {"run.duration": 2.0}
+
+
+def cli_json(*args: str) -> dict:
+    r = subprocess.run([sys.executable, "-m", "cosim", *args], capture_output=True, text=True,
+                       cwd=ROOT, timeout=300)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout)
+
+
+def no_wall(d):
+    if isinstance(d, dict):
+        return {k: no_wall(v) for k, v in d.items() if not k.startswith("wall")}
+    if isinstance(d, list):
+        return [no_wall(v) for v in d]
+    return d
+
+
+def test_the_readme_example_runs_as_printed(monkeypatch, capsys):
+    text = (ROOT / "README.md").read_text()
+    code = re.search(r"## Python API.*?```python\n(.*?)```", text, re.S).group(1)
+    monkeypatch.chdir(ROOT)
+    exec(compile(code, "README.md", "exec"), {})
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[-1] == "240"
+    assert lines[1].startswith("(101, 3)")
+
+
+def test_overrides_as_mapping_or_strings_are_the_same():
+    a = cosim.load_scenario(TABLE1, {"sensing.ks": 12, "network.uplink.snr_db": 10.0})
+    b = cosim.load_scenario(TABLE1, ["sensing.ks=12", "network.uplink.snr_db=10.0"])
+    assert a.data == b.data and a["sensing"]["ks"] == 12
+    assert a["network"]["uplink"]["snr"] == pytest.approx(10.0)
+    c = cosim.load_scenario({"sensing": {"ks": 12}, "network": {"uplink": {"snr_db": 10.0}}})
+    assert c.data == a.data
+    assert cosim.load_scenario(a) is a
+    d = cosim.load_scenario(a, {"sensing.ks": 3})  # a resolved scenario, overridden again
+    assert d["sensing"]["ks"] == 3 and d["network"]["uplink"]["snr"] == a["network"]["uplink"]["snr"]
+
+
+@pytest.mark.parametrize("bad, key", [
+    ({"sensing.kz": 1}, "sensing.kz"), ({"sensing.ks": 0}, "sensing.ks"),
+    (["sensing.ks=abc def"], "sensing.ks"), ("sensing.ks=3", "overrides"),
+])
+def test_bad_input_raises_the_error_the_cli_prints(bad, key):
+    with pytest.raises(cosim.ScenarioError) as exc:
+        cosim.load_scenario(TABLE1, bad)
+    msg = str(exc.value)
+    assert msg.startswith(key) and "\n" not in msg
+    if isinstance(bad, list):  # the command line says the very same line
+        r = subprocess.run([sys.executable, "-m", "cosim", "bounds", TABLE1, "--set", bad[0]],
+                           capture_output=True, text=True, cwd=ROOT, timeout=60)
+        assert r.returncode == 2 and r.stderr.strip() == f"cosim: error: {msg}"
+
+
+def test_simulate_equals_cosim_run_json_and_its_arrays_are_the_run(tmp_path):
+    sc = cosim.load_scenario(TABLE1, SHORT)
+    run = cosim.simulate(sc, seed=3, log=tmp_path / "r.mcap")
+    cli = cli_json("run", TABLE1, "--set", "run.duration=2.0", "--seed", "3", "--json",
+                   "--out", str(tmp_path / "c.mcap"))
+    a, b = no_wall(run.summary), no_wall(cli)
+    assert a.pop("log") == str(tmp_path / "r.mcap") and b.pop("log")
+    assert a == b
+    s = run.summary
+    assert run.trajectory.shape == (41, 3) and run.t[-1] == pytest.approx(2.0)
+    assert run.trajectory[-1].tolist() == s["final_state"]
+    assert run.delays["uplink"].size == s["links"]["uplink"]["delivered"]
+    assert float(np.quantile(run.delays["uplink"], 0.5)) == s["links"]["uplink"]["delay_p50"]
+    assert run.cycle_times.size == s["rounds"] and int(run.lost.sum()) == s["rounds_lost"]
+    assert np.all(np.diff(run.departures["downlink"]) >= 0)
+    # the log replays to the same figures
+    rep = cosim.replay(tmp_path / "r.mcap")
+    assert rep["loss_rate"] == s["loss_rate"] and rep["cycle_time_p99"] == s["cycle_time_p99"]
+    assert rep == no_wall(cli_json("replay", str(tmp_path / "r.mcap"), "--json")) | {
+        k: v for k, v in rep.items() if k.startswith("wall")}
+
+
+def test_simulate_on_the_vector_engine():
+    sc = cosim.load_scenario(TABLE1, {"run.mode": "open-loop", "run.duration": 2.0})
+    a, b = cosim.simulate(sc), cosim.simulate(sc, engine="vector")
+    assert no_wall(a.summary) == no_wall(b.summary)
+    assert np.array_equal(a.delays["uplink"], b.delays["uplink"])
+    with pytest.raises(cosim.EngineError, match="run.mode"):
+        cosim.simulate(TABLE1, engine="vector")
+
+
+def test_bounds_equals_cosim_bounds_json():
+    sc = cosim.load_scenario(TABLE1, {"network.bandwidth_total": 110e3})
+    b = cosim.bounds(sc)
+    assert b == cli_json("bounds", TABLE1, "--set", "network.bandwidth_total=110e3", "--json")
+    assert b["ks_knee"] == 17 and math.isfinite(b["eps_c"])
+
+
+def test_validate_equals_cosim_validate_json(tmp_path):
+    sc = {"run": {"duration": 1.0}, "sweep": {"parameter": "sensing.ks", "values": [1, 4]}}
+    res = cosim.validate(sc, reps=2, workers=2, store=tmp_path / "v.sqlite",
+                         report=tmp_path / "rep")
+    assert [p["overrides"] for p in res["points"]] == [{"sensing.ks": 1}, {"sensing.ks": 4}]
+    assert (tmp_path / "rep" / "index.html").is_file()
+    path = tmp_path / "s.toml"
+    path.write_text('[run]\nduration = 1.0\n[sweep]\nparameter = "sensing.ks"\n'
+                    "values = [1, 4]\n")
+    cli = cli_json("validate", str(path), "--reps", "2", "--store", str(tmp_path / "v.sqlite"),
+                   "--json")
+    assert cli["reused"] == 4 and cli["replications"] == 4
+    assert no_wall(cli)["points"] == no_wall(res)["points"]
+    assert os.path.getsize(tmp_path / "v.sqlite") > 0
