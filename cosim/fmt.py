@@ -1,8 +1,10 @@
 """Number formatting of the text outputs: SI prefixes and short numbers.
 
 :func:`si` writes a quantity with an SI prefix (``3.951 ms``, ``891.4 kHz``),
-:func:`num` a dimensionless number (``0.05263``, ``1.3e-111``), :func:`literal`
-a value as the user wrote it (in error messages). None and NaN are ``n/a``.
+:func:`num` a dimensionless number (``0.05263``, ``1.3e-111``), :func:`fixed`
+a number with fixed decimals and a unit (``3.45 s``), :func:`pct` a share as a
+percentage (``1.2 %``), :func:`literal` a value as the user wrote it (in error
+messages). None and NaN are ``n/a``.
 
 This module imports nothing from cosim.
 """
@@ -13,7 +15,7 @@ import json
 import math
 from typing import Any
 
-__all__ = ["literal", "num", "si"]
+__all__ = ["fixed", "literal", "num", "pct", "si"]
 
 _PREFIXES = ((1e9, "G"), (1e6, "M"), (1e3, "k"), (1.0, ""), (1e-3, "m"), (1e-6, "u"))
 
@@ -50,6 +52,23 @@ def num(x: Any, digits: int = 4) -> str:
     if isinstance(x, float):
         return f"{x:.{digits}g}"
     return str(x)
+
+
+def fixed(x: Any, unit: str = "", digits: int = 2, missing: str = "n/a") -> str:
+    """``x`` with ``digits`` decimals and ``unit`` appended as given (``" s"``);
+    ``missing`` for None, NaN and infinity."""
+    if x is None or not math.isfinite(x):
+        return missing
+    return f"{x:.{digits}f}{unit}"
+
+
+def pct(x: Any) -> str:
+    """A share in [0, 1] as a percentage: 1 decimal, 2 significant digits below 0.1 %."""
+    if x is None or not math.isfinite(x):
+        return "n/a"
+    if x == 0:
+        return "0"
+    return f"{100 * x:.2g} %" if x < 1e-3 else f"{100 * x:.1f} %"
 
 
 def literal(v: Any) -> str:

@@ -21,13 +21,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from cosim.errors import (  # noqa: F401 - EngineError, LogPathError re-exported
-    EngineError,
-    LogError,
-    LogPathError,
-    ScenarioError,
-    UsageError,
-)
+from cosim.errors import LogError, LogPathError, ScenarioError, UsageError
 from cosim.progress import ProgressBar
 from cosim.scenario import Scenario, from_json
 from cosim.version import __version__
@@ -142,7 +136,8 @@ def run_scenario(
     """Simulate ``sc`` and return its summary; with ``out``, write the MCAP log there.
 
     ``engine``: "simpy" (the event-driven loop, any scenario, logs) or "vector"
-    (open-loop scenarios only, no log); :class:`EngineError` if it cannot run ``sc``.
+    (open-loop scenarios only, no log, no progress and no signal handling: it
+    is quick); :class:`~cosim.errors.EngineError` if it cannot run ``sc``.
     The summary has ``log`` (the path) when a log was written.
     """
     summary = simulate_scenario(sc, seed=seed, out=out, progress=progress,

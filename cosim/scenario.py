@@ -24,6 +24,7 @@ import numpy as np
 
 from cosim.errors import ScenarioError
 from cosim.fmt import literal as _fmt
+from cosim.names import FADINGS, RATE_MODELS, SERVICES
 
 
 @dataclass(frozen=True)
@@ -66,7 +67,7 @@ def _link_keys(snr: float, e: float, theta: float) -> dict[str, Key]:
                               check=_prob_open),
         "theta": Key("float", theta, "1/bit", "QoS exponent theta of the design", check=_gt0),
         "service": Key("choice", "fading", "", "frame service, or a verification model",
-                       choices=("fading", "exponential", "deterministic")),
+                       choices=SERVICES),
         "mu": Key("float", None, "packet/s", "exponential service rate (service = exponential)",
                   check=_gt0, optional=True),
         "rate": Key("float", None, "bit/s", "constant bit rate (service = deterministic)",
@@ -135,11 +136,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "blocklength": Key("int", 200, "channel uses", "frame length n (Table I's L)",
                            check=_ge1),
         "fading": Key("choice", "rayleigh", "", "block fading of the power gain",
-                      choices=("rayleigh", "awgn", "nakagami")),
+                      choices=FADINGS),
         "nakagami_m": Key("float", 1.0, "", "Nakagami shape m >= 1/2 (fading = nakagami)",
                           check=lambda v: None if v >= 0.5 else "must be >= 0.5"),
         "rate_model": Key("choice", "fbl", "", "service rate formula",
-                          choices=("fbl", "shannon", "paper")),
+                          choices=RATE_MODELS),
         "departure_model": Key("choice", "chang", "", "downlink arrival model of Theorem 2",
                                choices=("chang", "paper")),
         "frame_aware": Key("bool", False, "", "add frame and batch limits to the network stage"),

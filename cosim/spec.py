@@ -1,5 +1,8 @@
 """The loop spec: one immutable description of a loop, built from a scenario in one place.
 
+(Immutable in its fields and compared by identity; the SeedSequences it holds
+are only read: the engines derive their generators from them.)
+
 Every engine (the SimPy loop, the vector engine), the Monte Carlo worker and
 the model of a sweep point read a :class:`LoopSpec`; none of them re-derives
 times, counts, the allocation, deadlines or seeds from the scenario. Units:
@@ -40,14 +43,16 @@ def resolve_deadline(explicit: float | None, d_max: float) -> float:
     return d if d > 0 else 0.0
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class LinkSpec:
     """One link (uplink or downlink) as every engine builds it.
 
     ``bandwidth`` [Hz] and ``deadline`` [s] are those in force from t = 0 (the
     joint P1 may change them during a run); ``service`` is "fading" (frame
     service, section 2), "exponential" (``mu`` packets/s) or "deterministic"
-    (``rate`` bit/s); ``ideal``: lossless and zero-delay.
+    (``rate`` bit/s); ``ideal``: lossless and zero-delay. ``deadline_key`` is
+    the link's own ``deadline`` key (None if not given), which wins over any
+    D_max the controller puts in force later (:func:`resolve_deadline`).
     """
 
     name: str
@@ -63,12 +68,13 @@ class LinkSpec:
     mu: float | None
     rate: float | None
     ideal: bool
+    deadline_key: float | None
     fading_seed: np.random.SeedSequence = field(repr=False)
     error_seed: np.random.SeedSequence = field(repr=False)
     service_seed: np.random.SeedSequence = field(repr=False)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class ControlSpec:
     """The controller's constants: weights, P1's options, the estimator, the actuator."""
 
@@ -85,7 +91,7 @@ class ControlSpec:
     actuator: str
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class LoopSpec:
     """One loop: its clock, traffic, plant, controller, allocation and links.
 
@@ -159,7 +165,7 @@ def _link_spec(sc: Scenario, seed: int, name: str, bandwidth: float, d_max: floa
         blocklength=int(net["blocklength"]), snr=float(ln["snr"]),
         error_prob=float(ln["decoding_error"]), fading=net["fading"],
         nakagami_m=float(net["nakagami_m"]), rate_model=net["rate_model"],
-        mu=ln["mu"], rate=ln["rate"], ideal=bool(net["ideal"]),
+        mu=ln["mu"], rate=ln["rate"], ideal=bool(net["ideal"]), deadline_key=ln["deadline"],
         fading_seed=component_seed(seed, f"{name}.fading"),
         error_seed=component_seed(seed, f"{name}.errors"),
         service_seed=component_seed(seed, f"{name}.service"),

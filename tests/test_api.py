@@ -54,7 +54,8 @@ def test_overrides_as_mapping_or_strings_are_the_same():
     assert c.data == a.data
     assert cosim.load_scenario(a) is a
     d = cosim.load_scenario(a, {"sensing.ks": 3})  # a resolved scenario, overridden again
-    assert d["sensing"]["ks"] == 3 and d["network"]["uplink"]["snr"] == a["network"]["uplink"]["snr"]
+    assert d["sensing"]["ks"] == 3
+    assert d["network"]["uplink"]["snr"] == a["network"]["uplink"]["snr"]
 
 
 @pytest.mark.parametrize("bad, key", [

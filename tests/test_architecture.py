@@ -111,11 +111,37 @@ def test_nothing_but_the_entry_point_imports_the_command_line():
     assert users == ["cosim.__main__"]
 
 
-def test_theory_is_the_bottom_layer():
+def _leaves(graph: dict[str, set[str]]) -> set[str]:
+    """Modules that import nothing of cosim (errors, names, version, ...)."""
+    return {m for m, edges in graph.items() if not edges}
+
+
+@pytest.mark.parametrize("layer, may_not_import", [
+    ("cosim.theory", ("cosim.",)),  # the bottom: nothing but itself and leaf modules
+    ("cosim.network", ("cosim.engine", "cosim.spec", "cosim.control", "cosim.log",
+                       "cosim.montecarlo", "cosim.report", "cosim.cli", "cosim.runner")),
+    ("cosim.log", ("cosim.engine", "cosim.network", "cosim.control", "cosim.montecarlo",
+                   "cosim.report", "cosim.cli", "cosim.runner")),
+    ("cosim.control", ("cosim.engine", "cosim.network", "cosim.log", "cosim.montecarlo",
+                       "cosim.report", "cosim.cli", "cosim.runner")),
+    ("cosim.engine", ("cosim.montecarlo", "cosim.report", "cosim.cli", "cosim.runner")),
+])
+def test_layers_import_only_downwards(layer, may_not_import):
     graph = import_graph()
+    leaves = _leaves(graph)
     for m, edges in graph.items():
-        if m.startswith("cosim.theory"):
-            assert all(e.startswith("cosim.theory") for e in edges), (m, edges)
+        if m == layer or m.startswith(layer + "."):
+            bad = sorted(e for e in edges - leaves if not e.startswith(layer)
+                         and any(e == p.rstrip(".") or e.startswith(p) for p in may_not_import))
+            assert bad == [], f"{m} imports {bad}"
+
+
+def test_long_modules_say_why_they_are_one_concept():
+    for path in PKG.rglob("*.py"):
+        text = path.read_text()
+        if text.count("\n") > 450:
+            doc = ast.get_docstring(ast.parse(text)) or ""
+            assert "one concept" in doc.lower(), f"{path}: {text.count(chr(10))} lines"
 
 
 @pytest.mark.parametrize("explicit, d_max, expected", [

@@ -16,6 +16,7 @@ from mcap.reader import make_reader
 from mcap.records import Chunk, Message
 from mcap.stream_reader import breakup_chunk
 
+from cosim.jsonsafe import clean as sanitize
 from cosim.log import (
     P1_STATUSES,
     TOPIC_SCHEMAS,
@@ -25,7 +26,6 @@ from cosim.log import (
     encode_message,
     iter_messages,
     read_metadata,
-    sanitize,
 )
 
 SCENARIO: dict[str, Any] = {

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from cosim import scenario
+from cosim.errors import StoreError
 from cosim.montecarlo.codec import unpack_arrays
 from cosim.montecarlo.sweep import validate
 from cosim.summary import (
@@ -176,5 +177,5 @@ def test_store_refuses_another_seeding(quick, tmp_path) -> None:
     store = str(quick[0] / "fig3.sqlite")
     res = validate(sc, 1, workers=1, store=store, seeding="common", progress=False)
     assert (res["reused"], res["ran"]) == (3, 0)
-    with pytest.raises(ValueError, match="seeding"):
+    with pytest.raises(StoreError, match="seeding"):
         validate(sc, 1, workers=1, store=store, progress=False)

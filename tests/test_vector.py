@@ -266,7 +266,7 @@ def test_closed_loop_is_refused():
 def test_frame_bits_are_the_service_bits(kw):
     seeds = {"fading_seed": np.random.SeedSequence(5), "error_seed": np.random.SeedSequence(6)}
     svc = FrameService(20.0, 200, 0.05, block_size=256, **kw, **seeds)
-    fb = FrameBits(svc, 1e5, **seeds)
+    fb = FrameBits(svc, 1e5)
     ref = svc.bits(0, 256 * 12, 1e5)
     rng = np.random.default_rng(1)
     for _ in range(5):
@@ -334,7 +334,7 @@ def test_frame_queue_against_frame_link_with_tiny_windows():
     env.run(until=t_end)
     times = np.array(put)
     sizes = sizes[:times.size]
-    q = FrameQueue(svc, w, d, t_end=t_end, fading_seed=3, error_seed=4, gap=3, margin=2,
+    q = FrameQueue(svc, w, d, t_end=t_end, gap=3, margin=2,
                    window_packets=11, window_span=40)
     half = times.size // 2
     out = [q.run(times[:half], sizes[:half]), q.run(times[half:], sizes[half:])]

@@ -3,7 +3,7 @@
 Runs, in one process, the same open-loop scenario (the paper's Table I
 scenario in open-loop mode, rayleigh fading, fbl rates) with
 
-1. the SimPy engine (:class:`cosim.loop.Loop`, ``log=None``) for
+1. the SimPy engine (:class:`cosim.engine.loop.Loop`, ``log=None``) for
    ``--simpy-duration`` simulated seconds, and
 2. the vector engine (:func:`cosim.engine.vector.run_vector`) for
    ``--vector-duration`` simulated seconds (longer, so that its wall time is

@@ -43,6 +43,8 @@ SCENARIOS = ROOT / "scenarios"
 sys.path.insert(0, str(ROOT))  # the cosim of this checkout, not another installed one
 
 from cosim import scenario  # noqa: E402
+from cosim.fmt import fixed, num, pct  # noqa: E402
+from cosim.jsonsafe import clean  # noqa: E402
 from cosim.montecarlo.runs import PointRuns, correlation, max_gap, point_runs  # noqa: E402
 from cosim.montecarlo.store import Store  # noqa: E402
 from cosim.montecarlo.sweep import prepare, validate  # noqa: E402
@@ -80,7 +82,7 @@ PANELS: dict[str, Panel] = {
 }
 
 
-# -- formatting (local until cosim/fmt.py, the package's SI formatter, lands) ---------------
+# -- labels of the swept parameters ---------------------------------------------------------
 def fmt_value(param: str, v: float) -> str:
     """A swept value with its unit (k_s as a count, W_0 in kHz/MHz, D_0 in ms)."""
     if param == "network.bandwidth_total":
@@ -103,28 +105,6 @@ def symbol(param: str) -> str:
     """The swept parameter's symbol (for legends and tables)."""
     return {"sensing.ks": "k_s", "network.bandwidth_total": "W_0",
             "network.cycle_deadline": "D_0"}.get(param, param)
-
-
-def _pct(x: float) -> str:
-    if not math.isfinite(x):
-        return "n/a"
-    if x == 0:
-        return "0"
-    if x < 1e-3:
-        return f"{100 * x:.2g} %"
-    return f"{100 * x:.1f} %"
-
-
-def _sci(x: float) -> str:
-    if not math.isfinite(x):
-        return "n/a"
-    return "0" if x == 0 else f"{x:.2g}"
-
-
-def _num(x: float, unit: str = "", digits: int = 2, missing: str = "n/a") -> str:
-    if x is None or not math.isfinite(x):
-        return missing
-    return f"{x:.{digits}f}{unit}"
 
 
 # -- the sweeps ----------------------------------------------------------------------------
@@ -213,8 +193,8 @@ def draw(pr: PanelResult, path: Path) -> None:
                "jitter": v.per_seed("jitter_rms"), "jitter_median": v.jitter,
                "drop_rate": v.mean("sample_drop_rate"),
                "label": (f"{symbol(pr.param)} = {v.label}: sample drops "
-                         f"{_pct(v.mean('sample_drop_rate'))}, rounds lost "
-                         f"{_pct(v.mean('loss_rate'))}")} for v in pr.values]
+                         f"{pct(v.mean('sample_drop_rate'))}, rounds lost "
+                         f"{pct(v.mean('loss_rate'))}")} for v in pr.values]
     path.write_bytes(seed_panel_figure(
         values, duration=pr.duration, settle_band=pr.settle_band,
         jitter_window=min(JITTER_WINDOW, pr.duration), value_axis=axis_name(pr.param),
@@ -236,12 +216,12 @@ def table(pr: PanelResult) -> list[str]:
         p1 = ", ".join(f"{k} {n}" for k, n in sorted(v.p1_status.items()))
         feas = "" if v.pred["feasible"] else " (infeasible)"
         rows.append(
-            f"| {v.label} | {_pct(v.mean('sample_drop_rate'))} | {_sci(v.pred['eps_u'])} | "
-            f"{v.mean('samples_per_round'):.1f} | {_pct(v.mean('loss_rate'))} | "
-            f"{_sci(v.pred['eps_c'])} | {_num(1e3 * v.median('cycle_time_p50'), ' ms', 1)} | "
-            f"{_num(v.t_half, ' s', 2, 'not reached')} | "
-            f"{_num(v.settling, ' s', 2, 'not settled')} | {_num(v.overshoot, ' m')} | "
-            f"{_num(v.jitter, ' m', 3)} | {p1} | {v.allocation} | "
+            f"| {v.label} | {pct(v.mean('sample_drop_rate'))} | {num(v.pred['eps_u'], 2)} | "
+            f"{v.mean('samples_per_round'):.1f} | {pct(v.mean('loss_rate'))} | "
+            f"{num(v.pred['eps_c'], 2)} | {fixed(1e3 * v.median('cycle_time_p50'), ' ms', 1)} | "
+            f"{fixed(v.t_half, ' s', 2, 'not reached')} | "
+            f"{fixed(v.settling, ' s', 2, 'not settled')} | {fixed(v.overshoot, ' m')} | "
+            f"{fixed(v.jitter, ' m', 3)} | {p1} | {v.allocation} | "
             f"{v.pred['knee']}{feas} |")
     return rows
 
@@ -301,18 +281,18 @@ def observations(pr: PanelResult) -> list[str]:
     if bad:
         ks = [int(v.value) if pr.param == "sensing.ks" else int(pr.fixed["ks"]) for v in bad]
         out.append("Sample drops far above the predicted eps_u: " + "; ".join(
-            f"{sym} = {v.label}: {_pct(v.mean('sample_drop_rate'))} vs {_sci(v.pred['eps_u'])}"
+            f"{sym} = {v.label}: {pct(v.mean('sample_drop_rate'))} vs {num(v.pred['eps_u'], 2)}"
             + (" (D_u,max below one batch's clearance)" if v.pred["below_batch"] else "")
             for v in bad) + ". Rounds still get through with fewer samples: "
             + ", ".join(f"{v.mean('samples_per_round'):.1f} of {k}"
                         for v, k in zip(bad, ks, strict=True))
             + " samples per round, round loss at most "
-            + _pct(max(v.mean("loss_rate") for v in bad)) + ".")
+            + pct(max(v.mean("loss_rate") for v in bad)) + ".")
     else:
         out.append("Sample drops stay of the order of the predicted eps_u or below for every "
-                   "value (max " + _pct(max(v.mean("sample_drop_rate") for v in vs)) + ").")
+                   "value (max " + pct(max(v.mean("sample_drop_rate") for v in vs)) + ").")
     loss = [v.mean("loss_rate") for v in vs]
-    out.append(f"Round loss rate: at most {_pct(max(loss))}.")
+    out.append(f"Round loss rate: at most {pct(max(loss))}.")
     slow = [v for v in vs if v.median("cycle_time_p50") > pr.fixed["T_d"]]
     if slow:
         out.append("Median cycle time exceeds T_d = "
@@ -393,13 +373,13 @@ def verdict(pr: PanelResult) -> list[str]:
             slower = max(s_r) > max(s_b, default=0.0) + 2 * td
             at = [v for v in rest if v.value == kn]
             same = at and all(max_gap(v, at[0])[0] < 1e-9 for v in rest)
-            drops = _pct(max(v.mean("sample_drop_rate") for v in rest))
+            drops = pct(max(v.mean("sample_drop_rate") for v in rest))
             worse = max(l_r - l_b, 0.0) > 0 or j_r > 1.5 * best_b.jitter
             tag = ("Borne out" if slower or o_r > o_b + 0.1 else
                    "Partly borne out" if worse else "Not borne out")
             text = (f"{tag}: degradation at the knee k_s* = {kn}. At and past it sample drops "
-                    f"reach {drops} and round loss goes from {_pct(l_b)} (below) to "
-                    f"{_pct(l_r)}; the jitter is {j_r:.3f} m against {best_b.jitter:.3f} m "
+                    f"reach {drops} and round loss goes from {pct(l_b)} (below) to "
+                    f"{pct(l_r)}; the jitter is {j_r:.3f} m against {best_b.jitter:.3f} m "
                     f"at best below the knee (k_s = {best_b.label})")
             text += (", since fewer samples arrive per round. " if j_r > best_b.jitter
                      else ". ")
@@ -421,19 +401,19 @@ def verdict(pr: PanelResult) -> list[str]:
     j_ratio = worst.jitter / ref.jitter if ref.jitter > 0 else math.inf
     slower = worst.settling > ref.settling + 2 * td
     loss_w = worst.mean("loss_rate")
-    sw, sr = _num(worst.settling, " s", 2, "-"), _num(ref.settling, " s", 2, "-")
+    sw, sr = fixed(worst.settling, " s", 2, "-"), fixed(ref.settling, " s", 2, "-")
     if slower or j_ratio > 1.5:
         out.append(f"Borne out, mildly: {symbol(pr.param)} = {worst.label} degrades the loop: "
                    f"jitter {worst.jitter:.3f} m vs {ref.jitter:.3f} m, overshoot "
                    f"{worst.overshoot:.2f} m vs {ref.overshoot:.2f} m, settling {sw} vs {sr}, "
-                   f"round loss {_pct(loss_w)}, sample drops "
-                   f"{_pct(worst.mean('sample_drop_rate'))}.")
+                   f"round loss {pct(loss_w)}, sample drops "
+                   f"{pct(worst.mean('sample_drop_rate'))}.")
     else:
         when = "during the approach" if t_w < min(worst.settling, ref.settling) else \
             "near the target"
         out.append(f"Not borne out: {symbol(pr.param)} = {worst.label} does not degrade the "
                    f"loop: jitter {worst.jitter:.3f} m vs {ref.jitter:.3f} m, settling {sw} vs "
-                   f"{sr}, although {_pct(worst.mean('sample_drop_rate'))} of the samples are "
+                   f"{sr}, although {pct(worst.mean('sample_drop_rate'))} of the samples are "
                    f"dropped; the trajectories differ by at most {d_w:.2f} m, at t = "
                    f"{t_w:.2f} s ({when}).")
     return out
@@ -472,11 +452,6 @@ def report(results: Sequence[PanelResult], wall: float) -> str:
 
 def dump(results: Sequence[PanelResult]) -> dict[str, Any]:
     """The numbers behind the tables (JSON-able)."""
-    def clean(x: Any) -> Any:
-        if isinstance(x, float) and not math.isfinite(x):
-            return None
-        return x
-
     out: dict[str, Any] = {}
     for pr in results:
         out[pr.panel.key] = {

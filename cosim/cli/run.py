@@ -11,6 +11,7 @@ from typing import Any
 from cosim.cli.output import print_json
 from cosim.errors import EngineError, LogPathError, UsageError
 from cosim.fmt import si
+from cosim.names import ENGINES
 
 __all__ = ["add_bounds_parser", "add_keys_parser", "add_run_parser", "cmd_bounds", "cmd_keys",
            "cmd_run"]
@@ -42,7 +43,7 @@ def add_run_parser(sub: Any) -> argparse.ArgumentParser:
     r.add_argument("--out", default=None, metavar="RUN.mcap",
                    help="MCAP log to write (default: runs/<scenario>-seed<N>.mcap)")
     r.add_argument("--no-log", action="store_true", help="write no log")
-    r.add_argument("--engine", choices=("simpy", "vector"), default="simpy",
+    r.add_argument("--engine", choices=ENGINES, default="simpy",
                    help="simulation engine: simpy (events, MCAP log) or vector (numpy, "
                         "open-loop only, no log; default: simpy)")
     r.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -66,9 +67,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     seed = int(sc["run"]["seed"] if args.seed is None else args.seed)
     if args.seed is not None and args.seed < 0:
         raise UsageError("--seed: must be >= 0")
-    if args.engine == "vector" and args.out is not None:
-        raise UsageError("--out: the vector engine writes no log (use --engine simpy)")
-    if args.engine == "vector":
+    if args.engine == "vector" and args.out is None:  # it writes no log: none by default
         args.no_log = True
     out = None if args.no_log else (args.out or str(default_log_path(sc, seed)))
     if out is not None and not out.endswith(".mcap"):

@@ -18,9 +18,10 @@ from pathlib import Path
 from typing import Any
 
 from cosim.cli.output import print_json
-from cosim.errors import StoreError, UsageError
+from cosim.errors import EngineError, StoreError, UsageError
 from cosim.fmt import num
 from cosim.montecarlo.store import DEFAULT_STORE
+from cosim.names import ENGINES
 
 
 def add_validate_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -33,7 +34,7 @@ def add_validate_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="replications per sweep point (>= 1)")
     v.add_argument("--executor", choices=("local", "dask"), default=None,
                    help="local process pool (default) or Dask")
-    v.add_argument("--engine", choices=("simpy", "vector"), default="simpy",
+    v.add_argument("--engine", choices=ENGINES, default="simpy",
                    help="simulation engine of the replications: simpy (default) or vector "
                         "(numpy, open-loop scenarios only; the same records, much faster)")
     v.add_argument("--workers", type=int, default=None, metavar="K",
@@ -97,14 +98,6 @@ def cmd_validate(args: argparse.Namespace) -> int:
             raise UsageError("--executor dask: needs dask[distributed] (pip install 'cosim[dask]')")
     sc = scenario.load(args.scenario, args.overrides)
     engine = getattr(args, "engine", None) or "simpy"
-    if engine == "vector":
-        from cosim.montecarlo.sweep import prepare
-
-        for ov, psc in prepare(sc):
-            if psc["run"]["mode"] != "open-loop":
-                where = f" (sweep point {ov})" if ov else ""
-                raise UsageError(f"--engine vector: runs open-loop scenarios only, run.mode is "
-                             f"{psc['run']['mode']!r}{where} (use --engine simpy)")
     if Path(args.store).is_dir():
         raise UsageError(f"--store: {args.store} is a directory")
 
@@ -123,6 +116,8 @@ def cmd_validate(args: argparse.Namespace) -> int:
         return status
     except StoreError as exc:
         raise UsageError(f"--store: {exc}") from None
+    except EngineError as exc:
+        raise UsageError(f"--engine {engine}: {exc}") from None
     except OSError as exc:
         if args.scheduler:
             raise UsageError(f"--scheduler: cannot reach {args.scheduler} ({exc})") from None

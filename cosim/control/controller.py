@@ -94,6 +94,11 @@ class EdgeController:
         #: per solve: (round, slack [J], J, status, wall_solve_ms)
         self.solves: list[tuple[int, float, float, str, float]] = []
 
+    @property
+    def p_l(self) -> np.ndarray:
+        """The Lyapunov matrix P_L of Theorem 3 (n x n, units of the cost)."""
+        return np.asarray(self.stage.p_l, dtype=float)
+
     # -- what the controller believes the device applies -------------------------------------
     def planned(self, m: int) -> float:
         """The previous sequence's command for plant step ``m`` (0 where it has none)."""

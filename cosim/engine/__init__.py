@@ -13,10 +13,8 @@ from typing import Any
 
 from cosim.engine.result import RunResult
 from cosim.errors import EngineError
+from cosim.names import ENGINES
 from cosim.spec import LoopSpec
-
-#: engine names, default first
-ENGINES = ("simpy", "vector")
 
 __all__ = ["ENGINES", "EngineError", "RunResult", "check", "run"]
 

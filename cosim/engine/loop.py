@@ -20,12 +20,13 @@ import simpy
 
 from cosim import events
 from cosim.control.controller import ControllerPort, EdgeController
-from cosim.engine.result import LINKS, ClosedRounds, LinkCounts, RunResult
+from cosim.engine.result import ClosedRounds, LinkCounts, RunResult
+from cosim.names import LINKS
 from cosim.network.ideal import IdealLink
 from cosim.network.link import make_link
 from cosim.network.packet import Packet
 from cosim.round import Round
-from cosim.spec import LinkSpec, LoopSpec
+from cosim.spec import LinkSpec, LoopSpec, resolve_deadline
 
 INF = math.inf
 
@@ -55,7 +56,6 @@ class Loop:
                  progress: Callable[[float], None] | None = None,
                  flush_every: float = 1.0) -> None:
         self.spec = spec
-        self.seed = spec.seed
         self.log = log
         self.progress = progress
         self.flush_every = flush_every
@@ -116,10 +116,11 @@ class Loop:
     def _apply_allocation(self, w_u: float, w_d: float, d_u: float, d_d: float) -> None:
         """Bandwidths [Hz] from each link's next frame on; deadlines [s] for packets
         enqueued from now on."""
+        up, dn = self.spec.uplink, self.spec.downlink
         self.uplink.set_bandwidth(w_u)
         self.downlink.set_bandwidth(w_d)
-        self.uplink.set_deadline(d_u)
-        self.downlink.set_deadline(d_d)
+        self.uplink.set_deadline(resolve_deadline(up.deadline_key, d_u))
+        self.downlink.set_deadline(resolve_deadline(dn.deadline_key, d_d))
 
     def _count_status(self, status: str) -> None:
         self.p1_status[status] = self.p1_status.get(status, 0) + 1
@@ -346,7 +347,7 @@ class Loop:
             trajectory=np.array(self.trajectory, dtype=float).reshape(-1, len(self.spec.x0)),
             commands=np.array(self.commands, dtype=float), p1_status=dict(self.p1_status),
             solves=list(ctl.solves) if ctl is not None else [],
-            p_l=np.asarray(ctl.stage.p_l, dtype=float) if ctl is not None else None,
+            p_l=ctl.p_l if ctl is not None else None,
             wall_seconds=self.wall_seconds)
 
     def summary(self) -> dict[str, Any]:

@@ -20,8 +20,6 @@ from cosim.spec import LoopSpec
 from cosim.summary import link_summary, loop_summary, settling_time
 from cosim.theory import PREDICTED_KEYS
 
-LINKS = ("uplink", "downlink")
-
 
 @dataclass(frozen=True)
 class LinkCounts:

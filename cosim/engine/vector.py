@@ -45,7 +45,8 @@ from typing import Any
 import numpy as np
 
 from cosim.engine.arrivals import chunks, resume_times
-from cosim.engine.result import LINKS, ClosedRounds, LinkCounts, RunResult
+from cosim.engine.result import ClosedRounds, LinkCounts, RunResult
+from cosim.names import LINKS, SERVICES
 from cosim.network.lindley import FrameQueue
 from cosim.network.server_queue import ServerQueue
 from cosim.network.service import FrameService
@@ -62,7 +63,7 @@ def vector_ready(spec: LoopSpec) -> str | None:
         return (f"run.mode: the vector engine runs open-loop scenarios only, "
                 f"got {spec.mode!r} (use --engine simpy)")
     for ls in spec.links:
-        if not ls.ideal and ls.service not in ("fading", "exponential", "deterministic"):
+        if not ls.ideal and ls.service not in SERVICES:
             return f"network.{ls.name}.service: the vector engine has no {ls.service!r} service"
     return None
 
@@ -204,6 +205,8 @@ def run_vector(spec: LoopSpec, *, chunk_packets: int = 1 << 15) -> RunResult:
                                - tally.dropped[name])
               for name in LINKS}
     delays = {name: _cat(tally.delays[name]) for name in LINKS}
+    departures = {name: _cat(tally.departures[name]) for name in LINKS}
+    tally.delays = tally.departures = {}  # the rounds closure keeps the tally: free these
     bits = {"uplink": spec.beta, "downlink": spec.command_bits}
     n_lost = sum(int(x.size) for x in tally.lost_j)
     n_ok = sum(int(x.size) for x in tally.ok_j)
@@ -211,13 +214,13 @@ def run_vector(spec: LoopSpec, *, chunk_packets: int = 1 << 15) -> RunResult:
     steps = spec.steps + 1
     return RunResult(
         spec, counts=counts, delays=delays,
-        departures={name: _cat(tally.departures[name]) for name in LINKS},
+        departures=departures,
         departed_bits={name: np.full(delays[name].size, bits[name]) for name in LINKS},
         cycle_delivered=_cat(tally.cycle), n_rounds=n_lost + n_ok, n_lost=n_lost,
         n_any_drop=n_drop, rounds=lambda: _closing_order(spec, tally),
         rounds_unresolved=max(0, tally.sensed - n_lost - n_ok),
         # open loop: the plant rests at x0 under zero commands
-        trajectory=np.broadcast_to(np.asarray(spec.x0, dtype=float), (steps, len(spec.x0))),
+        trajectory=np.tile(np.asarray(spec.x0, dtype=float), (steps, 1)),
         commands=np.zeros(steps), p1_status={}, solves=[], p_l=None, wall_seconds=wall)
 
 

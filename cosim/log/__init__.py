@@ -8,12 +8,12 @@
 - :mod:`cosim.log.accumulator` computes a run's figures from its log in one
   streaming pass (``cosim replay``); :mod:`cosim.log.compare` compares two logs
   message by message (``cosim replay --verify``).
-- :func:`sanitize` is :func:`cosim.jsonsafe.clean` (NaN/inf -> null, numpy -> plain).
+- Messages are cleaned by :func:`cosim.jsonsafe.clean` (NaN/inf -> null, numpy -> plain).
 """
 
 from .reader import LogError, LogReader, iter_messages, read_metadata
 from .schemas import P1_STATUSES, TOPIC_SCHEMAS
-from .writer import LogWriter, encode_message, package_versions, sanitize
+from .writer import LogWriter, encode_message, package_versions
 
 __all__ = [
     "P1_STATUSES",
@@ -25,5 +25,4 @@ __all__ = [
     "iter_messages",
     "package_versions",
     "read_metadata",
-    "sanitize",
 ]

@@ -48,6 +48,7 @@ import numpy as np
 
 from cosim.errors import LogError
 from cosim.log.reader import LogReader
+from cosim.names import LINKS
 from cosim.summary import SETTLING_FRACTION, link_summary, loop_summary, quantile
 
 __all__ = ["LINKS", "MAX_POINTS", "REQUIRED_TOPICS", "Replay", "Thinned", "logged_value",
@@ -57,7 +58,6 @@ __all__ = ["LINKS", "MAX_POINTS", "REQUIRED_TOPICS", "Replay", "Thinned", "logge
 MAX_POINTS = 20_000
 #: Topics every cosim log has (the plant state is written at t = 0).
 REQUIRED_TOPICS = ("/plant/state",)
-LINKS = ("uplink", "downlink")
 
 # --- compact streaming containers ---------------------------------------------------------
 

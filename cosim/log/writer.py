@@ -26,7 +26,7 @@ from cosim.jsonsafe import clean
 
 from .schemas import TOPIC_SCHEMAS, schema_bytes, schema_name
 
-__all__ = ["LogWriter", "PART_SUFFIX", "encode_message", "package_versions", "sanitize"]
+__all__ = ["LogWriter", "PART_SUFFIX", "encode_message", "package_versions"]
 
 #: Suffix of the file being written; renamed away on close.
 PART_SUFFIX = ".part"
@@ -100,7 +100,6 @@ _LENIENT = json.JSONEncoder(allow_nan=True, separators=(",", ":"), default=_defa
 
 
 #: The name this module has always exported for :func:`cosim.jsonsafe.clean`.
-sanitize = clean
 
 
 def encode_message(msg: Mapping[str, Any]) -> bytes:

@@ -55,8 +55,8 @@ from cosim.montecarlo.stats import (
     proportion,
     quantile_ci,
 )
+from cosim.names import LINKS
 
-LINKS = ("uplink", "downlink")
 EPS_BOUND = {"uplink": "eps_u", "downlink": "eps_d"}
 
 

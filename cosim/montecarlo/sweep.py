@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from cosim.engine import check
+from cosim.errors import EngineError, StoreError
 from cosim.jsonsafe import clean
 from cosim.montecarlo.analysis import analyse_point
 from cosim.montecarlo.executors import make_executor
@@ -134,8 +135,11 @@ def validate(
     fail_text = os.environ.get(FAIL_ENV, "")
     parse_fail_spec(fail_text)  # refuse a malformed hook before anything runs
     points = prepare(sc)
-    for _ov, psc in points:  # refuse what the engine cannot run before anything runs
-        check(loop_spec(psc), engine)
+    for ov, psc in points:  # refuse what the engine cannot run before anything runs
+        try:
+            check(loop_spec(psc), engine)
+        except EngineError as exc:
+            raise EngineError(f"{exc}{f' at sweep point {ov}' if ov else ''}") from None
     digest = sc.digest()
     root = int(sc["run"]["seed"])
     with Store(store) as st:
@@ -216,12 +220,12 @@ def validate(
 
 def _check_seeds(st: Store, digest: str, n_points: int, root: int,
                  seed_of: Callable[[int, int, int], int]) -> None:
-    """ValueError if a stored ok replication of ``digest`` ran with another seed."""
+    """StoreError if a stored ok replication of ``digest`` ran with another seed."""
     for i in range(n_points):
         for rec, _ in st.records(digest, i, with_arrays=False):
             want = seed_of(root, i, int(rec["rep"]))
             if int(rec["seed"]) != want:
-                raise ValueError(
+                raise StoreError(
                     f"{st.path}: replication {rec['rep']} of point {i} is stored with seed "
                     f"{rec['seed']}, this sweep's seeding gives {want}; use another store")
 

@@ -159,14 +159,10 @@ class FrameBits:
 
     A view of :meth:`FrameService.bits_at` (so bit for bit its :meth:`bits`):
     the rate is evaluated only at the frames asked for, which is what makes
-    idle frames cheap. ``fading_seed`` / ``error_seed`` are optional; if
-    given they must be the seeds ``frames`` was built with (ValueError).
+    idle frames cheap.
     """
 
-    def __init__(self, frames: FrameService, bandwidth: float,
-                 fading_seed: np.random.SeedSequence | int | None = None,
-                 error_seed: np.random.SeedSequence | int | None = None) -> None:
-        frames.check_seeds(fading_seed, error_seed)
+    def __init__(self, frames: FrameService, bandwidth: float) -> None:
         self.frames = frames
         self.bandwidth = float(bandwidth)
         self.serves = frames.serves(self.bandwidth)
@@ -217,8 +213,7 @@ class FrameQueue:
     ``deadline`` (s, relative to enqueueing) is ``D >= 0`` or inf (none);
     ``D = 0`` drops every packet at its first frame start (negative or NaN:
     ValueError, as for every link). Frame bits come from
-    ``frames.bits_at``; ``fading_seed`` / ``error_seed`` are optional and, if
-    given, must be the seeds ``frames`` was built with. Tuning (results do
+    ``frames.bits_at``. Tuning (results do
     not depend on it): ``gap`` (frames) splits clusters, ``margin`` (frames
     evaluated past a cluster's last arrival; default about 1.5 packets' worth
     at the SNR without fading), ``window_packets`` and ``window_span``
@@ -236,8 +231,6 @@ class FrameQueue:
         deadline: float = INF,
         *,
         t_end: float,
-        fading_seed: np.random.SeedSequence | int | None = None,
-        error_seed: np.random.SeedSequence | int | None = None,
         gap: int = 64,
         margin: int | None = None,
         window_packets: int = 1 << 16,
@@ -254,7 +247,7 @@ class FrameQueue:
         self.tf = float(frames.blocklength) / self.bandwidth
         self.t_end = float(t_end)
         self.last = last_boundary(self.t_end, self.tf)  # H: last frame boundary that counts
-        self.bits = FrameBits(frames, self.bandwidth, fading_seed, error_seed)
+        self.bits = FrameBits(frames, self.bandwidth)
         self.gap = int(gap)
         self.margin = None if margin is None else int(margin)
         self.window_packets, self.window_span = int(window_packets), int(window_span)

@@ -32,12 +32,11 @@ import numpy as np
 import simpy
 from simpy.events import URGENT
 
+from cosim.names import SERVICES
 from cosim.network.counter import DEFAULT_BLOCK
 from cosim.network.packet import INF, Link, OnDepart, Packet, check_bandwidth
 from cosim.network.server import ServerLink
 from cosim.network.service import BIT_TOL, NEVER, FrameService
-
-SERVICES = ("fading", "exponential", "deterministic")
 
 __all__ = ["FrameLink", "make_link", "SERVICES"]
 

@@ -31,8 +31,8 @@ from bisect import bisect_left
 import numpy as np
 from scipy import integrate
 
+from cosim.names import FADINGS, RATE_MODELS
 from cosim.network.counter import DEFAULT_BLOCK, BlockRuns, CounterStream, as_seed_sequence, gather
-from cosim.theory.capacity import FADINGS, RATE_MODELS
 from cosim.theory.fbl import fbl_rate, paper_rate, shannon_rate
 
 BIT_TOL = 1e-6
@@ -214,23 +214,6 @@ class FrameService:
         if self.rate_model == "paper":
             return self.paper_frame_bits(bandwidth)
         return self._awgn_bits
-
-    def check_seeds(
-        self,
-        fading_seed: np.random.SeedSequence | int | None = None,
-        error_seed: np.random.SeedSequence | int | None = None,
-    ) -> None:
-        """ValueError unless each seed given is the one its stream was built with.
-
-        A seed of a stream this service does not draw (or None) is not checked.
-        """
-        for what, seed, stream in (("fading_seed", fading_seed, self._gain),
-                                   ("error_seed", error_seed, self._err)):
-            if seed is None or stream is None:
-                continue
-            key = as_seed_sequence(seed, what).generate_state(2, np.uint64)
-            if not np.array_equal(key, stream.key):
-                raise ValueError(f"{what} is not the seed this FrameService was built with")
 
     def cumulative_bits(self, k0: int, k1: int, bandwidth: float | None = None) -> np.ndarray:
         """Inclusive cumulative sum of :meth:`bits`: entry i = bits of frames k0..k0+i.

@@ -140,7 +140,7 @@ class NetworkModel:
 PREDICTED_KEYS = ("W_u", "W_d", "eps_u", "eps_d", "eps_c", "D_u_max", "D_d_max")
 
 
-@dataclass
+@dataclass(frozen=True)
 class Allocation:
     """A network-stage solution; deadlines in s, bandwidths in Hz, rates in bit/s."""
 
@@ -245,9 +245,7 @@ def network_stage(net: NetworkModel, grid: int = 33) -> Allocation:
         return a
     w_hi = w0 - dn.min_bandwidth(net.lambda_d(w0))  # lambda_d can only fall as W_u grows
     if w_u_min + dn.min_bandwidth(net.lambda_d(w_hi)) > w0 * (1 + 1e-12) or w_hi <= w_u_min:
-        a = stage.evaluate(w_u_min)
-        a.feasible, a.reason = False, "bandwidth"
-        return a
+        return replace(stage.evaluate(w_u_min), feasible=False, reason="bandwidth")
     lo, hi = w_u_min, w_hi
     xs = np.linspace(lo, hi, grid)
     best_x, best = None, None
@@ -256,9 +254,7 @@ def network_stage(net: NetworkModel, grid: int = 33) -> Allocation:
         if a.feasible and (best is None or a.log10_eps_c < best.log10_eps_c):
             best_x, best = float(x), a
     if best is None:
-        a = stage.evaluate(float(xs[len(xs) // 2]))
-        a.feasible = False
-        return a
+        return replace(stage.evaluate(float(xs[len(xs) // 2])), feasible=False)
     step = (hi - lo) / (grid - 1)
     a_lo, a_hi = max(lo, best_x - step), min(hi, best_x + step)
 
@@ -273,7 +269,7 @@ def network_stage(net: NetworkModel, grid: int = 33) -> Allocation:
         if cand.feasible and cand.log10_eps_c <= best.log10_eps_c:
             best = cand
     if best.eps_c > net.eps_max:
-        best.feasible, best.reason = False, "eps_max"
+        best = replace(best, feasible=False, reason="eps_max")
     return best
 
 

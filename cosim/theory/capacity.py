@@ -27,6 +27,7 @@ import numpy as np
 from scipy.optimize import brentq
 from scipy.special import gammainc, gammaln
 
+from cosim.names import FADINGS, RATE_MODELS
 from cosim.theory._checks import (
     as_float,
     check_bandwidth,
@@ -35,11 +36,6 @@ from cosim.theory._checks import (
     check_snr,
 )
 from cosim.theory.fbl import dispersion, fbl_rate, paper_rate, qinv
-
-FADINGS = ("rayleigh", "awgn", "nakagami")
-"""Fading laws of the power gain (the one definition; the network layer imports it)."""
-RATE_MODELS = ("fbl", "shannon", "paper")
-"""Per-frame rate formulas (the one definition; the network layer imports it)."""
 
 _PANELS = 24
 _NODES = 24
