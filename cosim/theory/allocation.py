@@ -217,8 +217,7 @@ class _Stage:
             lo_d = dn.frame_time(w_d)
         d0 = net.cycle_deadline
         if lo_u + lo_d > d0:
-            bad.reason = "frames"
-            return bad
+            return replace(bad, reason="frames")
         du = _split_deadline(a_u, a_d, d0, lo_u, lo_d)
         dd = d0 - du
         l_u, l_d = a_u * du, a_d * dd
@@ -240,9 +239,7 @@ def network_stage(net: NetworkModel, grid: int = 33) -> Allocation:
     w_u_min = up.min_bandwidth(net.lambda_u)
     stage = _Stage(net)
     if not w_u_min < w0:
-        a = stage.evaluate(min(w_u_min, w0))
-        a.feasible, a.reason = False, "bandwidth"
-        return a
+        return replace(stage.evaluate(min(w_u_min, w0)), feasible=False, reason="bandwidth")
     w_hi = w0 - dn.min_bandwidth(net.lambda_d(w0))  # lambda_d can only fall as W_u grows
     if w_u_min + dn.min_bandwidth(net.lambda_d(w_hi)) > w0 * (1 + 1e-12) or w_hi <= w_u_min:
         return replace(stage.evaluate(w_u_min), feasible=False, reason="bandwidth")
