@@ -24,6 +24,7 @@ from cosim.theory.bounds import (
 )
 from cosim.theory.capacity import capacity_per_hz, effective_capacity, mean_frame_bits
 from cosim.theory.fbl import dispersion, fbl_rate, paper_rate, qinv, shannon_rate
+from cosim.theory.fdma import FdmaResult, fdma_stage, max_loops
 from cosim.theory.stability import (
     agv_continuous,
     agv_discrete,
@@ -33,9 +34,10 @@ from cosim.theory.stability import (
 )
 
 __all__ = [
-    "PREDICTED_KEYS", "Allocation", "LinkModel", "NetworkModel", "agv_continuous", "agv_discrete",
-    "capacity_per_hz", "dare_lyapunov", "decay_rate", "delay_bound", "dispersion",
-    "downlink_arrival_rate", "effective_capacity", "fallback_allocation", "fbl_rate", "knee",
-    "log_loop_loss", "loop_loss", "lqr_gain", "mean_frame_bits", "network_stage", "paper_rate",
-    "qinv", "shannon_rate", "stability_terms", "uplink_departure_rate", "violation_probability",
+    "PREDICTED_KEYS", "Allocation", "FdmaResult", "LinkModel", "NetworkModel", "agv_continuous",
+    "agv_discrete", "capacity_per_hz", "dare_lyapunov", "decay_rate", "delay_bound", "dispersion",
+    "downlink_arrival_rate", "effective_capacity", "fallback_allocation", "fbl_rate",
+    "fdma_stage", "knee", "log_loop_loss", "loop_loss", "lqr_gain", "max_loops",
+    "mean_frame_bits", "network_stage", "paper_rate", "qinv", "shannon_rate", "stability_terms",
+    "uplink_departure_rate", "violation_probability",
 ]
