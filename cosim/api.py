@@ -27,7 +27,7 @@ import numpy as np
 from cosim.jsonsafe import clean
 from cosim.scenario import Overrides, Scenario, from_dict, load
 
-__all__ = ["Simulation", "bounds", "load_scenario", "replay", "simulate", "validate"]
+__all__ = ["LoopRun", "Simulation", "bounds", "load_scenario", "replay", "simulate", "validate"]
 
 ScenarioLike = Scenario | str | os.PathLike | Mapping[str, Any]
 
@@ -55,24 +55,24 @@ def _nested(data: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-class Simulation:
-    """One simulated run (see :func:`simulate`).
+class LoopRun:
+    """The arrays of one loop of a run (SI units).
 
-    ``summary``: the dict of ``cosim run --json`` (NaN and inf as None).
-    Arrays (SI units): ``t`` (plant step times, s), ``trajectory`` (X_m per
-    step, steps x n), ``commands`` (U_m applied per step); per link in
-    ``delays[link]`` and ``departures[link]`` the delivered packets' delays and
-    delivery times (s, delivery order); per closed round, in closing order,
-    ``rounds`` (index j), ``cycle_times`` (s, NaN if lost) and ``lost``.
-    ``result`` is the engine's :class:`~cosim.engine.RunResult`.
+    ``t`` (plant step times, s), ``trajectory`` (X_m per step, steps x n),
+    ``commands`` (U_m applied per step); per link in ``delays[link]`` and
+    ``departures[link]`` the delivered packets' delays and delivery times (s,
+    delivery order); per closed round, in closing order, ``rounds`` (index j),
+    ``cycle_times`` (s, NaN if lost) and ``lost``. ``result`` is the engine's
+    :class:`~cosim.engine.RunResult`.
     """
 
-    def __init__(self, result: Any, summary: dict[str, Any]) -> None:
+    ARRAYS = ("t", "trajectory", "commands", "delays", "departures", "rounds", "cycle_times",
+              "lost", "result")
+
+    def __init__(self, result: Any) -> None:
         self.result = result
-        self.summary = summary
-        spec = result.spec
         self.trajectory: np.ndarray = np.asarray(result.trajectory)
-        self.t: np.ndarray = np.arange(len(self.trajectory)) * spec.dt
+        self.t: np.ndarray = np.arange(len(self.trajectory)) * result.spec.dt
         self.commands: np.ndarray = np.asarray(result.commands)
         self.delays: dict[str, np.ndarray] = dict(result.delays)
         self.departures: dict[str, np.ndarray] = dict(result.departures)
@@ -81,10 +81,34 @@ class Simulation:
         self.cycle_times: np.ndarray = rounds.cycle_time
         self.lost: np.ndarray = rounds.lost
 
+
+class Simulation:
+    """One simulated run (see :func:`simulate`).
+
+    ``summary``: the dict of ``cosim run --json`` (NaN and inf as None).
+    ``loops``: {name: :class:`LoopRun`} for a scenario with ``[[loops]]``; for
+    one without, the arrays of :class:`LoopRun` are attributes of the
+    simulation itself (``run.trajectory``, ``run.delays["uplink"]``, ...).
+    """
+
+    def __init__(self, cell: Any, summary: dict[str, Any]) -> None:
+        self.summary = summary
+        self.loops: dict[str, LoopRun] = {r.spec.name: LoopRun(r) for r in cell.results}
+        self._single = self.loops.get("") if cell.single else None
+
+    def __getattr__(self, name: str) -> Any:
+        single = self.__dict__.get("_single")
+        if single is not None and not name.startswith("_"):
+            return getattr(single, name)
+        if name in LoopRun.ARRAYS:
+            raise AttributeError(f"{name}: a run of several loops has its arrays per loop, "
+                                 f"in .loops[name] (names: {', '.join(self.loops)})")
+        raise AttributeError(name)
+
     def __repr__(self) -> str:
         s = self.summary
         return (f"Simulation({s['mode']}, seed {s['seed']}, {s['duration']:g} s, "
-                f"{s['rounds']} rounds, loss rate {s['loss_rate']})")
+                f"{len(self.loops)} loop(s), {s['rounds']} rounds, loss rate {s['loss_rate']})")
 
 
 def simulate(scenario: ScenarioLike, *, seed: int | None = None,
@@ -103,18 +127,21 @@ def simulate(scenario: ScenarioLike, *, seed: int | None = None,
     out = None if log is None else str(log)
     if out is not None and not out.endswith(".mcap"):
         raise UsageError(f"log: the log file must end in .mcap, got {out!r}")
-    result = simulate_scenario(sc, seed=seed, out=out, engine=engine)
-    summary = result.summary()
+    cell = simulate_scenario(sc, seed=seed, out=out, engine=engine)
+    summary = cell.summary()
     if out is not None:
         summary["log"] = out
-    return Simulation(result, clean(summary))
+    return Simulation(cell, clean(summary))
 
 
 def bounds(scenario: ScenarioLike) -> dict[str, Any]:
     """The analytical model at a scenario: the dict of ``cosim bounds --json``."""
-    from cosim.budget import bounds_report
+    from cosim.budget import bounds_report, loops_report
 
-    return clean(bounds_report(load_scenario(scenario)))
+    sc = load_scenario(scenario)
+    if sc.n_loops > 1:
+        return clean(loops_report(sc))
+    return clean(bounds_report(sc.loop_scenarios()[0][1]))
 
 
 def replay(path: str | os.PathLike) -> dict[str, Any]:

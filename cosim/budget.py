@@ -16,8 +16,10 @@ from cosim.theory import (
     LinkModel,
     NetworkModel,
     fallback_allocation,
+    fdma_stage,
     knee,
     log_loop_loss,
+    max_loops,
     network_stage,
 )
 
@@ -50,7 +52,8 @@ def network_model(sc: Scenario, ks: int | None = None) -> NetworkModel:
     )
 
 
-def design_allocation(sc: Scenario, net: NetworkModel | None = None) -> tuple[Allocation, str]:
+def design_allocation(sc: Scenario, net: NetworkModel | None = None, *,
+                      best: Allocation | None = None) -> tuple[Allocation, str]:
     """The allocation before the first solve and its status.
 
     Closed loop: the network-stage optimum ("optimal"), or the fallback of
@@ -59,7 +62,7 @@ def design_allocation(sc: Scenario, net: NetworkModel | None = None) -> tuple[Al
     each missing part taken from the network stage.
     """
     net = net or network_model(sc)
-    best = network_stage(net)
+    best = best or network_stage(net)
     if sc["run"]["mode"] == "open-loop":
         return _fixed_allocation(sc, net, best), "fixed"
     if best.feasible:
@@ -143,5 +146,46 @@ def bounds_report(sc: Scenario) -> dict[str, Any]:
         "batch_clearance_u": batch,
         "uplink_deadline_below_batch": bool(alloc.D_u_max < batch),
         "downlink_deadline_below_frame": bool(alloc.D_d_max < t_fd),
+        "max_loops": max_loops(net),
     }
     return rep
+
+
+#: per-loop keys of ``cosim bounds --json`` for a scenario of several loops
+LOOP_KEYS = ("W_u", "W_d", "eps_u", "eps_d", "eps_c", "D_u_max", "D_d_max", "lambda_u",
+             "lambda_d")
+
+
+def loops_report(sc: Scenario) -> dict[str, Any]:
+    """``cosim bounds --json`` of a scenario with ``[[loops]]``: the joint FDMA network stage.
+
+    ``loops``: per loop (copies expanded) its name, allocation status and
+    :data:`LOOP_KEYS`, plus k_s, C_u, C_d [bit/s] and log10 eps_c; ``max_loops``:
+    how many copies of the first loop fit W_0 alone (docs/model.md section 2).
+    """
+    loops = sc.loop_scenarios()
+    models = [network_model(lsc) for _, lsc in loops]
+    w0 = float(sc["network"]["bandwidth_total"])
+    res = fdma_stage(models, w0)
+    rows = []
+    for (name, lsc), m, a, status in zip(loops, models, res.allocations, res.statuses,
+                                         strict=True):
+        if lsc["run"]["mode"] == "open-loop":
+            a, status = design_allocation(lsc, m, best=a)
+        rows.append({"name": name, "allocation": status, "ks": m.ks,
+                     **a.as_dict(LOOP_KEYS), "log10_eps_c": a.log10_eps_c,
+                     "C_u": a.C_u, "C_d": a.C_d})
+    return {
+        "mode": sc["run"]["mode"],
+        "rate_model": sc["network"]["rate_model"],
+        "W_0": w0,
+        "D_0": float(sc["network"]["cycle_deadline"]),
+        "sharing": "fdma",
+        "n_loops": len(rows),
+        "feasible": bool(res.feasible),
+        "reason": res.reason,
+        "log10_eps_c_worst": max(r["log10_eps_c"] for r in rows),
+        "bandwidth_used": sum(r["W_u"] + r["W_d"] for r in rows),
+        "max_loops": max_loops(models[0], w0),
+        "loops": rows,
+    }

@@ -27,7 +27,7 @@ from cosim.scenario import Scenario, from_json
 from cosim.version import __version__
 
 if TYPE_CHECKING:
-    from cosim.engine.result import RunResult
+    from cosim.engine.result import CellResult
 
 
 class Interrupted(BaseException):
@@ -155,16 +155,17 @@ def simulate_scenario(
     progress: Callable[[float], None] | None = None,
     handle_signals: bool = False,
     engine: str = "simpy",
-) -> RunResult:
-    """:func:`run_scenario`, returning the engine's whole :class:`~cosim.engine.RunResult`."""
+) -> CellResult:
+    """:func:`run_scenario`, returning the engines' results of every loop."""
     from cosim import engine as engines
-    from cosim.engine.loop import Loop
-    from cosim.spec import loop_spec
+    from cosim.engine.cell import Cell
+    from cosim.spec import loop_specs
 
     if engine != "simpy":
-        spec = loop_spec(sc, seed)
-        engines.check(spec, engine, log=out is not None)
-        return engines.run(spec, engine)
+        specs = loop_specs(sc, seed)
+        for spec in specs:
+            engines.check(spec, engine, log=out is not None)
+        return engines.run_cell(specs, engine)
     seed = int(sc["run"]["seed"] if seed is None else seed)
     old: dict[int, Any] = {}
     guard = _SignalGuard()
@@ -195,7 +196,7 @@ def simulate_scenario(
                 guard.depth -= 1
             guard.check()
         log: Any = _GuardedLog(writer, guard) if handle_signals and writer is not None else writer
-        loop = Loop(loop_spec(sc, seed), log=log, progress=progress)
+        loop = Cell(loop_specs(sc, seed), log=log, progress=progress)
         result = loop.run()
         guard.closing = True  # a signal from here on cannot cut the log's summary/footer
         if writer is not None:

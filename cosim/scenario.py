@@ -264,6 +264,9 @@ def _flatten(raw: dict, prefix: str = "") -> dict[str, Any]:
     out: dict[str, Any] = {}
     for k, v in raw.items():
         dotted = f"{prefix}{k}"
+        if dotted == "loops":
+            out["loops"] = _raw_loops(v)
+            continue
         if isinstance(v, dict):
             if dotted not in SCHEMA:
                 raise ScenarioError(f"{dotted}: unknown section")
@@ -282,7 +285,7 @@ def parse_override(text: str) -> tuple[str, Any]:
     if "=" not in text:
         raise ScenarioError(f"--set: expected dotted.key=value, got {text!r}")
     key, raw = (s.strip() for s in text.split("=", 1))
-    if key not in KEYS:
+    if key not in KEYS and not key.startswith("loops."):
         raise ScenarioError(f"{key}: unknown key (in --set {text!r})")
     try:
         value = tomllib.loads(f"v = {raw}")["v"]
@@ -329,8 +332,28 @@ class Scenario:
                 flat.pop(p + "snr_db", None)
             if p + "snr_db" in overrides:
                 flat.pop(p + "snr", None)
-        flat.update(overrides)
+        for key, value in overrides.items():
+            _set_flat(flat, key, value)
         return resolve(flat, self.source)
+
+    @property
+    def n_loops(self) -> int:
+        """How many loops the scenario runs (copies counted; 1 without ``[[loops]]``)."""
+        return n_loops(self.data)
+
+    def loop_scenarios(self) -> list[tuple[str, Scenario]]:
+        """(name, scenario) of every loop, copies expanded (``agv-0``, ``agv-1``, ...).
+
+        A scenario without ``[[loops]]`` is one loop named "" (itself)."""
+        entries = self.data.get("loops")
+        if not entries:
+            return [("", self)]
+        base = _flatten_resolved({k: v for k, v in self.data.items() if k != "loops"})
+        out: list[tuple[str, Scenario]] = []
+        for e in entries:
+            sc = resolve({**base, **e["overrides"]}, self.source)
+            out += [(n, sc) for n in loop_names(e)]
+        return out
 
     def sweep_points(self) -> list[dict[str, Any]]:
         """Override dicts of the sweep table ([{}] when there is none)."""
@@ -356,7 +379,11 @@ def _flatten_resolved(data: dict) -> dict[str, Any]:
     for link in ("uplink", "downlink"):
         if flat[f"network.{link}.snr_db"] is not None:
             del flat[f"network.{link}.snr"]
-    return {k: v for k, v in flat.items() if v is not None}
+    out = {k: v for k, v in flat.items() if v is not None}
+    if data.get("loops"):
+        out["loops"] = [{"name": e["name"], "count": e["count"], "overrides": dict(e["overrides"])}
+                        for e in data["loops"]]
+    return out
 
 
 def data_get(data: dict, dotted: str) -> Any:
@@ -369,6 +396,8 @@ def data_get(data: dict, dotted: str) -> Any:
 
 def resolve(flat: dict[str, Any], source: str = "") -> Scenario:
     """Validate flat dotted values, fill defaults and check cross-key rules."""
+    flat = dict(flat)
+    raw_loops = flat.pop("loops", None)
     values: dict[str, Any] = {}
     for key, spec in KEYS.items():
         v = flat.get(key, spec.default)
@@ -381,6 +410,8 @@ def resolve(flat: dict[str, Any], source: str = "") -> Scenario:
         for part in section.split("."):
             node = node.setdefault(part, {})
         node[name] = v
+    if raw_loops is not None:
+        data["loops"] = _check_loops(raw_loops, flat)
     return Scenario(data, source)
 
 
@@ -416,17 +447,135 @@ def _cross_checks(v: dict[str, Any], given: dict[str, Any]) -> None:
         raise ScenarioError("run.duration: must be at least one plant step plant.dt")
     param = v["sweep.parameter"]
     if param is not None:
-        if param not in KEYS or param.startswith("sweep."):
+        is_loop = param.startswith("loops.")
+        if (param not in KEYS and not is_loop) or param.startswith("sweep."):
             raise ScenarioError(f"sweep.parameter: unknown key {param!r}")
         if v["sweep.values"] is None:
             raise ScenarioError("sweep.values: required with sweep.parameter")
         for i, x in enumerate(v["sweep.values"]):
             try:
-                _value(param, x, KEYS[param])
+                if is_loop:  # checked with the loops, point by point
+                    _loop_key(param)
+                else:
+                    _value(param, x, KEYS[param])
             except ScenarioError as exc:
                 raise ScenarioError(f"sweep.values[{i}]: {exc}") from None
     elif v["sweep.values"] is not None:
         raise ScenarioError("sweep.parameter: required with sweep.values")
+
+
+# --- [[loops]]: several loops, each the top-level plant/sensing/control plus its overrides ------
+
+#: sections a loop entry may override
+LOOP_SECTIONS = ("plant", "sensing", "control")
+#: most loops a scenario may expand to
+MAX_LOOPS = 1000
+_NAME_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_")
+
+
+def n_loops(data: dict[str, Any]) -> int:
+    """How many loops a resolved scenario's data (or its JSON form) runs."""
+    entries = data.get("loops") or []
+    return sum(1 if e.get("count") is None else int(e["count"]) for e in entries) or 1
+
+
+def loop_names(entry: dict[str, Any]) -> list[str]:
+    """The loops an entry stands for: its name, or ``name-0`` .. ``name-(count-1)``."""
+    if entry["count"] is None:
+        return [entry["name"]]
+    return [f"{entry['name']}-{i}" for i in range(entry["count"])]
+
+
+def _raw_loops(v: Any) -> list[dict[str, Any]]:
+    """``[[loops]]`` as given: a list of {name, count, overrides (flat, unchecked)}."""
+    if not isinstance(v, list) or not v or not all(isinstance(e, dict) for e in v):
+        raise ScenarioError("loops: expected an array of tables ([[loops]] entries)")
+    out = []
+    for i, e in enumerate(v):
+        name = e.get("name")
+        if not isinstance(name, str) or not name or not set(name) <= _NAME_CHARS:
+            raise ScenarioError(f"loops[{i}].name: required, letters, digits, - and _ only, "
+                                f"got {_fmt(name)}")
+        body = {k: x for k, x in e.items() if k not in ("name", "count")}
+        ov = {_loop_key(f"loops.{name}.{k}"): x for k, x in _dotted(body).items()}
+        out.append({"name": name, "count": e.get("count"), "overrides": ov})
+    return out
+
+
+def _dotted(node: dict, prefix: str = "") -> dict[str, Any]:
+    """A nested dict as dotted keys (no schema check)."""
+    out: dict[str, Any] = {}
+    for k, x in node.items():
+        if isinstance(x, dict):
+            out.update(_dotted(x, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = x
+    return out
+
+
+def _loop_key(key: str) -> str:
+    """The dotted key a ``loops.<name>.<key>`` override sets (``count`` or a per-loop key)."""
+    parts = key.split(".")
+    if len(parts) < 3:
+        raise ScenarioError(f"{key}: expected loops.<name>.<section>.<key> or "
+                            "loops.<name>.count")
+    inner = ".".join(parts[2:])
+    if inner == "count":
+        return inner
+    if inner not in KEYS:
+        raise ScenarioError(f"{key}: unknown key")
+    if inner.split(".")[0] not in LOOP_SECTIONS:
+        raise ScenarioError(f"{key}: a loop may override only the {', '.join(LOOP_SECTIONS)} "
+                            "sections")
+    return inner
+
+
+def _set_flat(flat: dict[str, Any], key: str, value: Any) -> None:
+    """Set dotted ``key`` in flat values: a top-level key, or ``loops.<name>.<key>``."""
+    if not key.startswith("loops."):
+        flat[key] = value
+        return
+    inner = _loop_key(key)
+    name = key.split(".")[1]
+    for e in flat.get("loops") or []:
+        if e["name"] == name:
+            if inner == "count":
+                e["count"] = value
+            else:
+                e["overrides"][inner] = value
+            return
+    raise ScenarioError(f"loops.{name}: no such loop (names: "
+                        f"{', '.join(e['name'] for e in flat.get('loops') or []) or 'none'})")
+
+
+def _check_loops(entries: list[dict[str, Any]], top: dict[str, Any]) -> list[dict[str, Any]]:
+    """Validate the entries against the top-level values; their canonical form."""
+    out, names = [], set()
+    for e in entries:
+        name, count = e["name"], e["count"]
+        if count is not None and (isinstance(count, bool) or not isinstance(count, int)
+                                  or not 1 <= count <= MAX_LOOPS):
+            raise ScenarioError(f"loops.{name}.count: must be an integer in 1..{MAX_LOOPS}, "
+                                f"got {_fmt(count)}")
+        ov = {}
+        for key, x in e["overrides"].items():
+            try:
+                ov[key] = _value(key, x, KEYS[key])
+            except ScenarioError as exc:
+                raise ScenarioError(f"loops.{name}.{exc}") from None
+        entry = {"name": name, "count": count, "overrides": ov}
+        for n in loop_names(entry):
+            if n in names:
+                raise ScenarioError(f"loops.{name}: loop name {n!r} is not unique")
+            names.add(n)
+        try:
+            resolve({**top, **e["overrides"]})
+        except ScenarioError as exc:
+            raise ScenarioError(f"loops.{name}: {exc}") from None
+        out.append(entry)
+    if len(names) > MAX_LOOPS:
+        raise ScenarioError(f"loops: {len(names)} loops, at most {MAX_LOOPS}")
+    return out
 
 
 Overrides = Iterable[str] | Mapping[str, Any]
@@ -457,7 +606,7 @@ def from_dict(raw: dict[str, Any], overrides: Overrides = ()) -> Scenario:
 def _override_items(overrides: Overrides) -> Iterable[tuple[str, Any]]:
     if isinstance(overrides, Mapping):
         for key, value in overrides.items():
-            if key not in KEYS:
+            if key not in KEYS and not key.startswith("loops."):
                 raise ScenarioError(f"{key}: unknown key (in overrides)")
             yield key, value
         return
@@ -471,6 +620,9 @@ def _override_items(overrides: Overrides) -> Iterable[tuple[str, Any]]:
 def _apply_overrides(flat: dict[str, Any], overrides: Overrides) -> dict[str, Any]:
     """Apply overrides; an override of snr (snr_db) replaces a given snr_db (snr)."""
     for key, value in _override_items(overrides):
+        if key.startswith("loops."):
+            _set_flat(flat, key, value)
+            continue
         for link in ("uplink", "downlink"):
             p = f"network.{link}."
             if key == p + "snr_db":

@@ -23,7 +23,7 @@ import numpy as np
 from cosim.budget import design_allocation, network_model
 from cosim.scenario import Scenario
 from cosim.streams import component_rng, component_seed
-from cosim.theory import Allocation, NetworkModel, agv_discrete
+from cosim.theory import Allocation, NetworkModel, agv_discrete, fdma_stage
 
 INF = math.inf
 
@@ -105,6 +105,7 @@ class LoopSpec:
     """
 
     name: str
+    stream: str
     seed: int
     mode: str
     duration: float
@@ -148,7 +149,18 @@ class LoopSpec:
 
     def rng(self, component: str, index: int = 0) -> np.random.Generator:
         """The sequential random stream of ``component`` (e.g. "sensor", "arrivals")."""
-        return component_rng(self.seed, component, index)
+        return component_rng(self.seed, stream_name(self.stream, component), index)
+
+
+def stream_name(loop: str, component: str) -> str:
+    """The random-stream name of a component of the loop whose streams are keyed ``loop``.
+
+    ``""`` (the loop of a scenario without ``[[loops]]``, and the first loop of one
+    with them): the component's own name, today's streams; any other loop:
+    ``loop/<name>/<component>``. So a loop's draws depend on its name only, never on
+    the other loops, and adding a loop changes no draw of the loops already there.
+    """
+    return component if not loop else f"loop/{loop}/{component}"
 
 
 def _frozen(a: Any) -> np.ndarray:
@@ -157,7 +169,8 @@ def _frozen(a: Any) -> np.ndarray:
     return arr
 
 
-def _link_spec(sc: Scenario, seed: int, name: str, bandwidth: float, d_max: float) -> LinkSpec:
+def _link_spec(sc: Scenario, seed: int, name: str, bandwidth: float, d_max: float,
+               loop: str = "") -> LinkSpec:
     net, ln = sc["network"], sc["network"][name]
     return LinkSpec(
         name=name, service=ln["service"], bandwidth=float(bandwidth),
@@ -166,14 +179,20 @@ def _link_spec(sc: Scenario, seed: int, name: str, bandwidth: float, d_max: floa
         error_prob=float(ln["decoding_error"]), fading=net["fading"],
         nakagami_m=float(net["nakagami_m"]), rate_model=net["rate_model"],
         mu=ln["mu"], rate=ln["rate"], ideal=bool(net["ideal"]), deadline_key=ln["deadline"],
-        fading_seed=component_seed(seed, f"{name}.fading"),
-        error_seed=component_seed(seed, f"{name}.errors"),
-        service_seed=component_seed(seed, f"{name}.service"),
+        fading_seed=component_seed(seed, stream_name(loop, f"{name}.fading")),
+        error_seed=component_seed(seed, stream_name(loop, f"{name}.errors")),
+        service_seed=component_seed(seed, stream_name(loop, f"{name}.service")),
     )
 
 
-def loop_spec(sc: Scenario, seed: int | None = None) -> LoopSpec:
-    """The :class:`LoopSpec` of scenario ``sc``; ``seed`` overrides ``run.seed``."""
+def loop_spec(sc: Scenario, seed: int | None = None, *, name: str = "", stream: str = "",
+              allocation: tuple[Allocation, str] | None = None) -> LoopSpec:
+    """The :class:`LoopSpec` of scenario ``sc``; ``seed`` overrides ``run.seed``.
+
+    ``name``: the loop's name ("" for a scenario of one loop); ``stream``: the key
+    of its random streams (:func:`stream_name`); ``allocation``: (allocation,
+    status) decided for it among several loops (default: its own network stage).
+    """
     run, plant, sensing, ctl = sc["run"], sc["plant"], sc["sensing"], sc["control"]
     seed = int(run["seed"] if seed is None else seed)
     dt = float(plant["dt"])
@@ -181,7 +200,7 @@ def loop_spec(sc: Scenario, seed: int | None = None) -> LoopSpec:
     duration = float(run["duration"])
     at, bt = agv_discrete(float(plant["varsigma"]), dt, plant["discretization"])
     net_model = network_model(sc)
-    alloc, status = design_allocation(sc, net_model)
+    alloc, status = allocation or design_allocation(sc, net_model)
     horizon = int(ctl["horizon"])
     control = ControlSpec(
         P=_frozen(ctl["P"]), R=ctl["R"],
@@ -192,7 +211,8 @@ def loop_spec(sc: Scenario, seed: int | None = None) -> LoopSpec:
         compute_delay=ctl["compute_delay"], estimator=sensing["estimator"],
         actuator=ctl["actuator"])
     return LoopSpec(
-        name="", seed=seed, mode=run["mode"], duration=duration, dt=dt, period=period,
+        name=name, stream=stream, seed=seed, mode=run["mode"], duration=duration, dt=dt,
+        period=period,
         ratio=int(round(period / dt)), steps=int(math.floor(duration / dt + 1e-9)),
         ks=int(sensing["ks"]), sigma=float(sensing["sigma"]),
         beta=float(sensing["packet_bits"]), arrivals=sensing["arrivals"],
@@ -201,12 +221,42 @@ def loop_spec(sc: Scenario, seed: int | None = None) -> LoopSpec:
         x0=tuple(float(v) for v in plant["x0"]), at=_frozen(at), bt=_frozen(bt),
         control=control, net_model=net_model, alloc=alloc, alloc_status=status,
         ideal=bool(sc["network"]["ideal"]),
-        uplink=_link_spec(sc, seed, "uplink", alloc.W_u, alloc.D_u_max),
-        downlink=_link_spec(sc, seed, "downlink", alloc.W_d, alloc.D_d_max),
+        uplink=_link_spec(sc, seed, "uplink", alloc.W_u, alloc.D_u_max, stream),
+        downlink=_link_spec(sc, seed, "downlink", alloc.W_d, alloc.D_d_max, stream),
         cycle_deadline=float(sc["network"]["cycle_deadline"]),
     )
 
 
 def loop_specs(sc: Scenario, seed: int | None = None) -> tuple[LoopSpec, ...]:
-    """Every loop of ``sc`` (one today), in the scenario's order."""
-    return (loop_spec(sc, seed),)
+    """Every loop of ``sc``, in the scenario's order (copies expanded).
+
+    Without ``[[loops]]``, or with one entry of one copy: the one loop of today
+    (same streams, summary and log topics). With several, each sharing W_0 by
+    FDMA, the network stage is solved jointly for all of them once
+    (:func:`multi_loop_allocations`); the first loop keeps today's random
+    streams and the others' derive from their names (:func:`stream_name`).
+    """
+    loops = sc.loop_scenarios()
+    if len(loops) == 1:
+        return (loop_spec(loops[0][1], seed),)
+    allocs = multi_loop_allocations([lsc for _, lsc in loops])
+    return tuple(loop_spec(lsc, seed, name=name, stream="" if i == 0 else name, allocation=a)
+                 for i, ((name, lsc), a) in enumerate(zip(loops, allocs, strict=True)))
+
+
+def multi_loop_allocations(scenarios: list[Scenario]) -> list[tuple[Allocation, str]]:
+    """(allocation, status) of each loop sharing W_0 by FDMA (docs/model.md section 2).
+
+    Closed loop: the joint network stage (status "optimal", or the per-loop
+    fallback "infeasible_fallback"). Open loop: each loop's fixed allocation,
+    its missing parts from the joint stage.
+    """
+    models = [network_model(s) for s in scenarios]
+    res = fdma_stage(models, float(scenarios[0]["network"]["bandwidth_total"]))
+    out = []
+    for s, m, a, status in zip(scenarios, models, res.allocations, res.statuses, strict=True):
+        if s["run"]["mode"] == "open-loop":
+            out.append(design_allocation(s, m, best=a))
+        else:
+            out.append((a, status))
+    return out

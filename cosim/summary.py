@@ -149,3 +149,32 @@ def trajectory_metrics(times: Sequence[float], positions: Sequence[float] | np.n
         "time_to_half": time_to_fraction(times, positions, 0.5, target),
         "jitter_rms": jitter_rms(times, positions, window, target),
     }
+
+
+def combine_loops(per: dict[str, dict], links: tuple[str, ...] = ("uplink", "downlink")
+                  ) -> dict[str, object]:
+    """The totals of several loops' summaries (``per``: name -> summary), with them under
+    ``loops``: rounds and lost rounds summed, the pooled and the worst loss rate, P1
+    statuses and packets per link summed."""
+    first = next(iter(per.values()))
+    rounds = sum(s["rounds"] for s in per.values())
+    lost = sum(s["rounds_lost"] for s in per.values())
+    status: dict[str, int] = {}
+    for s in per.values():
+        for k, v in s["p1_status"].items():
+            status[k] = status.get(k, 0) + v
+    rates = [s["loss_rate"] for s in per.values()
+             if s["loss_rate"] is not None and not math.isnan(s["loss_rate"])]
+    return {
+        "mode": first["mode"],
+        "seed": first["seed"],
+        "duration": first["duration"],
+        "n_loops": len(per),
+        "rounds": rounds,
+        "rounds_lost": lost,
+        "loss_rate": lost / rounds if rounds else math.nan,
+        "loss_rate_worst": max(rates) if rates else math.nan,
+        "p1_status": status,
+        "packets": {k: sum(s["packets"][k] for s in per.values()) for k in links},
+        "loops": per,
+    }

@@ -13,7 +13,7 @@ import os
 import sys
 from typing import Any
 
-from cosim.cli.output import print_json
+from cosim.cli.output import loops_header, per_loop, print_json
 from cosim.errors import UsageError
 from cosim.fmt import num, si
 from cosim.log import LogReader
@@ -177,6 +177,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if summary["truncated"]:
         print(f"cosim: warning: {path} is truncated (no summary/footer: the run did not finish); "
               f"read up to t = {summary['t_last']:.6g} s", file=sys.stderr)
+    if args.plot is not None and "loops" in summary:
+        raise UsageError("--plot: draws one loop; a log of several loops is not drawn yet "
+                         "(use --json, or replay one loop's scenario)")
     if args.plot is not None:
         _write_plot(args.plot, rp, summary, _title(path, summary, rp.meta["scenario"]))
     status = 0
@@ -187,7 +190,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if args.json:
         print_json(summary)
     elif not args.verify:
-        print(format_summary(summary))
+        if "loops" in summary:
+            top = {k: summary[k] for k in ("log", "truncated", "cosim_version")}
+            print(f"cosim replay: {summary['log']}: " + loops_header(summary))
+            print(per_loop(summary, lambda ls: format_summary({**top, **ls})))
+        else:
+            print(format_summary(summary))
     if args.plot is not None:
         print(f"cosim: figure written to {args.plot}", file=sys.stderr)
     return status

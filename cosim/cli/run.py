@@ -8,7 +8,7 @@ import math
 import sys
 from typing import Any
 
-from cosim.cli.output import print_json
+from cosim.cli.output import loops_header, print_json
 from cosim.errors import EngineError, LogPathError, UsageError
 from cosim.fmt import si
 from cosim.names import ENGINES
@@ -86,6 +86,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     progress.close()
     if args.json:
         print_json(summary)
+    elif "loops" in summary:
+        print(f"cosim run: {summary['mode']}, seed {summary['seed']}, "
+              f"{summary['duration']:g} s simulated in {summary['wall_seconds']:.2f} s wall; "
+              + loops_header(summary))
+        for name, ls in summary["loops"].items():
+            print(f"loop {name}:")
+            _print_run(ls)
     else:
         _print_run(summary)
     if out is not None and not args.json:
@@ -137,10 +144,12 @@ def cmd_keys(args: argparse.Namespace) -> int:
 def cmd_bounds(args: argparse.Namespace) -> int:
     """``cosim bounds``: Theorem 1-2 quantities and the allocation in force."""
     from cosim import scenario
-    from cosim.budget import bounds_report
+    from cosim.budget import bounds_report, loops_report
 
     sc = scenario.load(args.scenario, args.overrides)
-    rep = bounds_report(sc)
+    if sc.n_loops > 1:
+        return _print_loops_bounds(sc, loops_report(sc), args.json)
+    rep = bounds_report(sc.loop_scenarios()[0][1])
     if args.json:
         print_json(rep)
         return 0
@@ -154,6 +163,7 @@ def cmd_bounds(args: argparse.Namespace) -> int:
         ("minimum bandwidths W_u, W_d", f"{si(rep['W_u_min'], 'Hz')}, "
                                         f"{si(rep['W_d_min'], 'Hz')}"),
         ("knee k_s* (largest feasible k_s)", f"{rep['ks_knee']}"),
+        ("copies of this loop that fit W_0", f"{rep['max_loops']}"),
         ("network stage", feas),
         (f"allocation ({rep['allocation']})", f"W_u = {si(rep['W_u'], 'Hz')}, "
                                               f"W_d = {si(rep['W_d'], 'Hz')}"),
@@ -173,4 +183,23 @@ def cmd_bounds(args: argparse.Namespace) -> int:
           f"rate model {rep['rate_model']})")
     for name, val in rows:
         print(f"  {name:<{width}}  {val}")
+    return 0
+
+
+def _print_loops_bounds(sc: Any, rep: dict[str, Any], as_json: bool) -> int:
+    """``cosim bounds`` of a scenario of several loops: one row per loop."""
+    if as_json:
+        print_json(rep)
+        return 0
+    feas = "feasible" if rep["feasible"] else f"INFEASIBLE ({rep['reason']})"
+    print(f"cosim bounds: {sc.source}  ({rep['n_loops']} loops, FDMA, W_0 = "
+          f"{si(rep['W_0'], 'Hz')}, D_0 = {si(rep['D_0'], 's')}): joint network stage {feas}; "
+          f"worst log10 eps_c = {rep['log10_eps_c_worst']:.2f}; {rep['max_loops']} copies "
+          "of the first loop would fit")
+    print(f"  {'loop':<14} {'k_s':>4} {'W_u':>11} {'W_d':>11} {'log10 eps_c':>11} "
+          f"{'D_u,max':>10} {'D_d,max':>10}  allocation")
+    for r in rep["loops"]:
+        print(f"  {r['name']:<14} {r['ks']:>4} {si(r['W_u'], 'Hz'):>11} {si(r['W_d'], 'Hz'):>11} "
+              f"{r['log10_eps_c']:>11.2f} {si(r['D_u_max'], 's'):>10} "
+              f"{si(r['D_d_max'], 's'):>10}  {r['allocation']}")
     return 0

@@ -8,15 +8,15 @@ command line, the sweeps and the workers refuse the same things the same way.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
-from cosim.engine.result import RunResult
+from cosim.engine.result import CellResult, RunResult
 from cosim.errors import EngineError
 from cosim.names import ENGINES
 from cosim.spec import LoopSpec
 
-__all__ = ["ENGINES", "EngineError", "RunResult", "check", "run"]
+__all__ = ["ENGINES", "CellResult", "EngineError", "RunResult", "check", "run", "run_cell"]
 
 
 def check(spec: LoopSpec, engine: str = "simpy", *, log: bool = False) -> None:
@@ -49,3 +49,22 @@ def run(spec: LoopSpec, engine: str = "simpy", *, log: Any = None,
     from cosim.engine.loop import Loop
 
     return Loop(spec, log=log, progress=progress).run()
+
+
+def run_cell(specs: Sequence[LoopSpec], engine: str = "simpy", *, log: Any = None,
+             progress: Callable[[float], None] | None = None) -> CellResult:
+    """Simulate every loop of a scenario (:func:`cosim.spec.loop_specs`) with ``engine``.
+
+    The SimPy engine runs them in one environment (:class:`cosim.engine.cell.Cell`);
+    the vector engine runs each loop on its own, which is the same under FDMA
+    (every loop has its own links).
+    """
+    for spec in specs:
+        check(spec, engine, log=log is not None)
+    if engine == "vector":
+        from cosim.engine.vector import run_vector
+
+        return CellResult([run_vector(spec) for spec in specs])
+    from cosim.engine.cell import Cell
+
+    return Cell(specs, log=log, progress=progress).run()

@@ -21,6 +21,7 @@ import simpy
 from cosim import events
 from cosim.control.controller import ControllerPort, EdgeController
 from cosim.engine.result import ClosedRounds, LinkCounts, RunResult
+from cosim.log.loop_log import LoopLog
 from cosim.names import LINKS
 from cosim.network.ideal import IdealLink
 from cosim.network.link import make_link
@@ -54,12 +55,14 @@ class Loop:
 
     def __init__(self, spec: LoopSpec, *, log: Any = None,
                  progress: Callable[[float], None] | None = None,
-                 flush_every: float = 1.0) -> None:
+                 flush_every: float = 1.0, env: simpy.Environment | None = None) -> None:
         self.spec = spec
+        if log is not None and spec.name:  # one of several loops: its topics under /loop/<name>
+            log = LoopLog(log, spec.name)
         self.log = log
         self.progress = progress
         self.flush_every = flush_every
-        self.env = simpy.Environment()
+        self.env = env if env is not None else simpy.Environment()
         self.closed = spec.closed
         self.duration = spec.duration
         self.dt = spec.dt
@@ -307,16 +310,24 @@ class Loop:
 
     def run(self) -> RunResult:
         """Simulate ``run.duration`` seconds and return the result."""
+        clock = self.start()
+        w0 = time.perf_counter()
+        self.env.run(until=clock)
+        return self.finish(time.perf_counter() - w0)
+
+    def start(self) -> simpy.Process:
+        """Start the loop's processes in its environment; the plant clock's process."""
         env = self.env
         if self.spec.arrivals == "poisson":
             env.process(self._poisson())
         elif self.spec.phase == "staggered":
             for i in range(self.ks):
                 env.process(self._staggered(i))
-        clock = env.process(self._clock())
-        w0 = time.perf_counter()
-        env.run(until=clock)
-        self.wall_seconds = time.perf_counter() - w0
+        return env.process(self._clock())
+
+    def finish(self, wall_seconds: float) -> RunResult:
+        """Close the rounds still at the device and return the result of the run."""
+        self.wall_seconds = wall_seconds
         for rnd in list(self.delivered_rounds):
             self._close_round(rnd)
         self.delivered_rounds = []

@@ -16,8 +16,9 @@ from typing import Any
 
 import numpy as np
 
+from cosim.names import LINKS
 from cosim.spec import LoopSpec
-from cosim.summary import link_summary, loop_summary, settling_time
+from cosim.summary import combine_loops, link_summary, loop_summary, settling_time
 from cosim.theory import PREDICTED_KEYS
 
 
@@ -122,3 +123,28 @@ class RunResult:
             "predicted": {**sp.alloc.as_dict(PREDICTED_KEYS), "allocation": sp.alloc_status},
             "wall_seconds": self.wall_seconds,
         }
+
+
+class CellResult:
+    """The results of every loop of a run (one for a scenario without ``[[loops]]``).
+
+    :meth:`summary` is ``cosim run --json``: the loop's own summary for one
+    loop; for several, ``loops`` = {name: that loop's summary} with the totals
+    beside it (rounds and losses summed, the worst loop's loss rate, packets
+    per link summed, P1 statuses summed).
+    """
+
+    def __init__(self, results: list[RunResult]) -> None:
+        self.results = results
+
+    @property
+    def single(self) -> bool:
+        """True for the one loop of a scenario without ``[[loops]]``."""
+        return len(self.results) == 1 and not self.results[0].spec.name
+
+    def summary(self) -> dict[str, Any]:
+        """The run's figures (see the class docstring)."""
+        if self.single:
+            return self.results[0].summary()
+        per = {r.spec.name: r.summary() for r in self.results}
+        return {**combine_loops(per, LINKS), "wall_seconds": self.results[0].wall_seconds}

@@ -48,8 +48,15 @@ import numpy as np
 
 from cosim.errors import LogError
 from cosim.log.reader import LogReader
+from cosim.log.schemas import split_topic
 from cosim.names import LINKS
-from cosim.summary import SETTLING_FRACTION, link_summary, loop_summary, quantile
+from cosim.summary import (
+    SETTLING_FRACTION,
+    combine_loops,
+    link_summary,
+    loop_summary,
+    quantile,
+)
 
 __all__ = ["LINKS", "MAX_POINTS", "REQUIRED_TOPICS", "Replay", "Thinned", "logged_value",
            "replay_log", "resolve_path"]
@@ -370,6 +377,9 @@ def replay_log(path: str, *, series: bool = False) -> tuple[dict[str, Any], Repl
     """
     reader = LogReader(path)
     meta = reader.metadata
+    loops = _loop_metas(meta, reader.raw_metadata["scenario"])
+    if loops:
+        return _replay_loops(path, reader, loops, series)
     rp = Replay(meta, series=series)
     topic, t = "", math.nan
     try:
@@ -394,3 +404,64 @@ def replay_log(path: str, *, series: bool = False) -> tuple[dict[str, Any], Repl
     if why:
         summary["allocation_error"] = why
     return summary, rp
+
+
+# --- logs of several loops ----------------------------------------------------------------
+
+
+def _loop_metas(meta: dict[str, Any], raw_scenario: str) -> dict[str, dict[str, Any]]:
+    """{loop name: its metadata (the loop's own resolved scenario)} for a log of several
+    loops, {} for a single loop's log (or a scenario this version cannot read)."""
+    sc = meta.get("scenario")
+    import json
+
+    from cosim.scenario import from_json, n_loops
+
+    if not isinstance(sc, dict) or n_loops(sc) < 2:
+        return {}
+
+    try:
+        loops = from_json(raw_scenario).loop_scenarios()
+    except Exception:  # noqa: BLE001 - a schema of another version: read it as one loop
+        return {}
+    return {name: {**meta, "scenario": json.loads(lsc.to_json())} for name, lsc in loops}
+
+
+def _loop_allocations(raw_scenario: str) -> dict[str, dict[str, Any]]:
+    from cosim.scenario import from_json
+    from cosim.spec import multi_loop_allocations
+    from cosim.theory import PREDICTED_KEYS
+
+    loops = from_json(raw_scenario).loop_scenarios()
+    allocs = multi_loop_allocations([lsc for _, lsc in loops])
+    return {name: {**a.as_dict(PREDICTED_KEYS), "allocation": status}
+            for (name, _), (a, status) in zip(loops, allocs, strict=True)}
+
+
+def _replay_loops(path: str, reader: LogReader, metas: dict[str, dict[str, Any]],
+                  series: bool) -> tuple[dict[str, Any], Replay]:
+    """:func:`replay_log` of a log of several loops: one accumulator per loop."""
+    rps = {name: Replay(m, series=series) for name, m in metas.items()}
+    topic, t = "", math.nan
+    try:
+        for topic, t, msg in _messages(reader):
+            name, base = split_topic(topic)
+            rp = rps.get(name)
+            if rp is None:
+                raise LogError(f"{path}: topic {topic} of no loop of the logged scenario")
+            rp.feed(base, t, msg)
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
+        if isinstance(exc, LogError):
+            raise
+        raise LogError(f"{path}: malformed {topic} message at t = {t:.9g} s "
+                       f"({type(exc).__name__}: {exc})") from None
+    for name, rp in rps.items():
+        if not all(tp in rp.counts for tp in REQUIRED_TOPICS):
+            raise LogError(f"{path}: loop {name} lacks the topic(s) "
+                           f"{', '.join(REQUIRED_TOPICS)}"
+                           + (" (truncated log)" if reader.truncated else ""))
+    allocs = _loop_allocations(reader.raw_metadata["scenario"])
+    per = {name: rp.summary(allocs.get(name)) for name, rp in rps.items()}
+    summary = {"log": path, "truncated": reader.truncated,
+               "cosim_version": reader.metadata["cosim_version"], **combine_loops(per, LINKS)}
+    return summary, next(iter(rps.values()))

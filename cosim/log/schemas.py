@@ -19,6 +19,8 @@ __all__ = [
     "JSON_SCHEMA_DIALECT",
     "P1_STATUSES",
     "TOPIC_SCHEMAS",
+    "loop_topic",
+    "split_topic",
     "schema_bytes",
     "schema_for",
     "schema_name",
@@ -207,10 +209,28 @@ TOPIC_SCHEMAS: dict[str, dict[str, Any]] = {
 }
 
 
+#: a loop's topics in a log of several loops: ``/loop/<name>`` + a topic above
+LOOP_PREFIX = "/loop/"
+
+
+def loop_topic(name: str, topic: str) -> str:
+    """Topic ``topic`` of loop ``name`` in a log of several loops (``/loop/agv-0/plant/state``)."""
+    return f"{LOOP_PREFIX}{name}{topic}"
+
+
+def split_topic(topic: str) -> tuple[str, str]:
+    """(loop name, base topic): ``("", topic)`` for a single loop's topic."""
+    if topic in TOPIC_SCHEMAS or not topic.startswith(LOOP_PREFIX):
+        return "", topic
+    name, _, rest = topic[len(LOOP_PREFIX):].partition("/")
+    return name, "/" + rest
+
+
 def schema_for(topic: str) -> dict[str, Any]:
-    """The JSON Schema of ``topic``; ``KeyError`` naming the topic if unknown."""
+    """The JSON Schema of ``topic`` (or of a loop's ``/loop/<name>/...`` topic);
+    ``KeyError`` naming the topic if unknown."""
     try:
-        return TOPIC_SCHEMAS[topic]
+        return TOPIC_SCHEMAS[split_topic(topic)[1]]
     except KeyError:
         raise KeyError(f"no schema for log topic {topic!r}") from None
 

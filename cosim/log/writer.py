@@ -24,7 +24,7 @@ from mcap.writer import CompressionType, Writer
 
 from cosim.jsonsafe import clean
 
-from .schemas import TOPIC_SCHEMAS, schema_bytes, schema_name
+from .schemas import schema_bytes, schema_for, schema_name
 
 __all__ = ["LogWriter", "PART_SUFFIX", "encode_message", "package_versions"]
 
@@ -206,8 +206,7 @@ class LogWriter:
     def _channel(self, topic: str) -> int:
         if self._closed:
             raise ValueError(f"log {self.path} is closed")
-        if topic not in TOPIC_SCHEMAS:
-            raise KeyError(f"no schema for log topic {topic!r}")
+        schema_for(topic)  # KeyError naming the topic if it has no schema
         sid = self._writer.register_schema(
             name=schema_name(topic), encoding="jsonschema", data=schema_bytes(topic)
         )

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from cosim.scenario import Scenario
-from cosim.spec import loop_spec
+from cosim.spec import loop_specs
 from cosim.theory import uplink_departure_rate
 
 #: predicted violation levels at which Pr{D > d} is checked (besides D_max/2 and D_max)
@@ -72,7 +72,7 @@ def _grid(d_ref: float, frame: float | None, checks: list[float]) -> list[float]
 
 def point_model(sc: Scenario) -> dict[str, Any]:
     """Predictions and grids of one sweep point (see the module docstring)."""
-    spec = loop_spec(sc)
+    spec = loop_specs(sc)[0]  # one loop: cosim validate refuses several
     net, alloc, status = spec.net_model, spec.alloc, spec.alloc_status
     up, dn = net.uplink, net.downlink
     d0 = spec.cycle_deadline

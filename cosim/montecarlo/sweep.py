@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from cosim.engine import check
-from cosim.errors import EngineError, StoreError
+from cosim.errors import EngineError, ScenarioError, StoreError
 from cosim.jsonsafe import clean
 from cosim.montecarlo.analysis import analyse_point
 from cosim.montecarlo.executors import make_executor
@@ -46,7 +46,7 @@ from cosim.montecarlo.store import DEFAULT_STORE, Store
 from cosim.montecarlo.worker import FAIL_ENV, parse_fail_spec
 from cosim.progress import ProgressBar
 from cosim.scenario import Scenario
-from cosim.spec import loop_spec
+from cosim.spec import loop_specs
 
 #: attempts per replication that raised: the first and one retry
 MAX_ATTEMPTS = 2
@@ -136,8 +136,11 @@ def validate(
     parse_fail_spec(fail_text)  # refuse a malformed hook before anything runs
     points = prepare(sc)
     for ov, psc in points:  # refuse what the engine cannot run before anything runs
+        if psc.n_loops > 1:
+            raise ScenarioError("loops: cosim validate does not validate scenarios of "
+                                "several loops yet (cosim run and cosim bounds do)")
         try:
-            check(loop_spec(psc), engine)
+            check(loop_specs(psc)[0], engine)
         except EngineError as exc:
             raise EngineError(f"{exc}{f' at sweep point {ov}' if ov else ''}") from None
     digest = sc.digest()

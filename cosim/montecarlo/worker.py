@@ -40,7 +40,7 @@ from cosim.engine import RunResult, run
 from cosim.montecarlo.codec import pack_arrays
 from cosim.montecarlo.model import SLACK_TOL
 from cosim.scenario import Scenario, from_json
-from cosim.spec import LoopSpec, loop_spec
+from cosim.spec import LoopSpec, loop_specs
 from cosim.summary import SETTLING_FRACTION, settling_time, trajectory_metrics
 from cosim.version import __version__
 
@@ -91,7 +91,7 @@ def run_replication(sc: Scenario, model: dict[str, Any], point: int, rep: int,
     give the same record and arrays (up to ``wall_*``) for an open-loop scenario.
     """
     w0 = time.perf_counter()
-    spec = loop_spec(sc, seed)
+    spec = loop_specs(sc, seed)[0]  # one loop: cosim validate refuses several
     res = run(spec, engine)
     return _reduce(spec, model, point, rep, seed, res, w0)
 

@@ -1,0 +1,49 @@
+"""A cell: several loops of one scenario in one SimPy environment (the SimPy engine).
+
+Each loop is a :class:`~cosim.engine.loop.Loop` with its own links (FDMA: its
+share of the band, from the joint network stage), sensors, controller and
+actuator; they share the clock, so their events interleave in time as they
+would on one band, and a log gets every loop's topics under ``/loop/<name>``.
+A scenario without ``[[loops]]`` is a cell of one loop, run exactly as that
+loop alone. Times in s.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import simpy
+
+from cosim.engine.loop import Loop
+from cosim.engine.result import CellResult
+from cosim.spec import LoopSpec
+
+
+class Cell:
+    """The loops of ``specs`` in one environment, ready to :meth:`run`.
+
+    ``log``: a :class:`cosim.log.LogWriter` or None; ``progress``: called with
+    the simulated time [s] now and then (by the first loop).
+    """
+
+    def __init__(self, specs: Sequence[LoopSpec], *, log: Any = None,
+                 progress: Callable[[float], None] | None = None) -> None:
+        if not specs:
+            raise ValueError("a cell needs at least one loop")
+        self.env = simpy.Environment()
+        self.loops = [Loop(s, env=self.env, log=log, progress=progress if i == 0 else None)
+                      for i, s in enumerate(specs)]
+
+    def run(self) -> CellResult:
+        """Simulate every loop to the end of the run and return their results."""
+        clocks = [lp.start() for lp in self.loops]
+        w0 = time.perf_counter()
+        self.env.run(until=clocks[0] if len(clocks) == 1 else self.env.all_of(clocks))
+        wall = time.perf_counter() - w0
+        return CellResult([lp.finish(wall) for lp in self.loops])
+
+    def summary(self) -> dict[str, Any]:
+        """The figures so far (for a run stopped by a signal)."""
+        return CellResult([lp.result() for lp in self.loops]).summary()

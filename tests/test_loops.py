@@ -1,0 +1,170 @@
+"""Several loops on one band ([[loops]], FDMA): the one-loop case, streams, allocation, logs."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+import cosim
+from cosim import scenario
+from cosim.budget import network_model
+from cosim.spec import loop_specs
+from cosim.theory import network_stage
+
+ROOT = Path(__file__).resolve().parents[1]
+TABLE1 = ROOT / "scenarios" / "paper-table1.toml"
+SHORT = "[run]\nduration = 2.0\n"
+
+
+def write(tmp_path: Path, text: str, name: str = "s.toml") -> Path:
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def cosim_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "cosim", *args], capture_output=True,
+                          text=True, cwd=ROOT, timeout=300)
+
+
+def no_wall(d):
+    if isinstance(d, dict):
+        return {k: no_wall(v) for k, v in d.items() if not k.startswith("wall") and k != "log"}
+    if isinstance(d, list):
+        return [no_wall(v) for v in d]
+    return d
+
+
+def test_a_one_entry_file_is_the_file_without_loops(tmp_path):
+    plain = write(tmp_path, SHORT + "[sensing]\nks = 6\n[plant]\nx0 = [80.0, 0.0, 0.0]\n",
+                  "plain.toml")
+    one = write(tmp_path, SHORT + '[[loops]]\nname = "agv"\nsensing.ks = 6\n'
+                "plant.x0 = [80.0, 0.0, 0.0]\n", "one.toml")
+    a = cosim_cli("run", str(plain), "--json", "--out", str(tmp_path / "a.mcap"))
+    b = cosim_cli("run", str(one), "--json", "--out", str(tmp_path / "b.mcap"))
+    assert a.returncode == b.returncode == 0, a.stderr + b.stderr
+    sa, sb = json.loads(a.stdout), json.loads(b.stdout)
+    assert "loops" not in sb and no_wall(sa) == no_wall(sb)
+    topics = {c.topic for c in make_reader(open(tmp_path / "b.mcap", "rb"))
+              .get_summary().channels.values()}
+    assert "/plant/state" in topics and not any(t.startswith("/loop/agv") for t in topics)
+    ba, bb = cosim.bounds(plain), cosim.bounds(one)
+    assert ba == bb and ba["ks"] == 6
+
+
+def test_several_loops_run_log_and_replay(tmp_path):
+    path = write(tmp_path, SHORT + '[[loops]]\nname = "agv"\ncount = 2\nsensing.ks = 4\n'
+                 '[[loops]]\nname = "far"\nplant.x0 = [150.0, 0.0, 0.0]\n')
+    log = tmp_path / "r.mcap"
+    r = cosim_cli("run", str(path), "--json", "--out", str(log))
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)
+    assert list(s["loops"]) == ["agv-0", "agv-1", "far"] and s["n_loops"] == 3
+    per = s["loops"].values()
+    assert s["rounds"] == sum(x["rounds"] for x in per) == 3 * 40
+    assert s["packets"]["uplink"] == sum(x["packets"]["uplink"] for x in per)
+    assert s["loops"]["agv-0"]["links"]["uplink"]["arrived"] == 4 * 41
+    assert s["loops"]["far"]["links"]["uplink"]["arrived"] == 10 * 41
+    # the bandwidth is shared: the three allocations fill W_0 = 1.5 MHz
+    w = sum(x["predicted"]["W_u"] + x["predicted"]["W_d"] for x in per)
+    assert w == pytest.approx(1.5e6, rel=1e-9)
+    # each loop starts where its own scenario says and moves toward 0
+    assert abs(s["loops"]["far"]["final_state"][0]) < 150
+    # the log: every loop's topics under /loop/<name>, a schema per topic
+    summ = make_reader(open(log, "rb")).get_summary()
+    topics = {c.topic: summ.schemas[c.schema_id].name for c in summ.channels.values()}
+    for name in ("agv-0", "agv-1", "far"):
+        assert topics[f"/loop/{name}/plant/state"] == topics[f"/loop/{name}/plant/state"]
+        assert f"/loop/{name}/control/p1" in topics and f"/loop/{name}/loop/cycle" in topics
+    assert not any(t == "/plant/state" for t in topics)
+    rep = cosim.replay(log)
+    for name, x in s["loops"].items():
+        for key in ("rounds", "rounds_lost", "loss_rate", "cycle_time_p50", "cycle_time_p99"):
+            assert rep["loops"][name][key] == x[key], (name, key)
+        assert rep["loops"][name]["final_state"] == x["final_state"]
+        assert rep["loops"][name]["links"]["uplink"]["delay_p99"] == \
+            x["links"]["uplink"]["delay_p99"]
+    v = cosim_cli("replay", str(log), "--verify")
+    assert v.returncode == 0 and "identical" in v.stdout
+
+
+def test_adding_a_loop_changes_no_draw_of_the_others():
+    two = {"run": {"duration": 1.0},
+           "loops": [{"name": "a", "sensing": {"ks": 3}}, {"name": "b", "sensing": {"ks": 5}}]}
+    three = {**two, "loops": two["loops"] + [{"name": "c", "sensing": {"ks": 2}}]}
+    s2 = {s.name: s for s in loop_specs(scenario.from_dict(two))}
+    s3 = {s.name: s for s in loop_specs(scenario.from_dict(three))}
+    assert list(s3) == ["a", "b", "c"]
+    for name in ("a", "b"):
+        for i in range(s2[name].ks):  # sensor noise
+            assert np.array_equal(s2[name].rng("sensor", i).normal(size=50),
+                                  s3[name].rng("sensor", i).normal(size=50))
+        for link in ("uplink", "downlink"):  # fading and decoding-error draws
+            for attr in ("fading_seed", "error_seed"):
+                a = getattr(getattr(s2[name], link), attr)
+                b = getattr(getattr(s3[name], link), attr)
+                assert np.array_equal(a.generate_state(4), b.generate_state(4))
+    # ... while the loops' streams differ from each other
+    assert not np.array_equal(s3["b"].rng("sensor", 0).normal(size=5),
+                              s3["c"].rng("sensor", 0).normal(size=5))
+    # the first loop keeps the streams of a file without [[loops]]
+    plain = loop_specs(scenario.from_dict({"run": {"duration": 1.0}, "sensing": {"ks": 3}}))[0]
+    assert np.array_equal(plain.rng("sensor", 0).normal(size=5),
+                          s3["a"].rng("sensor", 0).normal(size=5))
+
+
+@pytest.mark.parametrize("m", [2, 7, 23, 24, 50])
+def test_identical_loops_get_the_single_loop_stage_at_a_share(m):
+    rep = cosim.bounds(scenario.from_dict({"loops": [{"name": "agv", "count": m}]}))
+    single = scenario.load(TABLE1, [])
+    alone = network_stage(dataclasses.replace(network_model(single), bandwidth_total=1.5e6 / m))
+    assert rep["n_loops"] == m and rep["max_loops"] == cosim.bounds(single)["max_loops"]
+    for row in rep["loops"]:
+        if alone.feasible:
+            assert row["allocation"] == "optimal"
+            for key in ("W_u", "W_d", "D_u_max", "D_d_max"):
+                assert row[key] == pytest.approx(getattr(alone, key), rel=1e-6)
+            assert row["log10_eps_c"] == pytest.approx(alone.log10_eps_c, rel=1e-6)
+        else:
+            assert row["allocation"] == "infeasible_fallback"
+    assert rep["feasible"] == alone.feasible == (m <= rep["max_loops"])
+
+
+def test_max_loops_is_the_largest_feasible_share():
+    net = network_model(scenario.load(TABLE1, []))
+    feasible = [m for m in range(1, 60)
+                if network_stage(dataclasses.replace(net, bandwidth_total=1.5e6 / m)).feasible]
+    assert cosim.bounds(TABLE1)["max_loops"] == max(feasible)
+
+
+@pytest.mark.parametrize("body, key", [
+    ('[[loops]]\nname = "a b"\n', "loops[0].name"),
+    ('[[loops]]\nname = "a"\nnetwork.fading = "awgn"\n', "loops.a.network.fading"),
+    ('[[loops]]\nname = "a"\nsensing.ks = 0\n', "loops.a.sensing.ks"),
+    ('[[loops]]\nname = "a"\ncount = 0\n', "loops.a.count"),
+    ('[[loops]]\nname = "a"\n[[loops]]\nname = "a"\n', "loops.a"),
+    ('[[loops]]\nname = "a"\nsensing.kz = 1\n', "loops.a.sensing.kz"),
+])
+def test_bad_loops_exit_2_naming_the_key(tmp_path, body, key):
+    r = cosim_cli("bounds", str(write(tmp_path, body)))
+    assert r.returncode == 2
+    assert r.stderr.strip().startswith(f"cosim: error: {key}") and "\n" not in r.stderr.strip()
+
+
+def test_set_reaches_one_loop_and_validate_refuses_several(tmp_path):
+    path = write(tmp_path, SHORT + '[[loops]]\nname = "a"\n[[loops]]\nname = "b"\n')
+    sc = scenario.load(path, ["loops.b.sensing.ks=3"])
+    ks = {s.name: s.ks for s in loop_specs(sc)}
+    assert ks == {"a": 10, "b": 3}
+    bad = cosim_cli("run", str(path), "--set", "loops.zz.sensing.ks=3")
+    assert bad.returncode == 2 and "loops.zz" in bad.stderr
+    store = tmp_path / "v.sqlite"
+    v = cosim_cli("validate", str(path), "--reps", "1", "--store", str(store))
+    assert v.returncode == 2 and "loops" in v.stderr and not store.exists()
