@@ -146,7 +146,7 @@ def bounds(scenario: ScenarioLike) -> dict[str, Any]:
 
 def replay(path: str | os.PathLike) -> dict[str, Any]:
     """A log's figures, from its messages: the dict of ``cosim replay --json``."""
-    from cosim.log.accumulator import replay_log
+    from cosim.log.replay import replay_log
 
     summary, _ = replay_log(str(path))
     return clean(summary)

@@ -26,9 +26,10 @@ from pathlib import Path
 import numpy as np
 
 from cosim import scenario
+from cosim.engine.cell import Cell
 from cosim.engine.loop import Loop
 from cosim.log import LogReader, LogWriter
-from cosim.spec import loop_spec
+from cosim.spec import loop_spec, loop_specs
 
 ROOT = Path(__file__).resolve().parents[1]
 TABLE1 = ROOT / "scenarios" / "paper-table1.toml"
@@ -61,6 +62,8 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=20.0, help="simulated s per run")
     ap.add_argument("--opti", type=int, default=50, help="cycles rebuilt with casadi.Opti")
+    ap.add_argument("--loops", type=int, nargs="+", default=[1, 4, 16],
+                    help="numbers of identical AGVs sharing W_0 to time (FDMA)")
     args = ap.parse_args(argv)
     tmp = Path(tempfile.mkdtemp(prefix="cosim-bench-"))
 
@@ -112,6 +115,19 @@ def main(argv: list[str] | None = None) -> None:
     print(f"MCAP logging costs {1e6 * (best_on - best_off) / n_on:.1f} us per message, "
           f"{1e6 * (best_on - best_off) / pk:.1f} us per packet "
           f"({(best_on / best_off - 1) * 100:.0f} % of the run)")
+
+    # several AGVs on one band (FDMA), no log: cost should grow about linearly in the loops
+    walls = {}
+    for m in args.loops:
+        sc_m = scenario.from_dict({"run": {"duration": args.duration},
+                                   "loops": [{"name": "agv", "count": m}]}) if m > 1 else sc
+        cell = Cell(loop_specs(sc_m))
+        t0 = time.perf_counter()
+        cell.run()
+        walls[m] = time.perf_counter() - t0
+        print(f"{m:3d} AGV(s), {args.duration:g} s simulated, no log: {walls[m]:.3f} s wall = "
+              f"{walls[m] / args.duration:.4f} wall-s per simulated s; "
+              f"{walls[m] / walls[args.loops[0]]:.1f}x the first (goal <= 20x at 16)")
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """``cosim replay RUN.mcap``: parser, text report, figure, ``--verify``.
 
-The figures come from :func:`cosim.log.accumulator.replay_log` (which
+The figures come from :func:`cosim.log.replay.replay_log` (which
 documents them and their units); ``--verify`` is :func:`cosim.runner.verify_log`;
 the figure is :func:`cosim.report.figures.replay_figure`.
 """
@@ -17,7 +17,8 @@ from cosim.cli.output import loops_header, per_loop, print_json
 from cosim.errors import UsageError
 from cosim.fmt import num, si
 from cosim.log import LogReader
-from cosim.log.accumulator import Replay, logged_value, replay_log, resolve_path
+from cosim.log.accumulator import Replay, logged_value
+from cosim.log.replay import replay_log, resolve_path
 from cosim.runner import verify_log
 
 __all__ = ["add_parser", "cmd_replay", "figure_data", "format_summary"]

@@ -92,7 +92,7 @@ def cmd_run(args: argparse.Namespace) -> int:
               + loops_header(summary))
         for name, ls in summary["loops"].items():
             print(f"loop {name}:")
-            _print_run(ls)
+            _print_run(ls, header=False)
     else:
         _print_run(summary)
     if out is not None and not args.json:
@@ -102,12 +102,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _print_run(s: dict[str, Any]) -> None:
+def _print_run(s: dict[str, Any], header: bool = True) -> None:
     def f(x: Any, unit: str = "s") -> str:
         return si(x, unit) if isinstance(x, (int, float)) else "n/a"
 
-    print(f"cosim run: {s['mode']}, seed {s['seed']}, {s['duration']:g} s simulated in "
-          f"{s['wall_seconds']:.2f} s wall")
+    if header:
+        print(f"cosim run: {s['mode']}, seed {s['seed']}, {s['duration']:g} s simulated in "
+              f"{s['wall_seconds']:.2f} s wall")
     print(f"  rounds {s['rounds']}, lost {s['rounds_lost']} (loss rate {s['loss_rate']:.4g}); "
           f"cycle time p50 {f(s['cycle_time_p50'])}, p99 {f(s['cycle_time_p99'])}")
     for name, ln in s["links"].items():

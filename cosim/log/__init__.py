@@ -5,8 +5,9 @@
 - :class:`LogReader`, :func:`read_metadata`, :func:`iter_messages` read them
   back (also from a truncated file); :class:`LogError` reports bad files.
 - :data:`TOPIC_SCHEMAS` is the topic -> JSON Schema table.
-- :mod:`cosim.log.accumulator` computes a run's figures from its log in one
-  streaming pass (``cosim replay``); :mod:`cosim.log.compare` compares two logs
+- :mod:`cosim.log.replay` computes a run's figures from its log in one
+  streaming pass (``cosim replay``), with the per-loop accumulators of
+  :mod:`cosim.log.accumulator`; :mod:`cosim.log.compare` compares two logs
   message by message (``cosim replay --verify``).
 - Messages are cleaned by :func:`cosim.jsonsafe.clean` (NaN/inf -> null, numpy -> plain).
 """

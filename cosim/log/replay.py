@@ -1,0 +1,157 @@
+"""Reading a run's log into its figures: one streaming pass (``cosim replay``).
+
+:func:`replay_log` feeds every message to a :class:`~cosim.log.accumulator.Replay`
+(one per loop for a log of several loops, whose topics stand under
+``/loop/<name>``) and returns the summary with the keys of ``cosim run
+--json`` (docs/model.md section 4.4), plus the allocation the logged scenario
+predicts. Times in s.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Iterator
+from typing import Any
+
+from cosim.errors import LogError
+from cosim.log.accumulator import REQUIRED_TOPICS, Replay
+from cosim.log.reader import LogReader
+from cosim.log.schemas import split_topic
+from cosim.names import LINKS
+from cosim.summary import combine_loops
+
+__all__ = ["replay_log", "resolve_path"]
+
+
+
+
+def resolve_path(path: str) -> tuple[str, bool]:
+    """The file to read for ``path`` and whether it is the ``.part`` fallback.
+
+    ``RUN.mcap`` that does not exist while ``RUN.mcap.part`` does -> the
+    ``.part`` file. A ``.part`` path given directly is read as is.
+    """
+    if not os.path.exists(path) and os.path.exists(path + ".part"):
+        return path + ".part", True
+    return path, False
+
+
+def _messages(reader: LogReader) -> Iterator[tuple[str, float, dict[str, Any]]]:
+    for topic, ns, msg in reader.messages():
+        if not isinstance(msg, dict):
+            raise LogError(f"{reader.path}: {topic} message at t = {ns / 1e9:.9g} s is not a "
+                           "JSON object")
+        yield topic, ns / 1e9, msg
+
+
+def _allocation(meta: dict[str, Any], raw_scenario: str) -> tuple[dict[str, Any] | None, str]:
+    """design_allocation of the logged scenario as a dict, or (None, why not)."""
+    from cosim.budget import design_allocation
+    from cosim.scenario import from_json
+    from cosim.theory import PREDICTED_KEYS
+
+    try:
+        sc = from_json(raw_scenario).loop_scenarios()[0][1]  # a file of one loop
+        a, status = design_allocation(sc)
+    except Exception as exc:  # an older/newer scenario schema: figures still come from messages
+        return None, f"{type(exc).__name__}: {exc}"
+    return {**a.as_dict(PREDICTED_KEYS), "allocation": status}, ""
+
+
+def replay_log(path: str, *, series: bool = False) -> tuple[dict[str, Any], Replay]:
+    """Read ``path`` once and return (summary dict, the :class:`Replay` accumulator).
+
+    :raises LogError: not MCAP, corrupt, no cosim metadata, malformed messages,
+        or none of :data:`REQUIRED_TOPICS`.
+    """
+    reader = LogReader(path)
+    meta = reader.metadata
+    loops = _loop_metas(meta, reader.raw_metadata["scenario"])
+    if loops:
+        return _replay_loops(path, reader, loops, series)
+    rp = Replay(meta, series=series)
+    topic, t = "", math.nan
+    try:
+        for topic, t, msg in _messages(reader):
+            rp.feed(topic, t, msg)
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
+        if isinstance(exc, LogError):
+            raise
+        raise LogError(f"{path}: malformed {topic} message at t = {t:.9g} s "
+                       f"({type(exc).__name__}: {exc})") from None
+    missing = [tp for tp in REQUIRED_TOPICS if tp not in rp.counts]
+    if missing:
+        if reader.truncated and not rp.counts:
+            raise LogError(f"{path}: truncated log with no intact messages (the run was cut "
+                           "before its first chunk was written)")
+        raise LogError(f"{path}: lacks the topic(s) {', '.join(missing)} (not a cosim run log?)"
+                       + (" (truncated log)" if reader.truncated else ""))
+    alloc, why = _allocation(meta, reader.raw_metadata["scenario"])
+    summary = rp.summary(alloc)
+    summary = {"log": path, "truncated": reader.truncated,
+               "cosim_version": meta["cosim_version"], **summary}
+    if why:
+        summary["allocation_error"] = why
+    return summary, rp
+
+
+# --- logs of several loops --------------------------------------------------------------
+
+
+def _loop_metas(meta: dict[str, Any], raw_scenario: str) -> dict[str, dict[str, Any]]:
+    """{loop name: its metadata (the loop's own resolved scenario)} for a log of several
+    loops, {} for a single loop's log (or a scenario this version cannot read)."""
+    sc = meta.get("scenario")
+    import json
+
+    from cosim.scenario import from_json, n_loops
+
+    if not isinstance(sc, dict) or n_loops(sc) < 2:
+        return {}
+
+    try:
+        loops = from_json(raw_scenario).loop_scenarios()
+    except Exception:  # noqa: BLE001 - a schema of another version: read it as one loop
+        return {}
+    return {name: {**meta, "scenario": json.loads(lsc.to_json())} for name, lsc in loops}
+
+
+def _loop_allocations(raw_scenario: str) -> dict[str, dict[str, Any]]:
+    from cosim.scenario import from_json
+    from cosim.spec import multi_loop_allocations
+    from cosim.theory import PREDICTED_KEYS
+
+    loops = from_json(raw_scenario).loop_scenarios()
+    allocs = multi_loop_allocations([lsc for _, lsc in loops])
+    return {name: {**a.as_dict(PREDICTED_KEYS), "allocation": status}
+            for (name, _), (a, status) in zip(loops, allocs, strict=True)}
+
+
+def _replay_loops(path: str, reader: LogReader, metas: dict[str, dict[str, Any]],
+                  series: bool) -> tuple[dict[str, Any], Replay]:
+    """:func:`replay_log` of a log of several loops: one accumulator per loop."""
+    rps = {name: Replay(m, series=series) for name, m in metas.items()}
+    topic, t = "", math.nan
+    try:
+        for topic, t, msg in _messages(reader):
+            name, base = split_topic(topic)
+            rp = rps.get(name)
+            if rp is None:
+                raise LogError(f"{path}: topic {topic} of no loop of the logged scenario")
+            rp.feed(base, t, msg)
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
+        if isinstance(exc, LogError):
+            raise
+        raise LogError(f"{path}: malformed {topic} message at t = {t:.9g} s "
+                       f"({type(exc).__name__}: {exc})") from None
+    for name, rp in rps.items():
+        if not all(tp in rp.counts for tp in REQUIRED_TOPICS):
+            raise LogError(f"{path}: loop {name} lacks the topic(s) "
+                           f"{', '.join(REQUIRED_TOPICS)}"
+                           + (" (truncated log)" if reader.truncated else ""))
+    allocs = _loop_allocations(reader.raw_metadata["scenario"])
+    per = {name: rp.summary(allocs.get(name)) for name, rp in rps.items()}
+    summary = {"log": path, "truncated": reader.truncated,
+               "cosim_version": reader.metadata["cosim_version"], **combine_loops(per, LINKS)}
+    return summary, next(iter(rps.values()))
