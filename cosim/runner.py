@@ -166,7 +166,7 @@ def run_scenario(
             except OSError as exc:
                 raise LogPathError(f"--out: cannot create the folder of {out} "
                                    f"({exc.strerror or exc})") from None
-            resolved = dict(sc.data)
+            resolved = sc.canonical()
             resolved["run"] = {**resolved["run"], "seed": seed}
             guard.depth += 1  # a signal waits until the header and metadata are written
             try:

@@ -6,7 +6,11 @@ so a file lists only what it changes. ``load(path, overrides)`` returns a
 serialises to JSON (``to_json``) with infinity written as the string "inf".
 Any problem raises :class:`ScenarioError` whose message starts with the
 dotted key at fault. One concept, the scenario schema and its validation
-(docs/model.md section 4), hence its length.
+(docs/model.md section 4); the validation of one value is in
+:mod:`cosim.scenario_values`, the plant's dimensions, LTI matrices, input
+limits and DARE check in :mod:`cosim.scenario_plant`. :meth:`Scenario.canonical`
+(what is hashed and logged) leaves out the plant-model keys at their defaults,
+so an AGV scenario hashes and logs as before they existed.
 """
 
 from __future__ import annotations
@@ -15,46 +19,18 @@ import hashlib
 import json
 import math
 import tomllib
-from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from cosim.errors import ScenarioError
-from cosim.fmt import literal as _fmt
-
-
-@dataclass(frozen=True)
-class Key:
-    """One scenario key: kind, default, unit and meaning (shown by ``cosim keys``)."""
-
-    kind: str  # float | int | bool | choice | str | vector | matrix | matrix_or_dare
-    default: Any
-    unit: str
-    doc: str
-    choices: tuple[str, ...] = ()
-    check: Callable[[Any], str | None] | None = None
-    optional: bool = False  # default None means "not given"
-    allow_inf: bool = False
-    allow_measured: bool = False
-
-
-def _gt0(v):
-    return None if v > 0 else "must be > 0"
-
-
-def _ge0(v):
-    return None if v >= 0 else "must be >= 0"
-
-
-def _ge1(v):
-    return None if v >= 1 else "must be >= 1"
-
-
-def _prob_open(v):
-    return None if 0 < v < 1 else "must be a probability in (0, 1)"
+from cosim.scenario_plant import lti_checks, plant_dims
+from cosim.scenario_values import MATRIX_DOC, Key
+from cosim.scenario_values import ge0 as _ge0
+from cosim.scenario_values import ge1 as _ge1
+from cosim.scenario_values import gt0 as _gt0
+from cosim.scenario_values import prob_open as _prob_open
+from cosim.scenario_values import value as _value
 
 
 def _link_keys(snr: float, e: float, theta: float) -> dict[str, Key]:
@@ -80,7 +56,8 @@ def _link_keys(snr: float, e: float, theta: float) -> dict[str, Key]:
     }
 
 
-_MATRIX_DOC = "a 3x3 list of lists or a flat list of the diagonal"
+_MATRIX_DOC = MATRIX_DOC
+_LTI = "(plant.model = 'lti'; a list of rows)"
 
 SCHEMA: dict[str, dict[str, Key]] = {
     "run": {
@@ -90,11 +67,22 @@ SCHEMA: dict[str, dict[str, Key]] = {
                     choices=("closed-loop", "open-loop")),
     },
     "plant": {
-        "x0": Key("vector", [100.0, 0.0, 0.0], "m, m/s, m/s^2", "initial state X_ini"),
+        "x0": Key("vector", [100.0, 0.0, 0.0], "m, m/s, m/s^2 (lti: state units)",
+                  "initial state X_ini (n entries; required for lti)"),
         "varsigma": Key("float", 0.125, "s", "engine constant (Table I)", check=_gt0),
         "dt": Key("float", 0.05, "s", "plant step T_d (Table I)", check=_gt0),
-        "discretization": Key("choice", "euler", "", "Euler as eq. (20), or zero-order hold",
-                              choices=("euler", "zoh")),
+        "discretization": Key("choice", None, "", "Euler as eq. (20), or zero-order hold "
+                              "(default: euler for agv, zoh for lti)", choices=("euler", "zoh"),
+                              optional=True),
+        "model": Key("choice", "agv", "", "the paper's AGV, or any linear plant (lti)",
+                     choices=("agv", "lti")),
+        "A": Key("rmatrix", None, "1/s", "continuous state matrix, n x n " + _LTI, optional=True),
+        "B": Key("rmatrix", None, "state units/(input unit s)", "continuous input matrix, "
+                 "n x m " + _LTI, optional=True),
+        "Ad": Key("rmatrix", None, "1", "discrete state matrix per step T_d, n x n (instead "
+                  "of A, B; no discretisation) " + _LTI, optional=True),
+        "Bd": Key("rmatrix", None, "state units/input unit", "discrete input matrix, n x m "
+                  + _LTI, optional=True),
     },
     "sensing": {
         "ks": Key("int", 10, "", "number of sensors k_s", check=_ge1),
@@ -112,8 +100,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
     "control": {
         "horizon": Key("int", 10, "", "commands per packet N (Table I)", check=_ge1),
         "command_bits": Key("float", 20.0, "bit", "one command gamma (Table I)", check=_gt0),
-        "P": Key("matrix", [1.0, 1.0, 0.1], "", "state weight, " + _MATRIX_DOC),
-        "R": Key("matrix1", 0.01, "", "command weight (scalar or [[r]])"),
+        "P": Key("matrix", [1.0, 1.0, 0.1], "", "state weight, " + _MATRIX_DOC
+                 + " (lti: n x n or n entries; default identity)"),
+        "R": Key("matrix1", 0.01, "", "command weight (scalar or [[r]]; m inputs: m x m, "
+                 "its diagonal, or r meaning r I)"),
         "S": Key("matrix_or_dare", "dare", "", "terminal weight: 'dare' (infinite-horizon "
                  "LQR cost) or " + _MATRIX_DOC),
         "lyapunov": Key("matrix_or_dare", "dare", "", "Lyapunov matrix P_L of Theorem 3: "
@@ -127,6 +117,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
                         choices=("fresh-only", "buffer")),
         "compute_delay": Key("float", 0.0, "s", "simulated solve time: a constant, or "
                              "'measured'", check=_ge0, allow_measured=True),
+        "u_min": Key("bound", -math.inf, "input units (AGV: m/s^2)", "lower limit of every "
+                     "command: a number or one per input (-inf: none)", allow_inf=True),
+        "u_max": Key("bound", math.inf, "input units (AGV: m/s^2)", "upper limit of every "
+                     "command: a number or one per input (inf: none)", allow_inf=True),
     },
     "network": {
         "bandwidth_total": Key("float", 1.5e6, "Hz", "total bandwidth W_0", check=_gt0),
@@ -153,100 +147,6 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "label": Key("str", None, "", "label of the sweep in figures", optional=True),
     },
 }
-
-
-def _number(key: str, v: Any, spec: Key) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        if spec.allow_inf and isinstance(v, str) and v.strip().lower() in ("inf", "+inf"):
-            return math.inf
-        raise ScenarioError(f"{key}: expected a number, got {_fmt(v)}")
-    x = float(v)
-    if math.isnan(x) or (math.isinf(x) and not spec.allow_inf):
-        raise ScenarioError(f"{key}: must be finite, got {_fmt(v)}")
-    return x
-
-
-def _matrix(key: str, v: Any, size: int = 3) -> list[list[float]]:
-    def num(x):
-        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
-            raise ScenarioError(f"{key}: entries must be finite numbers, got {_fmt(x)}")
-        return float(x)
-
-    if isinstance(v, (int, float)) and not isinstance(v, bool) and size == 1:
-        m = [[num(v)]]
-    elif isinstance(v, list) and v and all(not isinstance(r, list) for r in v):
-        if len(v) != size:
-            raise ScenarioError(f"{key}: a flat list must give the {size} diagonal entries, "
-                                f"got {len(v)}")
-        m = [[num(v[i]) if i == j else 0.0 for j in range(size)] for i in range(size)]
-    elif isinstance(v, list) and len(v) == size and all(
-            isinstance(r, list) and len(r) == size for r in v):
-        m = [[num(x) for x in r] for r in v]
-    else:
-        raise ScenarioError(f"{key}: expected {_MATRIX_DOC if size == 3 else 'a number'}")
-    a = np.array(m)
-    if not np.allclose(a, a.T, rtol=0, atol=1e-12):
-        raise ScenarioError(f"{key}: must be symmetric")
-    if np.min(np.linalg.eigvalsh(a)) < -1e-12:
-        raise ScenarioError(f"{key}: must be positive semidefinite")
-    return m
-
-
-def _value(key: str, v: Any, spec: Key) -> Any:
-    """Validate and normalise one value of ``spec``."""
-    k = spec.kind
-    if v is None and spec.optional:
-        return None
-    if k == "float":
-        if spec.allow_measured and v == "measured":
-            return "measured"
-        x = _number(key, v, spec)
-    elif k == "int":
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or (
-                isinstance(v, float) and not v.is_integer()):
-            raise ScenarioError(f"{key}: expected an integer, got {_fmt(v)}")
-        x = int(v)
-    elif k == "bool":
-        if not isinstance(v, bool):
-            raise ScenarioError(f"{key}: expected true or false, got {_fmt(v)}")
-        return v
-    elif k == "choice":
-        if v not in spec.choices:
-            raise ScenarioError(f"{key}: must be one of {', '.join(map(repr, spec.choices))}, "
-                                f"got {_fmt(v)}")
-        return v
-    elif k == "str":
-        if not isinstance(v, str):
-            raise ScenarioError(f"{key}: expected a string, got {_fmt(v)}")
-        return v
-    elif k == "list":
-        if not isinstance(v, list) or not v:
-            raise ScenarioError(f"{key}: expected a non-empty list")
-        return v
-    elif k == "vector":
-        if not (isinstance(v, list) and len(v) == 3):
-            raise ScenarioError(f"{key}: expected a list of 3 numbers")
-        return [_number(key, x, spec) for x in v]
-    elif k == "matrix":
-        return _matrix(key, v)
-    elif k == "matrix1":
-        m = _matrix(key, v, size=1)
-        if m[0][0] <= 0:
-            raise ScenarioError(f"{key}: must be > 0")
-        return m[0][0]
-    elif k == "matrix_or_dare":
-        if v == "dare":
-            return v
-        if isinstance(v, str):
-            raise ScenarioError(f"{key}: must be 'dare' or a matrix, got {_fmt(v)}")
-        return _matrix(key, v)
-    else:  # pragma: no cover - schema bug
-        raise AssertionError(k)
-    if spec.check is not None and not (isinstance(x, float) and math.isinf(x)):
-        msg = spec.check(x)
-        if msg:
-            raise ScenarioError(f"{key}: {msg}, got {_fmt(v)}")
-    return x
 
 
 def keys() -> Iterable[tuple[str, Key]]:
@@ -313,7 +213,19 @@ class Scenario:
 
     def to_json(self) -> str:
         """Canonical JSON (sorted keys, infinity as "inf")."""
-        return json.dumps(_jsonable(self.data), sort_keys=True, separators=(",", ":"))
+        return json.dumps(_jsonable(self.canonical()), sort_keys=True, separators=(",", ":"))
+
+    def canonical(self) -> dict[str, Any]:
+        """``data`` without the plant-model keys at their defaults (an AGV scenario reads,
+        logs and hashes as before those keys existed)."""
+        out = {sec: dict(v) if isinstance(v, dict) else v for sec, v in self.data.items()}
+        for dotted, default in _OMITTED_AT_DEFAULT.items():
+            section, name = dotted.split(".")
+            value = out[section].get(name)
+            if value is None or value == default or (
+                    isinstance(value, list) and all(x == default for x in value)):
+                out[section].pop(name, None)
+        return out
 
     def digest(self) -> str:
         """SHA-256 of the canonical JSON (identifies the scenario in stores)."""
@@ -339,6 +251,12 @@ class Scenario:
         return [{sw["parameter"]: v} for v in sw["values"]]
 
 
+#: keys left out of :meth:`Scenario.canonical` when at these defaults
+_OMITTED_AT_DEFAULT: dict[str, Any] = {
+    "plant.model": "agv", "plant.A": None, "plant.B": None, "plant.Ad": None, "plant.Bd": None,
+    "control.u_min": -math.inf, "control.u_max": math.inf}
+
+
 def _jsonable(x: Any) -> Any:
     if isinstance(x, dict):
         return {k: _jsonable(v) for k, v in x.items()}
@@ -351,11 +269,19 @@ def _jsonable(x: Any) -> Any:
 
 def _flatten_resolved(data: dict) -> dict[str, Any]:
     """Dotted values of a resolved scenario, as given (snr_db wins over its derived snr)."""
-    flat = {key: data_get(data, key) for key in KEYS}
+    flat = {key: data_get(data, key) for key in KEYS if _has(data, key)}
     for link in ("uplink", "downlink"):
-        if flat[f"network.{link}.snr_db"] is not None:
+        if flat.get(f"network.{link}.snr_db") is not None:
             del flat[f"network.{link}.snr"]
     return {k: v for k, v in flat.items() if v is not None}
+
+
+def _has(data: dict, dotted: str) -> bool:
+    section, name = dotted.rsplit(".", 1)
+    node: Any = data
+    for part in section.split("."):
+        node = node.get(part) if isinstance(node, dict) else None
+    return isinstance(node, dict) and name in node
 
 
 def data_get(data: dict, dotted: str) -> Any:
@@ -369,10 +295,14 @@ def data_get(data: dict, dotted: str) -> Any:
 def resolve(flat: dict[str, Any], source: str = "") -> Scenario:
     """Validate flat dotted values, fill defaults and check cross-key rules."""
     values: dict[str, Any] = {}
+    dims = plant_dims(flat)
+    lti = flat.get("plant.model") == "lti"
+    if lti and "plant.x0" not in flat:
+        raise ScenarioError(f"plant.x0: required with plant.model = 'lti' ({dims[0]} entries)")
     for key, spec in KEYS.items():
-        v = flat.get(key, spec.default)
-        values[key] = _value(key, v, spec) if v is not None else None
-    _cross_checks(values, flat)
+        v = flat.get(key, [1.0] * dims[0] if lti and key == "control.P" else spec.default)
+        values[key] = _value(key, v, spec, dims) if v is not None else None
+    _cross_checks(values, flat, dims)
     data: dict[str, Any] = {}
     for key, v in values.items():
         section, name = key.rsplit(".", 1)
@@ -383,7 +313,10 @@ def resolve(flat: dict[str, Any], source: str = "") -> Scenario:
     return Scenario(data, source)
 
 
-def _cross_checks(v: dict[str, Any], given: dict[str, Any]) -> None:
+def _cross_checks(v: dict[str, Any], given: dict[str, Any], dims: tuple[int, int]) -> None:
+    if v["plant.discretization"] is None:
+        v["plant.discretization"] = "zoh" if v["plant.model"] == "lti" else "euler"
+    lti_checks(v)
     ratio = v["sensing.period"] / v["plant.dt"]
     if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
         raise ScenarioError(f"sensing.period: T_s / T_d must be a positive integer, got "
@@ -421,7 +354,7 @@ def _cross_checks(v: dict[str, Any], given: dict[str, Any]) -> None:
             raise ScenarioError("sweep.values: required with sweep.parameter")
         for i, x in enumerate(v["sweep.values"]):
             try:
-                _value(param, x, KEYS[param])
+                _value(param, x, KEYS[param], dims)
             except ScenarioError as exc:
                 raise ScenarioError(f"sweep.values[{i}]: {exc}") from None
     elif v["sweep.values"] is not None:

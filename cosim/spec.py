@@ -19,6 +19,7 @@ import numpy as np
 
 from cosim.budget import design_allocation, network_model
 from cosim.scenario import Scenario
+from cosim.scenario_plant import discrete_pair
 from cosim.streams import component_rng, component_seed
 from cosim.theory import Allocation, NetworkModel, agv_discrete
 
@@ -70,7 +71,12 @@ class LinkSpec:
 
 @dataclass(frozen=True)
 class ControlSpec:
-    """The controller's constants: weights, P1's options, the estimator, the actuator."""
+    """The controller's constants: weights, P1's options, the estimator, the actuator.
+
+    ``R`` is a float for one input (as the scenario gives it), an m x m array for
+    m inputs; ``u_min``, ``u_max`` (m,) [input units] are the command limits
+    (-inf, +inf: none), imposed in P1 and clipped by the actuator.
+    """
 
     P: np.ndarray
     R: Any
@@ -83,6 +89,13 @@ class ControlSpec:
     compute_delay: Any  # seconds, or "measured"
     estimator: str
     actuator: str
+    u_min: np.ndarray = field(default_factory=lambda: _frozen([-INF]))
+    u_max: np.ndarray = field(default_factory=lambda: _frozen([INF]))
+
+    @property
+    def bounded(self) -> bool:
+        """True when some command limit is finite."""
+        return bool(np.any(np.isfinite(self.u_min)) or np.any(np.isfinite(self.u_max)))
 
 
 @dataclass(frozen=True)
@@ -93,8 +106,9 @@ class LoopSpec:
     (the last plant step, ``steps`` T_d) in s. Traffic: ``ks`` sensors of
     ``beta``-bit packets, ``arrivals`` ("periodic" | "poisson"), ``phase``;
     commands: ``horizon`` N per packet of ``command_bits`` = N gamma bits. The
-    plant is X_{m+1} = ``at`` X_m + ``bt`` U_m from ``x0``; sensors add
-    N(0, ``sigma``^2 I). ``alloc`` is the allocation in force before the first
+    plant (``plant_model`` "agv" or "lti") is X_{m+1} = ``at`` X_m + ``bt`` U_m
+    from ``x0``, n states and m = ``inputs`` inputs; sensors add
+    N(0, ``sigma``^2 I_n). ``alloc`` is the allocation in force before the first
     solve (``alloc_status``: "optimal", "infeasible_fallback" or "fixed").
     """
 
@@ -124,6 +138,12 @@ class LoopSpec:
     uplink: LinkSpec = field(repr=False)
     downlink: LinkSpec = field(repr=False)
     cycle_deadline: float
+    plant_model: str = "agv"
+
+    @property
+    def inputs(self) -> int:
+        """m, the number of inputs (values per command)."""
+        return int(self.bt.shape[1])
 
     @property
     def closed(self) -> bool:
@@ -173,18 +193,22 @@ def loop_spec(sc: Scenario, seed: int | None = None) -> LoopSpec:
     dt = float(plant["dt"])
     period = float(sensing["period"])
     duration = float(run["duration"])
-    at, bt = agv_discrete(float(plant["varsigma"]), dt, plant["discretization"])
+    if plant["model"] == "lti":
+        at, bt = discrete_pair({f"plant.{k}": v for k, v in plant.items()})
+    else:
+        at, bt = agv_discrete(float(plant["varsigma"]), dt, plant["discretization"])
+    m_in = bt.shape[1]
     net_model = network_model(sc)
     alloc, status = design_allocation(sc, net_model)
     horizon = int(ctl["horizon"])
     control = ControlSpec(
-        P=_frozen(ctl["P"]), R=ctl["R"],
+        P=_frozen(ctl["P"]), R=ctl["R"] if m_in == 1 else _frozen(ctl["R"]),
         S=ctl["S"] if ctl["S"] == "dare" else _frozen(ctl["S"]),
         lyapunov=ctl["lyapunov"] if ctl["lyapunov"] == "dare" else _frozen(ctl["lyapunov"]),
         p1=ctl["p1"], stability_constraint=bool(ctl["stability_constraint"]),
         slack_penalty=ctl["slack_penalty"], x_floor=ctl["x_floor"],
         compute_delay=ctl["compute_delay"], estimator=sensing["estimator"],
-        actuator=ctl["actuator"])
+        actuator=ctl["actuator"], u_min=_frozen(ctl["u_min"]), u_max=_frozen(ctl["u_max"]))
     return LoopSpec(
         name="", seed=seed, mode=run["mode"], duration=duration, dt=dt, period=period,
         ratio=int(round(period / dt)), steps=int(math.floor(duration / dt + 1e-9)),
@@ -197,7 +221,7 @@ def loop_spec(sc: Scenario, seed: int | None = None) -> LoopSpec:
         ideal=bool(sc["network"]["ideal"]),
         uplink=_link_spec(sc, seed, "uplink", alloc.W_u, alloc.D_u_max),
         downlink=_link_spec(sc, seed, "downlink", alloc.W_d, alloc.D_d_max),
-        cycle_deadline=float(sc["network"]["cycle_deadline"]),
+        cycle_deadline=float(sc["network"]["cycle_deadline"]), plant_model=plant["model"],
     )
 
 

@@ -90,6 +90,23 @@ def settling_time(times: Sequence[float], positions: Sequence[float],
     return float(times[k]) if k < len(times) else math.nan
 
 
+def state_settling_time(times: Sequence[float], states: np.ndarray,
+                        fraction: float = SETTLING_FRACTION) -> float:
+    """The LTI plant's rule: first time [s] after which the Euclidean norm |X| of the state
+    (rows of ``states``, one per time) stays below ``fraction`` * |X_0|; NaN if never."""
+    x = np.asarray(states, dtype=float)
+    return settling_time(times, np.linalg.norm(x.reshape(len(x), -1), axis=1), fraction)
+
+
+def settling_signal(plant_model: str, states: np.ndarray) -> np.ndarray:
+    """What the settling rule watches: the position (AGV, first state component) or the
+    state norm |X| (LTI plant), one value per row of ``states``."""
+    x = np.asarray(states, dtype=float)
+    if plant_model == "lti":
+        return np.linalg.norm(x.reshape(len(x), -1), axis=1)
+    return x[:, 0]
+
+
 JITTER_WINDOW = 5.0
 """s: :func:`jitter_rms` is taken over the last JITTER_WINDOW seconds of a run."""
 

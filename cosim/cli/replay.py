@@ -54,12 +54,18 @@ def format_summary(s: dict[str, Any]) -> str:
     else:
         lines.append("  P1             no /control/p1 messages")
     x = [math.nan if v is None else v for v in (s["final_state"] or [None] * 3)]
+    st = s["settling_time"]
+    settled = si(st) if st is not None else 'not settled'
+    if len(x) != 3 or isinstance(s["final_u"], list):  # an LTI plant, in its own units
+        lines.append(f"  final state    [{', '.join(f'{v:.4g}' for v in x)}]; command u "
+                     f"{s['final_u']}")
+        lines.append(f"  settling time  {settled} (|X| < {s['settling_threshold']:.4g} "
+                     "from then on)")
+        return "\n".join(lines)
     lines.append(f"  final state    position {x[0]:.4g} m, velocity {x[1]:.4g} m/s, "
                  f"acceleration {x[2]:.4g} m/s^2; command u {num(s['final_u'])} m/s^2")
     thr = si(s["settling_threshold"], "m")
-    st = s["settling_time"]
-    lines.append(f"  settling time  {si(st) if st is not None else 'not settled'} "
-                 f"(|position| < {thr} from then on)")
+    lines.append(f"  settling time  {settled} (|position| < {thr} from then on)")
     return "\n".join(lines)
 
 

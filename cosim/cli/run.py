@@ -88,7 +88,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.json:
         print_json(summary)
     else:
-        _print_run(summary)
+        _print_run(summary, lti=sc["plant"]["model"] == "lti")
     if out is not None and not args.json:
         print(f"log written to {out}")
     elif out is not None:
@@ -96,7 +96,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _print_run(s: dict[str, Any]) -> None:
+def _print_run(s: dict[str, Any], lti: bool = False) -> None:
     def f(x: Any, unit: str = "s") -> str:
         return si(x, unit) if isinstance(x, (int, float)) else "n/a"
 
@@ -111,10 +111,14 @@ def _print_run(s: dict[str, Any]) -> None:
               f"p99.9 {f(ln['delay_p999'])}")
     x = s["final_state"]
     settle = s.get("settling_time")
-    settled = (f"; settled (|position| < 5 % of its start) at {settle:.2f} s"
+    what = "|X|" if lti else "|position|"
+    settled = (f"; settled ({what} < 5 % of its start) at {settle:.2f} s"
                if isinstance(settle, float) and math.isfinite(settle) else "")
-    print(f"  final state: position {x[0]:.4g} m, velocity {x[1]:.4g} m/s, "
-          f"acceleration {x[2]:.4g} m/s^2{settled}")
+    if lti:  # n states in the plant's own units
+        print(f"  final state: [{', '.join(f'{v:.4g}' for v in x)}]{settled}")
+    else:
+        print(f"  final state: position {x[0]:.4g} m, velocity {x[1]:.4g} m/s, "
+              f"acceleration {x[2]:.4g} m/s^2{settled}")
     p = s["predicted"]
     print(f"  predicted ({p['allocation']}): W_u {si(p['W_u'], 'Hz')}, W_d {si(p['W_d'], 'Hz')},"
           f" eps_u {p['eps_u']:.3g}, eps_d {p['eps_d']:.3g}, eps_c {p['eps_c']:.3g}, "

@@ -67,7 +67,9 @@ class EdgeController:
             spec.at, spec.bt, ctl.P, ctl.R, s=ctl.S,
             p_l=None if isinstance(ctl.lyapunov, str) else ctl.lyapunov,
             horizon=spec.horizon, stability_constraint=ctl.stability_constraint,
-            slack_penalty=ctl.slack_penalty, x_floor=ctl.x_floor)
+            slack_penalty=ctl.slack_penalty, x_floor=ctl.x_floor,
+            **({"u_min": ctl.u_min, "u_max": ctl.u_max} if ctl.bounded else {}))
+        self.inputs = spec.inputs
         if ctl.estimator == "kalman":
             self.estimator: MeanEstimator | KalmanEstimator = KalmanEstimator(
                 spec.sigma, spec.at, spec.bt)
@@ -95,8 +97,15 @@ class EdgeController:
         self.solves: list[tuple[int, float, float, str, float]] = []
 
     # -- what the controller believes the device applies -------------------------------------
-    def planned(self, m: int) -> float:
-        """The previous sequence's command for plant step ``m`` (0 where it has none)."""
+    def planned(self, m: int) -> float | np.ndarray:
+        """The previous sequence's command for plant step ``m`` (0 where it has none):
+        a number for one input, m numbers for m inputs."""
+        if self.inputs > 1:
+            if self.prev_seq is None:
+                return np.zeros(self.inputs)
+            k = m - self.prev_m
+            return self.prev_seq[k].copy() if 0 <= k < len(self.prev_seq) else \
+                np.zeros(self.inputs)
         if self.prev_seq is None:
             return 0.0
         k = m - self.prev_m

@@ -1,7 +1,7 @@
 """Finite-horizon LQR by backward Riccati recursion: the independent reference of P1.
 
 For X_{t+1} = At X_t + Bt_eff U_t (Bt_eff = (1 - eps_c) Bt under the expected
-dynamics of P1) and J = sum_{t<N} (X_t' P X_t + R U_t^2) + X_N' S X_N, the
+dynamics of P1) and J = sum_{t<N} (X_t' P X_t + U_t' R U_t) + X_N' S X_N, the
 optimal sequence is U_t = -K_t X_t with the gains of the backward recursion
 P_N = S, K_t = (R + B' P_{t+1} B)^-1 B' P_{t+1} A,
 P_t = P + A' P_{t+1} (A - B K_t); the optimal cost is X_0' P_0 X_0.
@@ -18,8 +18,8 @@ import numpy as np
 class FiniteHorizonLQR:
     """The open-loop optimal solution of one finite-horizon LQR problem."""
 
-    u: np.ndarray  # (N,) optimal commands U_0..U_{N-1}
-    x: np.ndarray  # (N+1, 3) states X_0..X_N under u
+    u: np.ndarray  # (N,) optimal commands U_0..U_{N-1}; (N, m) for m > 1 inputs
+    x: np.ndarray  # (N+1, n) states X_0..X_N under u
     gains: np.ndarray  # (N, m, n) time-varying gains K_t (U_t = -K_t X_t)
     cost: float  # optimal J = X_0' P_0 X_0
 

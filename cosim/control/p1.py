@@ -3,17 +3,18 @@
 The NLP is built once per scenario with CasADi ``nlpsol`` + IPOPT; everything
 that changes from cycle to cycle is data:
 
-- parameters p = [x_hat (3), eps_c, sigma^2/n, onehot (N)], where ``onehot``
+- parameters p = [x_hat (n), eps_c, sigma^2/n, onehot (N)], where ``onehot``
   selects the first free step d (the stability inequality is evaluated at the
   predicted state X_d and the command U_d);
 - the committed commands k < d are pinned by the per-call bounds
   lbx_k = ubx_k = u_fixed_k (IPOPT treats them as parameters), so the NLP's
   structure never changes.
 
-Decision variables w = [U_0..U_{N-1}, s] (s, the stability slack, only with
-the stability constraint). Single shooting on the expected dynamics
+Decision variables w = [U_0..U_{N-1}, s] (each U_t has m entries; s, the
+stability slack, only with the stability constraint), the free U_t within the
+box u_min <= U_t <= u_max (IPOPT bounds). Single shooting on the expected dynamics
 X_{t+1} = At X_t + (1 - eps_c) Bt U_t from X_0 = x_hat, cost
-J = sum_{t<N} (X_t' P X_t + R U_t^2) + X_N' S X_N, objective J + slack_penalty s,
+J = sum_{t<N} (X_t' P X_t + U_t' R U_t) + X_N' S X_N, objective J + slack_penalty s,
 and the one constraint (1 - eps_c) F1(X_d, U_d) - F2(X_d) - s <= 0, s >= 0,
 with F1, F2 of Theorem 3 and the minimum-norm-gain noise term, exactly as
 :func:`cosim.theory.stability.stability_terms` evaluates them with
@@ -35,7 +36,10 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from cosim.control.terms import control_terms
 from cosim.theory.stability import dare_lyapunov, lqr_gain
+
+__all__ = ["ControlResult", "ControlStage", "control_terms"]
 
 #: IPOPT return statuses that count as a solution.
 _STATUS = {"Solve_Succeeded": "optimal", "Solved_To_Acceptable_Level": "acceptable"}
@@ -56,7 +60,8 @@ _WARM_OPTIONS: dict[str, Any] = {
 class ControlResult:
     """One solve of the control stage.
 
-    ``u_sequence``: the N commands (entries k < d are the fixed ones);
+    ``u_sequence``: the N commands, shape (N,) for one input and (N, m) for m
+    (entries k < d are the fixed ones);
     ``J``: the cost of ``u_sequence`` without the slack penalty; ``slack``:
     max(0, (1 - eps_c) F1 - F2) at the predicted state of step d (0.0 when
     the stability constraint is off or no command is free); ``status``:
@@ -86,51 +91,17 @@ def _as_matrix(m: Any, n: int, name: str) -> np.ndarray:
     return 0.5 * (a + a.T)
 
 
-def control_terms(stage: Any, u: Any, xhat: Any, eps: Any, nv: Any, onehot: Any) -> tuple:
-    """CasADi expressions (J, (1-eps_c) F1 - F2 at step d) of the control stage.
-
-    ``stage`` supplies at, bt, p, r, s, p_l, horizon and x_floor; ``u`` the N
-    commands, ``xhat`` the estimate, ``eps`` the loop loss (a number or an
-    expression), ``nv`` sigma^2/n and ``onehot`` the indicator of the first
-    free step d. Shared by the two-stage and the joint P1.
-    """
-    n = stage.horizon
-    at, bt = ca.DM(stage.at), ca.DM(stage.bt)
-    p, s, pl = ca.DM(stage.p), ca.DM(stage.s), ca.DM(stage.p_l)
-    x = xhat
-    cost = 0
-    xd = ca.SX.zeros(3)
-    ud = 0
-    for t in range(n):
-        cost += ca.bilin(p, x, x) + stage.r * u[t] ** 2
-        xd += onehot[t] * x
-        ud += onehot[t] * u[t]
-        x = ca.mtimes(at, x) + (1 - eps) * bt * u[t]
-    cost += ca.bilin(s, x, x)
-
-    # Theorem 3 at (X_d, U_d), as stability_terms(x=X_d, xhat=X_d, u=U_d).
-    ax = ca.mtimes(at, xd)
-    nrm2 = ca.dot(xd, xd)
-    floor2 = ca.fmax(nrm2, stage.x_floor**2)
-    kx = ud * nrm2 / floor2
-    nxt = ax + bt * kx
-    bpb = float(stage.bt[:, 0] @ stage.p_l @ stage.bt[:, 0])
-    vax = ca.bilin(pl, ax, ax)
-    f1 = ca.bilin(pl, nxt, nxt) + nv * bpb * ud**2 / floor2 - vax
-    f2 = ca.bilin(pl, xd, xd) - vax
-    return cost, (1 - eps) * f1 - f2
-
-
 class ControlStage:
     """The per-cycle control NLP of P1, built once, solved many times.
 
-    Parameters: ``at`` (3x3), ``bt`` (3x1) the discrete plant; ``p`` (3x3
-    or its diagonal), ``r`` (scalar or 1x1) the stage weights; ``s`` the
-    terminal weight (3x3, or ``"dare"``); ``p_l`` the Lyapunov matrix of
+    Parameters: ``at`` (n x n), ``bt`` (n x m) the discrete plant; ``p`` (n x n
+    or its diagonal), ``r`` (scalar or 1x1 for one input, m x m for m) the stage
+    weights; ``s`` the terminal weight (n x n, or ``"dare"``); ``p_l`` the Lyapunov matrix of
     Theorem 3 (``None`` or ``"dare"``: the DARE solution for (At, Bt, P, R));
     ``horizon`` N; ``stability_constraint``; ``slack_penalty`` (units of J);
     ``x_floor`` (state units, > 0) the floor of |X| in the minimum-norm gain;
     ``warm_start`` (False: every solve starts cold from the LQR guess);
+    ``u_min``, ``u_max``: command limits (a number or m; default none);
     ``ipopt_options``: extra IPOPT options (for instance ``{"max_iter": 0}``).
     """
 
@@ -148,13 +119,23 @@ class ControlStage:
         x_floor: float = 1.0,
         warm_start: bool = True,
         ipopt_options: dict[str, Any] | None = None,
+        u_min: Any = -math.inf,
+        u_max: Any = math.inf,
     ) -> None:
-        at = np.asarray(at, dtype=float).reshape(3, 3)
-        bt = np.asarray(bt, dtype=float).reshape(3, 1)
-        p = _as_matrix(p, 3, "P")
-        r = float(np.asarray(r, dtype=float).reshape(-1)[0])
-        if not r > 0:
-            raise ValueError("R must be > 0")
+        at = np.asarray(at, dtype=float)
+        nx = at.shape[0]
+        at = at.reshape(nx, nx)
+        bt = np.asarray(bt, dtype=float).reshape(nx, -1)
+        mu = bt.shape[1]
+        p = _as_matrix(p, nx, "P")
+        if mu == 1:
+            r = float(np.asarray(r, dtype=float).reshape(-1)[0])
+            if not r > 0:
+                raise ValueError("R must be > 0")
+        else:
+            r = _as_matrix(r, mu, "R")
+            if not np.min(np.linalg.eigvalsh(r)) > 0:
+                raise ValueError("R must be positive definite")
         horizon = int(horizon)
         if horizon < 1:
             raise ValueError("horizon must be >= 1")
@@ -163,43 +144,57 @@ class ControlStage:
         if not slack_penalty >= 0:
             raise ValueError("slack_penalty must be >= 0")
         dare = dare_lyapunov(at, bt, p, r)
-        s = dare if isinstance(s, str) and s == "dare" else _as_matrix(s, 3, "S")
+        s = dare if isinstance(s, str) and s == "dare" else _as_matrix(s, nx, "S")
         if p_l is None or (isinstance(p_l, str) and p_l == "dare"):
             p_l = dare
         else:
-            p_l = _as_matrix(p_l, 3, "P_L")
+            p_l = _as_matrix(p_l, nx, "P_L")
 
         self.at, self.bt, self.p, self.r, self.s, self.p_l = at, bt, p, r, s, p_l
+        self.inputs = mu
         self.horizon = n = horizon
+        self.u_min = np.broadcast_to(np.asarray(u_min, dtype=float), (mu,)).copy()
+        self.u_max = np.broadcast_to(np.asarray(u_max, dtype=float), (mu,)).copy()
+        if np.any(self.u_min > self.u_max):
+            raise ValueError("u_min must be <= u_max")
+        #: True when some limit is finite (then guesses are clipped to the box)
+        self.bounded = bool(np.any(np.isfinite(self.u_min)) or np.any(np.isfinite(self.u_max)))
+        nu = n * mu
         self.stability_constraint = bool(stability_constraint)
         self.slack_penalty = float(slack_penalty)
         self.x_floor = float(x_floor)
         self.warm_start = bool(warm_start)
         #: infinite-horizon LQR gain (U = -K X) of the guess and the fallback
-        self.k_lqr = lqr_gain(at, bt, dare, r).reshape(3)
+        k_lqr = lqr_gain(at, bt, dare, r)
+        self.k_lqr = k_lqr.reshape(nx) if mu == 1 else k_lqr
 
         self._build(ipopt_options or {})
 
         # Prediction matrices: X_k = At^k x0 + (1 - eps_c) sum_{j<k} At^(k-1-j) Bt U_j.
-        phi = np.empty((n + 1, 3, 3))
-        gam = np.zeros((n + 1, 3, n))
-        phi[0] = np.eye(3)
+        phi = np.empty((n + 1, nx, nx))
+        gam = np.zeros((n + 1, nx, nu))
+        phi[0] = np.eye(nx)
         for k in range(1, n + 1):
             phi[k] = at @ phi[k - 1]
             gam[k] = at @ gam[k - 1]
-            gam[k, :, k - 1] = bt[:, 0]
+            if mu == 1:
+                gam[k, :, k - 1] = bt[:, 0]
+            else:
+                gam[k, :, (k - 1) * mu:k * mu] = bt
         self._phi, self._gam = phi, gam
-        self._phi2 = phi.reshape(3 * (n + 1), 3)
-        self._gam2 = gam.reshape(3 * (n + 1), n)
-        self._b = bt[:, 0].copy()
+        self._phi2 = phi.reshape(nx * (n + 1), nx)
+        self._gam2 = gam.reshape(nx * (n + 1), nu)
+        self._b = bt[:, 0].copy() if mu == 1 else bt.copy()
+        self._lo = np.tile(self.u_min, n)
+        self._hi = np.tile(self.u_max, n)
 
         # Preallocated call data.
         nw = self._nw
-        self._p = np.zeros(5 + n)
+        self._p = np.zeros(nx + 2 + n)
         self._lbx = np.full(nw, -np.inf)
         self._ubx = np.full(nw, np.inf)
         if self.stability_constraint:
-            self._lbx[n] = 0.0
+            self._lbx[nu] = 0.0
         self._x0 = np.zeros(nw)
         self._lam_x0 = np.zeros(nw)
         self._lam_g0 = np.zeros(self._ng)
@@ -210,8 +205,9 @@ class ControlStage:
     # ------------------------------------------------------------------ build
     def _build(self, extra: dict[str, Any]) -> None:
         n = self.horizon
-        u = ca.SX.sym("U", n)
-        xhat = ca.SX.sym("xhat", 3)
+        nu = n * self.inputs
+        u = ca.SX.sym("U", nu)
+        xhat = ca.SX.sym("xhat", self.at.shape[0])
         eps = ca.SX.sym("eps_c")
         nv = ca.SX.sym("noise_var")
         onehot = ca.SX.sym("onehot", n)
@@ -252,37 +248,49 @@ class ControlStage:
         self._prev_duals = False
 
     def predict(self, x0: np.ndarray, u: np.ndarray, eps_c: float) -> np.ndarray:
-        """Predicted states X_0..X_N (N+1, 3) of the expected dynamics."""
-        x = self._phi2 @ x0 + (1.0 - eps_c) * (self._gam2 @ u)
-        return x.reshape(self.horizon + 1, 3)
+        """Predicted states X_0..X_N (N+1, n) of the expected dynamics (``u``: N m values)."""
+        x = self._phi2 @ x0 + (1.0 - eps_c) * (self._gam2 @ np.reshape(u, -1))
+        return x.reshape(self.horizon + 1, self.at.shape[0])
 
     def _guess(self, xhat: np.ndarray, eps_c: float, d: int, u_fixed: np.ndarray,
                shift: int) -> np.ndarray:
-        """Previous sequence shifted by ``shift``, fixed entries, tail -K X predicted."""
-        n = self.horizon
-        u = np.zeros(n)
+        """Previous sequence shifted by ``shift``, fixed entries, tail -K X predicted.
+
+        Flat (N m,); the free entries are clipped to the command limits.
+        """
+        n, mu = self.horizon, self.inputs
+        u = np.zeros(n * mu)
         keep = 0
         prev = self._prev_u
         if prev is not None and 0 <= shift < n:
             keep = n - shift
-            u[:keep] = prev[shift:]
-        u[:d] = u_fixed[:d]
+            u[:keep * mu] = prev[shift * mu:]
+        u[:d * mu] = u_fixed[:d * mu]
         x0 = xhat
         if not np.all(np.isfinite(x0)):
             px = self._prev_x
             if px is not None and 0 <= shift <= n and np.all(np.isfinite(px[shift])):
                 x0 = px[shift]
             else:
-                x0 = np.zeros(3)
+                x0 = np.zeros(self.at.shape[0])
         k0 = max(keep, d)
         if k0 < n:
             be = (1.0 - eps_c) * self._b
             x = self._phi[k0] @ x0 + (1.0 - eps_c) * (self._gam[k0] @ u)
             k = self.k_lqr
             for t in range(k0, n):
-                ut = -float(k @ x)
-                u[t] = ut
-                x = self.at @ x + be * ut
+                if mu == 1:
+                    ut = -float(k @ x)
+                    if self.bounded:
+                        ut = float(min(max(ut, self.u_min[0]), self.u_max[0]))
+                    u[t] = ut
+                    x = self.at @ x + be * ut
+                else:
+                    uv = np.clip(-(k @ x), self.u_min, self.u_max)
+                    u[t * mu:(t + 1) * mu] = uv
+                    x = self.at @ x + be @ uv
+        if self.bounded:
+            u[d * mu:] = np.clip(u[d * mu:], self._lo[d * mu:], self._hi[d * mu:])
         return u
 
     # ------------------------------------------------------------------ solve
@@ -297,20 +305,22 @@ class ControlStage:
     ) -> ControlResult:
         """Solve the control stage for this cycle.
 
-        ``xhat``: the fused estimate (3,); ``eps_c``: loop loss of the network
+        ``xhat``: the fused estimate (n,); ``eps_c``: loop loss of the network
         stage; ``noise_var``: sigma^2/n; ``d``: the number of committed
         commands (entries k < d equal ``u_fixed[k]``; ``u_fixed`` may be
-        None for zeros, or any sequence of length >= d); ``shift``: plant
+        None for zeros, or any sequence of at least d commands of m values);
+        ``shift``: plant
         steps since the previous solve (aligns its warm start and fallback).
         """
         t0 = time.perf_counter()
-        n = self.horizon
-        xh = np.asarray(xhat, dtype=float).reshape(3)
+        n, mu = self.horizon, self.inputs
+        nx, nu = self.at.shape[0], n * self.inputs
+        xh = np.asarray(xhat, dtype=float).reshape(nx)
         d = max(0, int(d))
-        uf = np.zeros(n)
+        uf = np.zeros(nu)
         if u_fixed is not None and d > 0:
             src = np.asarray(u_fixed, dtype=float).reshape(-1)
-            m = min(d, n)
+            m = min(d, n) * mu
             if src.size < m:
                 raise ValueError(f"u_fixed needs at least d = {d} entries, got {src.size}")
             uf[:m] = src[:m]
@@ -319,16 +329,16 @@ class ControlStage:
 
         guess = self._guess(xh, eps_c, min(d, n), uf, int(shift))
         par = self._p
-        par[:3] = xh
-        par[3] = eps_c
-        par[4] = noise_var
-        par[5:] = 0.0
+        par[:nx] = xh
+        par[nx] = eps_c
+        par[nx + 1] = noise_var
+        par[nx + 2:] = 0.0
         if d < n:
-            par[5 + d] = 1.0
+            par[nx + 2 + d] = 1.0
         stab = self.stability_constraint
 
         finite = bool(np.all(np.isfinite(xh)) and math.isfinite(eps_c)
-                      and math.isfinite(noise_var) and np.all(np.isfinite(uf[:d])))
+                      and math.isfinite(noise_var) and np.all(np.isfinite(uf[:d * mu])))
         iterations = 0
         ev: tuple[float, float] | None = None
         if d >= n:
@@ -342,22 +352,22 @@ class ControlStage:
             lam_s = lam_g = s_val = 0.0
         else:
             lbx, ubx, x0 = self._lbx, self._ubx, self._x0
-            lbx[:n] = -np.inf
-            ubx[:n] = np.inf
-            lbx[:d] = uf[:d]
-            ubx[:d] = uf[:d]
-            x0[:n] = guess
+            lbx[:nu] = self._lo  # the box on the free commands; the committed ones pinned
+            ubx[:nu] = self._hi
+            lbx[:d * mu] = uf[:d * mu]
+            ubx[:d * mu] = uf[:d * mu]
+            x0[:nu] = guess
             warm = self._warm is not None and self._prev_duals and self._prev_u is not None
             args: dict[str, Any] = {"x0": x0, "p": par, "lbx": lbx, "ubx": ubx}
             if stab:
-                x0[n] = max(self._prev_s, 0.0) if warm else 0.0
+                x0[nu] = max(self._prev_s, 0.0) if warm else 0.0
                 args["lbg"] = self._lbg
                 args["ubg"] = self._ubg
             if warm:
                 lam_x0 = self._lam_x0
                 lam_x0[:] = 0.0
                 if stab:
-                    lam_x0[n] = self._prev_lam_s
+                    lam_x0[nu] = self._prev_lam_s
                     self._lam_g0[0] = self._prev_lam_g
                     args["lam_g0"] = self._lam_g0
                 args["lam_x0"] = lam_x0
@@ -379,11 +389,13 @@ class ControlStage:
                 u_sol = guess
                 lam_s = lam_g = s_val = 0.0
             else:
-                u_sol = w[:n]
-                u_sol[:d] = uf[:d]  # exact, whatever IPOPT's fixed-variable handling
+                u_sol = w[:nu]
+                if self.bounded:  # IPOPT may relax a bound by ~1e-8
+                    np.clip(u_sol, self._lo, self._hi, out=u_sol)
+                u_sol[:d * mu] = uf[:d * mu]  # exact, whatever IPOPT's fixed-variable handling
                 if stab:
-                    s_val = float(w[n])
-                    lam_s = float(sol["lam_x"].full()[n, 0])
+                    s_val = float(w[nu])
+                    lam_s = float(sol["lam_x"].full()[nu, 0])
                     lam_g = float(sol["lam_g"].full()[0, 0])
                     # objective = J + penalty s; constraint value = (1-eps_c) F1 - F2 - s
                     ev = (float(sol["f"]) - self.slack_penalty * s_val,
@@ -406,7 +418,7 @@ class ControlStage:
         self._prev_lam_g = lam_g
         self._prev_duals = status != "solver_fallback"
         return ControlResult(
-            u_sequence=u_sol.copy(),
+            u_sequence=u_sol.copy() if mu == 1 else u_sol.reshape(n, mu).copy(),
             J=j_val,
             slack=slack,
             status=status,

@@ -46,7 +46,7 @@ class Loop:
     run the loop keeps ``delays[link]`` and ``departures[link]`` (delivered
     packets' delays and delivery times, s, in delivery order),
     ``departed_bits[link]``, ``trajectory`` (X_m per plant step), ``commands``
-    (U_m per step) and per closed round (in closing order) ``cycle_rounds``,
+    (U_m per step: a number, or m of them) and per closed round (in closing order) ``cycle_rounds``,
     ``cycle_times``, ``cycle_lost``, ``cycle_any_drop`` and ``cycle_applied``
     (s, None if never applied).
     """
@@ -72,7 +72,12 @@ class Loop:
         self.sigma = spec.sigma
         self.horizon = spec.horizon
         self.x = np.array(spec.x0, dtype=float)
-        self.u = 0.0
+        #: m, values per command; one input keeps U a float (and the log a number)
+        self.inputs = spec.inputs
+        self.u: float | np.ndarray = 0.0 if self.inputs == 1 else np.zeros(self.inputs)
+        ctl = spec.control
+        #: the actuator's limits (None: none), [input units]
+        self.u_box = (ctl.u_min, ctl.u_max) if ctl.bounded else None
         self.uplink = self._make_link(spec.uplink, self._uplink_depart)
         self.downlink = self._make_link(spec.downlink, self._downlink_depart)
         self.sensor_rngs = [spec.rng("sensor", i) for i in range(self.ks)]
@@ -86,7 +91,7 @@ class Loop:
         self.departures: dict[str, list[float]] = {k: [] for k in LINKS}
         self.departed_bits: dict[str, list[float]] = {k: [] for k in LINKS}
         self.trajectory: list[list[float]] = []
-        self.commands: list[float] = []
+        self.commands: list[Any] = []
         self.delivered_rounds: list[Round] = []  # commands at the device, oldest first
         self.actuator = spec.control.actuator
         self.p1_status: dict[str, int] = {}
@@ -206,7 +211,8 @@ class Loop:
 
     def _release_open_loop(self, rnd: Round) -> None:
         if rnd.samples:
-            self.send_command(rnd, [0.0] * self.horizon)
+            zero: Any = 0.0 if self.inputs == 1 else [0.0] * self.inputs
+            self.send_command(rnd, [zero] * self.horizon)
         else:
             self.lose(rnd, "no samples")
 
@@ -245,8 +251,19 @@ class Loop:
                 "cycle_time": ct, "lost": rnd.lost})
 
     # -- actuator ---------------------------------------------------------------------------
-    def _actuate(self, m: int) -> float:
-        """U_m from the delivered command sequences (docs/model.md section 3, Actuator)."""
+    def _actuate(self, m: int) -> float | np.ndarray:
+        """U_m from the delivered command sequences (docs/model.md section 3, Actuator),
+        clipped to the command limits."""
+        u = self._select(m)
+        box = self.u_box
+        if box is None:
+            return u
+        if self.inputs == 1:
+            return float(min(max(u, box[0][0]), box[1][0]))
+        return np.clip(u, box[0], box[1])
+
+    def _select(self, m: int) -> float | np.ndarray:
+        """The command the actuator's rule picks for step ``m`` (0 if none)."""
         t_now = self.env.now
         n = self.horizon
         chosen: Round | None = None
@@ -266,9 +283,11 @@ class Loop:
                 chosen = rnd
         self.delivered_rounds = keep
         if chosen is None:
-            return 0.0
+            return 0.0 if self.inputs == 1 else np.zeros(self.inputs)
         if chosen.t_applied is None:
             chosen.t_applied = t_now
+        if self.inputs > 1:
+            return np.array(chosen.u_sequence[m - chosen.m], dtype=float)
         return float(chosen.u_sequence[m - chosen.m])
 
     # -- the clock --------------------------------------------------------------------------
@@ -282,7 +301,10 @@ class Loop:
             t = m * self.dt
             yield events.at_phase(env, t - env.now, events.PLANT)
             if m > 0 and self.closed:
-                self.x = at @ self.x + bt[:, 0] * self.u
+                if self.inputs == 1:
+                    self.x = at @ self.x + bt[:, 0] * self.u
+                else:
+                    self.x = at @ self.x + bt @ self.u
             if periodic and sync and m % self.ratio == 0:
                 j = m // self.ratio
                 rnd = self._new_round(j, j * self.period, m)
@@ -296,7 +318,8 @@ class Loop:
             self.trajectory.append(x)
             self.commands.append(self.u)
             if log is not None:
-                log.write("/plant/state", t, {"t": t, "x": x, "u": self.u})
+                u = self.u if self.inputs == 1 else self.u.tolist()
+                log.write("/plant/state", t, {"t": t, "x": x, "u": u})
                 now = time.perf_counter()
                 if now - self._last_flush >= self.flush_every:
                     log.flush()

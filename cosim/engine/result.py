@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from cosim.spec import LoopSpec
-from cosim.summary import link_summary, loop_summary, settling_time
+from cosim.summary import link_summary, loop_summary, settling_signal, settling_time
 from cosim.theory import PREDICTED_KEYS
 
 LINKS = ("uplink", "downlink")
@@ -110,7 +110,8 @@ class RunResult:
         traj = self.trajectory
         settling = math.nan
         if sp.closed:
-            settling = settling_time(np.arange(len(traj)) * sp.dt, traj[:, 0])
+            settling = settling_time(np.arange(len(traj)) * sp.dt,
+                                     settling_signal(sp.plant_model, traj))
         return {
             "mode": sp.mode,
             "seed": sp.seed,

@@ -218,7 +218,8 @@ def run_vector(spec: LoopSpec, *, chunk_packets: int = 1 << 15) -> RunResult:
         rounds_unresolved=max(0, tally.sensed - n_lost - n_ok),
         # open loop: the plant rests at x0 under zero commands
         trajectory=np.broadcast_to(np.asarray(spec.x0, dtype=float), (steps, len(spec.x0))),
-        commands=np.zeros(steps), p1_status={}, solves=[], p_l=None, wall_seconds=wall)
+        commands=np.zeros(steps if spec.inputs == 1 else (steps, spec.inputs)), p1_status={},
+        solves=[], p_l=None, wall_seconds=wall)
 
 
 def link_outcomes(spec: LoopSpec, *,

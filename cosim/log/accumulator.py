@@ -26,8 +26,8 @@ messages with :mod:`cosim.summary`, so that they equal ``cosim run --json``:
   ``settling_time`` [s]: the first logged plant time t_k such that
   ``|position| < SETTLING_FRACTION |x0 position|`` at t_k and at every later
   logged step (:data:`cosim.summary.SETTLING_FRACTION`; x0 = the scenario's
-  ``plant.x0``); null if the last logged step is not below the threshold or
-  x0's position is 0.
+  ``plant.x0``; for ``plant.model = "lti"`` the state norm |X| against |x0|);
+  null if the last logged step is not below the threshold or x0's position is 0.
 
 A ``RUN.mcap.part`` file (a crashed run) is read up to its last intact chunk
 (:func:`resolve_path` finds it when only the ``.part`` file exists). Log
@@ -96,6 +96,11 @@ def _f(x: Any) -> float:
     return math.nan if x is None else float(x)
 
 
+def _norm(x: list[Any]) -> float:
+    """Euclidean norm of a logged state (a null entry -> NaN)."""
+    return math.sqrt(sum(_f(v) ** 2 for v in x))
+
+
 class _Link:
     """Running figures of one link."""
 
@@ -126,7 +131,11 @@ class Replay:
         self.mode = logged_value(sc, "run.mode", "closed-loop")
         self.ks = int(logged_value(sc, "sensing.ks", 1) or 1)
         x0 = logged_value(sc, "plant.x0", None)
-        self.x0_pos = _f(x0[0]) if isinstance(x0, list) and x0 else math.nan
+        #: an LTI plant settles on the state norm |X|, the AGV on its position
+        self.lti = logged_value(sc, "plant.model", "agv") == "lti"
+        self.x0_pos = math.nan
+        if isinstance(x0, list) and x0:
+            self.x0_pos = _norm(x0) if self.lti else _f(x0[0])
         self.series = series
         self.counts: dict[str, int] = {}
         self.links = {name: _Link() for name in LINKS}
@@ -170,8 +179,9 @@ class Replay:
     def _plant(self, t: float, msg: dict[str, Any]) -> None:
         x = msg["x"]
         self.final_state = list(x)
-        self.final_u = msg["u"]
-        pos = _f(x[0])
+        u = msg["u"]
+        self.final_u = u
+        pos = _norm(x) if self.lti else _f(x[0])
         if self.t_first is None:
             self.t_first = t
             if math.isnan(self.x0_pos):
@@ -182,7 +192,9 @@ class Replay:
         else:
             self.settled_since = None
         if self.series:
-            self.plant.add(t, pos, _f(x[1]), _f(x[2]), _f(msg["u"]))
+            u0 = u[0] if isinstance(u, list) else u  # the first input of several
+            self.plant.add(t, _f(x[0]), _f(x[1]) if len(x) > 1 else math.nan,
+                           _f(x[2]) if len(x) > 2 else math.nan, _f(u0))
 
     def _sample(self, t: float, msg: dict[str, Any]) -> None:
         self.links["uplink"].arrived += 1

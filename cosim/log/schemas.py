@@ -65,6 +65,21 @@ def _vec(desc: str, *, nullable: bool = False) -> dict[str, Any]:
     }
 
 
+def _command(desc: str) -> dict[str, Any]:
+    """One command: a number (one input) or a list of m numbers; null if none."""
+    return {"type": ["number", "array", "null"], "items": {"type": ["number", "null"]},
+            "description": desc}
+
+
+def _commands(desc: str) -> dict[str, Any]:
+    """A command sequence: N numbers (one input) or N lists of m numbers; null if none."""
+    return {
+        "type": ["array", "null"],
+        "items": {"type": ["number", "array", "null"], "items": {"type": ["number", "null"]}},
+        "description": desc,
+    }
+
+
 def _object(title: str, description: str, props: dict[str, dict[str, Any]]) -> dict[str, Any]:
     return {
         "$schema": JSON_SCHEMA_DIALECT,
@@ -77,8 +92,8 @@ def _object(title: str, description: str, props: dict[str, dict[str, Any]]) -> d
 
 
 _T_EVENT = "simulated time of the event [s]; equals the MCAP log time / 1e9"
-_STATE = "[position m, velocity m/s, acceleration m/s^2]"
-_U = "m/s^2 (commanded acceleration, the plant input U)"
+_STATE = "[position m, velocity m/s, acceleration m/s^2] (an LTI plant: its n states)"
+_U = "m/s^2 (commanded acceleration, the plant input U; an LTI plant: its input units)"
 
 
 def _packet_fields(uplink: bool) -> dict[str, dict[str, Any]]:
@@ -113,7 +128,7 @@ PLANT_STATE = _object(
     {
         "t": _num(_T_EVENT),
         "x": _vec(f"true state {_STATE}; null entries: NaN/inf"),
-        "u": _num(f"command U_m applied from this step [{_U}]", nullable=True),
+        "u": _command(f"command U_m applied from this step [{_U}]; m > 1 inputs: a list"),
     },
 )
 
@@ -163,10 +178,9 @@ CONTROL_P1 = _object(
         "round": _int("sensing round j [1]"),
         "xhat": _vec(f"fused state estimate {_STATE}; null if none", nullable=True),
         "n_samples": _int("number of delivered samples fused [1]"),
-        "u_sequence": _vec(
-            f"command sequence; entry k is for plant step m_j + k [{_U}]; null if none",
-            nullable=True,
-        ),
+        "u_sequence": _commands(
+            f"command sequence; entry k is for plant step m_j + k [{_U}] (m > 1 inputs: a "
+            "list per entry); null if none"),
         **{k: _num(desc, nullable=True) for k, desc in _ALLOCATION_FIELDS.items()},
         "J": _num("optimal cost of P1 [1] (units of the quadratic cost)", nullable=True),
         "slack": _num("slack of the stability inequality [1] (units of F1, F2)", nullable=True),

@@ -42,7 +42,12 @@ from cosim.montecarlo.codec import pack_arrays
 from cosim.montecarlo.model import SLACK_TOL
 from cosim.scenario import Scenario, from_json
 from cosim.spec import LoopSpec, loop_spec
-from cosim.summary import SETTLING_FRACTION, settling_time, trajectory_metrics
+from cosim.summary import (
+    SETTLING_FRACTION,
+    settling_signal,
+    settling_time,
+    trajectory_metrics,
+)
 
 FAIL_ENV = "COSIM_FAIL_REPS"
 
@@ -164,9 +169,14 @@ def _reduce(spec: LoopSpec, model: dict[str, Any], point: int, rep: int, seed: i
     # control outcome
     traj, u = res.trajectory, res.commands
     p = spec.control.P
-    r = float(np.asarray(spec.control.R, dtype=float).reshape(-1)[0])
-    cost = float(np.einsum("ij,jk,ik->", traj, p, traj) + r * np.sum(u * u))
-    pos = traj[:, 0]
+    if spec.inputs == 1:
+        r = float(np.asarray(spec.control.R, dtype=float).reshape(-1)[0])
+        cost = float(np.einsum("ij,jk,ik->", traj, p, traj) + r * np.sum(u * u))
+    else:  # U_m' R U_m per step
+        uu = u.reshape(len(u), -1)
+        cost = float(np.einsum("ij,jk,ik->", traj, p, traj)
+                     + np.einsum("ij,jk,ik->", uu, np.asarray(spec.control.R), uu))
+    pos = settling_signal(spec.plant_model, traj)  # the position; |X| for an LTI plant
     control = {
         "J": cost,
         "settling_time": _none_if_nan(settling_time(np.arange(pos.size) * model["dt"], pos,
