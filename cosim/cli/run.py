@@ -90,11 +90,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"cosim run: {summary['mode']}, seed {summary['seed']}, "
               f"{summary['duration']:g} s simulated in {summary['wall_seconds']:.2f} s wall; "
               + loops_header(summary))
+        models = {n: lsc["plant"]["model"] for n, lsc in sc.loop_scenarios()}
         for name, ls in summary["loops"].items():
             print(f"loop {name}:")
-            _print_run(ls, header=False)
+            _print_run(ls, lti=models[name] == "lti", header=False)
     else:
-        _print_run(summary)
+        _print_run(summary, lti=sc.loop_scenarios()[0][1]["plant"]["model"] == "lti")
     if out is not None and not args.json:
         print(f"log written to {out}")
     elif out is not None:
@@ -102,7 +103,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _print_run(s: dict[str, Any], header: bool = True) -> None:
+def _print_run(s: dict[str, Any], lti: bool = False, header: bool = True) -> None:
     def f(x: Any, unit: str = "s") -> str:
         return si(x, unit) if isinstance(x, (int, float)) else "n/a"
 
@@ -118,10 +119,14 @@ def _print_run(s: dict[str, Any], header: bool = True) -> None:
               f"p99.9 {f(ln['delay_p999'])}")
     x = s["final_state"]
     settle = s.get("settling_time")
-    settled = (f"; settled (|position| < 5 % of its start) at {settle:.2f} s"
+    what = "|X|" if lti else "|position|"
+    settled = (f"; settled ({what} < 5 % of its start) at {settle:.2f} s"
                if isinstance(settle, float) and math.isfinite(settle) else "")
-    print(f"  final state: position {x[0]:.4g} m, velocity {x[1]:.4g} m/s, "
-          f"acceleration {x[2]:.4g} m/s^2{settled}")
+    if lti:  # n states in the plant's own units
+        print(f"  final state: [{', '.join(f'{v:.4g}' for v in x)}]{settled}")
+    else:
+        print(f"  final state: position {x[0]:.4g} m, velocity {x[1]:.4g} m/s, "
+              f"acceleration {x[2]:.4g} m/s^2{settled}")
     p = s["predicted"]
     print(f"  predicted ({p['allocation']}): W_u {si(p['W_u'], 'Hz')}, W_d {si(p['W_d'], 'Hz')},"
           f" eps_u {p['eps_u']:.3g}, eps_d {p['eps_d']:.3g}, eps_c {p['eps_c']:.3g}, "

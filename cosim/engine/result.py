@@ -18,7 +18,13 @@ import numpy as np
 
 from cosim.names import LINKS
 from cosim.spec import LoopSpec
-from cosim.summary import combine_loops, link_summary, loop_summary, settling_time
+from cosim.summary import (
+    combine_loops,
+    link_summary,
+    loop_summary,
+    settling_signal,
+    settling_time,
+)
 from cosim.theory import PREDICTED_KEYS
 
 
@@ -109,7 +115,8 @@ class RunResult:
         traj = self.trajectory
         settling = math.nan
         if sp.closed:
-            settling = settling_time(np.arange(len(traj)) * sp.dt, traj[:, 0])
+            settling = settling_time(np.arange(len(traj)) * sp.dt,
+                                     settling_signal(sp.plant_model, traj))
         return {
             "mode": sp.mode,
             "seed": sp.seed,
