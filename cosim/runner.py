@@ -124,26 +124,12 @@ class Progress(ProgressBar):
                       f"{t:7.2f}/{self.total:g} s simulated ({rate:.2f} sim-s per wall-s)")
 
 
-def run_scenario(
-    sc: Scenario,
-    *,
-    seed: int | None = None,
-    out: str | Path | None = None,
-    progress: Callable[[float], None] | None = None,
-    handle_signals: bool = False,
-    engine: str = "simpy",
-) -> dict[str, Any]:
-    """Simulate ``sc`` and return its summary; with ``out``, write the MCAP log there.
-
-    ``engine``: "simpy" (the event-driven loop, any scenario, logs) or "vector"
-    (open-loop scenarios only, no log, no progress and no signal handling: it
-    is quick); :class:`~cosim.errors.EngineError` if it cannot run ``sc``.
-    The summary has ``log`` (the path) when a log was written.
-    """
-    summary = simulate_scenario(sc, seed=seed, out=out, progress=progress,
-                                handle_signals=handle_signals, engine=engine).summary()
-    if out is not None:
-        summary["log"] = str(out)
+def run_scenario(sc: Scenario, **options: Any) -> dict[str, Any]:
+    """:func:`simulate_scenario` (same options), returning the summary of ``cosim run
+    --json``; it has ``log`` (the path) when a log was written."""
+    summary = simulate_scenario(sc, **options).summary()
+    if options.get("out") is not None:
+        summary["log"] = str(options["out"])
     return summary
 
 
@@ -156,7 +142,14 @@ def simulate_scenario(
     handle_signals: bool = False,
     engine: str = "simpy",
 ) -> CellResult:
-    """:func:`run_scenario`, returning the engines' results of every loop."""
+    """Simulate every loop of ``sc``; with ``out``, write the MCAP log there.
+
+    ``seed`` overrides ``run.seed``; ``progress`` is called with the simulated time
+    [s]; ``handle_signals``: SIGINT/SIGTERM finish the log and raise
+    :class:`Interrupted`. ``engine``: "simpy" (the event-driven loop, any scenario,
+    logs) or "vector" (open-loop scenarios only, no log, no progress and no signal
+    handling: it is quick); :class:`~cosim.errors.EngineError` if it cannot run ``sc``.
+    """
     from cosim import engine as engines
     from cosim.engine.cell import Cell
     from cosim.spec import loop_specs

@@ -59,6 +59,23 @@ def _allocation(meta: dict[str, Any], raw_scenario: str) -> tuple[dict[str, Any]
     return {**a.as_dict(PREDICTED_KEYS), "allocation": status}, ""
 
 
+def _feed(path: str, reader: LogReader, rps: dict[str, Replay]) -> None:
+    """Every message of the log to the accumulator of its loop (``""``: a single loop)."""
+    topic, t = "", math.nan
+    try:
+        for topic, t, msg in _messages(reader):
+            name, base = split_topic(topic)
+            rp = rps.get(name)
+            if rp is None:
+                raise LogError(f"{path}: topic {topic} of no loop of the logged scenario")
+            rp.feed(base, t, msg)
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
+        if isinstance(exc, LogError):
+            raise
+        raise LogError(f"{path}: malformed {topic} message at t = {t:.9g} s "
+                       f"({type(exc).__name__}: {exc})") from None
+
+
 def replay_log(path: str, *, series: bool = False) -> tuple[dict[str, Any], Replay]:
     """Read ``path`` once and return (summary dict, the :class:`Replay` accumulator).
 
@@ -71,15 +88,7 @@ def replay_log(path: str, *, series: bool = False) -> tuple[dict[str, Any], Repl
     if loops:
         return _replay_loops(path, reader, loops, series)
     rp = Replay(meta, series=series)
-    topic, t = "", math.nan
-    try:
-        for topic, t, msg in _messages(reader):
-            rp.feed(topic, t, msg)
-    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
-        if isinstance(exc, LogError):
-            raise
-        raise LogError(f"{path}: malformed {topic} message at t = {t:.9g} s "
-                       f"({type(exc).__name__}: {exc})") from None
+    _feed(path, reader, {"": rp})
     missing = [tp for tp in REQUIRED_TOPICS if tp not in rp.counts]
     if missing:
         if reader.truncated and not rp.counts:
@@ -132,19 +141,7 @@ def _replay_loops(path: str, reader: LogReader, metas: dict[str, dict[str, Any]]
                   series: bool) -> tuple[dict[str, Any], Replay]:
     """:func:`replay_log` of a log of several loops: one accumulator per loop."""
     rps = {name: Replay(m, series=series) for name, m in metas.items()}
-    topic, t = "", math.nan
-    try:
-        for topic, t, msg in _messages(reader):
-            name, base = split_topic(topic)
-            rp = rps.get(name)
-            if rp is None:
-                raise LogError(f"{path}: topic {topic} of no loop of the logged scenario")
-            rp.feed(base, t, msg)
-    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
-        if isinstance(exc, LogError):
-            raise
-        raise LogError(f"{path}: malformed {topic} message at t = {t:.9g} s "
-                       f"({type(exc).__name__}: {exc})") from None
+    _feed(path, reader, rps)
     for name, rp in rps.items():
         if not all(tp in rp.counts for tp in REQUIRED_TOPICS):
             raise LogError(f"{path}: loop {name} lacks the topic(s) "

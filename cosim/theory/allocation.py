@@ -24,6 +24,7 @@ from functools import lru_cache
 import numpy as np
 from scipy.optimize import brentq, minimize_scalar
 
+from cosim.theory._search import largest_true
 from cosim.theory.bounds import decay_rate, downlink_arrival_rate, log_loop_loss
 from cosim.theory.capacity import effective_capacity
 from cosim.theory.fbl import qinv
@@ -281,14 +282,7 @@ def knee(net: NetworkModel, ks_max: int = 1_000_000) -> int:
     lo, hi = 1, 2
     while hi <= ks_max and ok(hi):
         lo, hi = hi, hi * 2
-    hi = min(hi, ks_max + 1)
-    while hi - lo > 1:
-        mid = (lo + hi) // 2
-        if ok(mid):
-            lo = mid
-        else:
-            hi = mid
-    return lo
+    return largest_true(ok, lo, min(hi, ks_max + 1))
 
 
 def fallback_allocation(net: NetworkModel) -> Allocation:

@@ -28,6 +28,7 @@ from functools import cached_property
 
 from scipy.optimize import brentq
 
+from cosim.theory._search import boundary, largest_true
 from cosim.theory.allocation import Allocation, NetworkModel, fallback_allocation, network_stage
 
 #: relative margin above a bandwidth threshold at which a loop is taken to be feasible
@@ -127,12 +128,7 @@ def _least_bandwidth(net: NetworkModel) -> tuple[float, float, str]:
         return "" if a.feasible else (a.reason or "bandwidth")
 
     if hi - lo > 1e-12 * hi:  # lambda_d varies with W_u here: bisect the bandwidth test
-        while hi - lo > 1e-12 * hi:
-            mid = 0.5 * (lo + hi)
-            if reason_at(mid) == "bandwidth":
-                lo = mid
-            else:
-                hi = mid
+        hi = boundary(lambda w: reason_at(w) == "bandwidth", lo, hi)
     w_bw = hi
     w = w_bw * (1 + _EDGE)
     if reason_at(w) == "":
@@ -142,13 +138,7 @@ def _least_bandwidth(net: NetworkModel) -> tuple[float, float, str]:
         lo, hi = hi, 2 * hi
         if hi > 1e30:
             return w_bw, math.inf, "frames"
-    while hi - lo > 1e-12 * hi:
-        mid = 0.5 * (lo + hi)
-        if reason_at(mid) == "":
-            hi = mid
-        else:
-            lo = mid
-    return w_bw, hi, "frames"
+    return w_bw, boundary(lambda w: reason_at(w) != "", lo, hi), "frames"
 
 
 def _group(models: Sequence[NetworkModel]) -> tuple[list[_Loop], list[int]]:
@@ -271,11 +261,4 @@ def max_loops(model: NetworkModel, bandwidth_total: float | None = None,
     top = min(limit, max(1, int(w0 / w_bw)))
     if ok(top):
         return top
-    lo, hi = 1, top
-    while hi - lo > 1:
-        mid = (lo + hi) // 2
-        if ok(mid):
-            lo = mid
-        else:
-            hi = mid
-    return lo
+    return largest_true(ok, 1, top)
