@@ -151,6 +151,23 @@ def bounds_report(sc: Scenario) -> dict[str, Any]:
     return rep
 
 
+def fdma_allocations(scenarios: list[Scenario]) -> tuple[list[NetworkModel],
+                                                          list[tuple[Allocation, str]], Any]:
+    """The loops' models, (allocation, status) per loop and the joint FDMA result.
+
+    Closed loop: the joint network stage (status "optimal", or the per-loop
+    fallback "infeasible_fallback"). Open loop: each loop's fixed allocation,
+    its missing parts from the joint stage.
+    """
+    models = [network_model(s) for s in scenarios]
+    res = fdma_stage(models, float(scenarios[0]["network"]["bandwidth_total"]))
+    out = []
+    for s, m, a, status in zip(scenarios, models, res.allocations, res.statuses, strict=True):
+        out.append(design_allocation(s, m, best=a) if s["run"]["mode"] == "open-loop"
+                   else (a, status))
+    return models, out, res
+
+
 #: per-loop keys of ``cosim bounds --json`` for a scenario of several loops
 LOOP_KEYS = ("W_u", "W_d", "eps_u", "eps_d", "eps_c", "D_u_max", "D_d_max", "lambda_u",
              "lambda_d")
@@ -164,14 +181,10 @@ def loops_report(sc: Scenario) -> dict[str, Any]:
     how many copies of the first loop fit W_0 alone (docs/model.md section 2).
     """
     loops = sc.loop_scenarios()
-    models = [network_model(lsc) for _, lsc in loops]
     w0 = float(sc["network"]["bandwidth_total"])
-    res = fdma_stage(models, w0)
+    models, allocs, res = fdma_allocations([lsc for _, lsc in loops])
     rows = []
-    for (name, lsc), m, a, status in zip(loops, models, res.allocations, res.statuses,
-                                         strict=True):
-        if lsc["run"]["mode"] == "open-loop":
-            a, status = design_allocation(lsc, m, best=a)
+    for (name, _), m, (a, status) in zip(loops, models, allocs, strict=True):
         rows.append({"name": name, "allocation": status, "ks": m.ks,
                      **a.as_dict(LOOP_KEYS), "log10_eps_c": a.log10_eps_c,
                      "C_u": a.C_u, "C_d": a.C_d})

@@ -20,11 +20,11 @@ from typing import Any
 
 import numpy as np
 
-from cosim.budget import design_allocation, network_model
+from cosim.budget import design_allocation, fdma_allocations, network_model
 from cosim.scenario import Scenario
 from cosim.scenario_plant import discrete_pair
 from cosim.streams import component_rng, component_seed
-from cosim.theory import Allocation, NetworkModel, agv_discrete, fdma_stage
+from cosim.theory import Allocation, NetworkModel, agv_discrete
 
 INF = math.inf
 
@@ -269,18 +269,6 @@ def loop_specs(sc: Scenario, seed: int | None = None) -> tuple[LoopSpec, ...]:
 
 
 def multi_loop_allocations(scenarios: list[Scenario]) -> list[tuple[Allocation, str]]:
-    """(allocation, status) of each loop sharing W_0 by FDMA (docs/model.md section 2).
-
-    Closed loop: the joint network stage (status "optimal", or the per-loop
-    fallback "infeasible_fallback"). Open loop: each loop's fixed allocation,
-    its missing parts from the joint stage.
-    """
-    models = [network_model(s) for s in scenarios]
-    res = fdma_stage(models, float(scenarios[0]["network"]["bandwidth_total"]))
-    out = []
-    for s, m, a, status in zip(scenarios, models, res.allocations, res.statuses, strict=True):
-        if s["run"]["mode"] == "open-loop":
-            out.append(design_allocation(s, m, best=a))
-        else:
-            out.append((a, status))
-    return out
+    """(allocation, status) of each loop sharing W_0 by FDMA (docs/model.md section 2;
+    :func:`cosim.budget.fdma_allocations`)."""
+    return fdma_allocations(scenarios)[1]
