@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from cosim.jsonsafe import clean
-from cosim.scenario import Overrides, Scenario, from_dict, load
+from cosim.scenario import Overrides, Scenario, from_dict, load, override_items
 
 __all__ = ["LoopRun", "Simulation", "bounds", "load_scenario", "replay", "simulate", "validate"]
 
@@ -41,18 +41,10 @@ def load_scenario(source: ScenarioLike, overrides: Overrides = ()) -> Scenario:
     if isinstance(source, Scenario):
         if not overrides:
             return source
-        return from_dict(_nested(source.data), overrides)
+        return source.with_overrides(dict(override_items(overrides)))
     if isinstance(source, Mapping):
         return from_dict(dict(source), overrides)
     return load(Path(source), overrides)
-
-
-def _nested(data: dict[str, Any]) -> dict[str, Any]:
-    """A resolved scenario's data as a raw nested dict (snr_db dropped: snr is resolved)."""
-    out = {k: (_nested(v) if isinstance(v, dict) else v) for k, v in data.items()}
-    for link in ("uplink", "downlink"):
-        out.get("network", {}).get(link, {}).pop("snr_db", None)
-    return out
 
 
 class LoopRun:

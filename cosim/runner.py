@@ -241,6 +241,12 @@ def verify_log(path: str) -> tuple[int, str]:
         sc = from_json(reader.raw_metadata["scenario"])
     except ScenarioError as exc:
         raise LogError(f"{path}: the logged scenario is not valid ({exc})") from None
+    measured = [n for n, lsc in sc.loop_scenarios()
+                if lsc["control"]["compute_delay"] == "measured"]
+    if measured:
+        raise UsageError(f"--verify: {path}: loop {measured[0]} was run with "
+                         "control.compute_delay = 'measured' (wall-clock solve times), so a "
+                         "re-run cannot reproduce it")
     with tempfile.TemporaryDirectory(prefix="cosim-verify-") as tmp:
         out = os.path.join(tmp, "rerun.mcap")
         progress = Progress(float(sc["run"]["duration"]), label="re-running")

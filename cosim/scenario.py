@@ -261,10 +261,10 @@ class Scenario:
         entries = self.data.get("loops")
         if not entries:
             return [("", self)]
-        base = _flatten_resolved({k: v for k, v in self.data.items() if k != "loops"})
+        base = self.data["loops_base"]
         out: list[tuple[str, Scenario]] = []
         for e in entries:
-            sc = resolve({**base, **e["overrides"]}, self.source)
+            sc = resolve(_loop_flat(base, e["overrides"]), self.source)
             out += [(n, sc) for n in loop_names(e)]
         return out
 
@@ -299,7 +299,8 @@ def _flatten_resolved(data: dict) -> dict[str, Any]:
         if flat.get(f"network.{link}.snr_db") is not None:
             del flat[f"network.{link}.snr"]
     out = {k: v for k, v in flat.items() if v is not None}
-    if data.get("loops"):
+    if data.get("loops"):  # the top-level values as given: every loop starts from them
+        out = dict(data["loops_base"])
         out["loops"] = [{"name": e["name"], "count": e["count"], "overrides": dict(e["overrides"])}
                         for e in data["loops"]]
     return out
@@ -343,6 +344,7 @@ def resolve(flat: dict[str, Any], source: str = "") -> Scenario:
         node[name] = v
     if raw_loops is not None:
         data["loops"] = _check_loops(raw_loops, flat)
+        data["loops_base"] = {k: v for k, v in flat.items() if v is not None}
     return Scenario(data, source)
 
 
@@ -482,6 +484,11 @@ def _set_flat(flat: dict[str, Any], key: str, value: Any) -> None:
                         f"{', '.join(e['name'] for e in flat.get('loops') or []) or 'none'})")
 
 
+def _loop_flat(top: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """A loop's own values: the top-level values as given (no sweep) and its overrides."""
+    return {**{k: v for k, v in top.items() if not k.startswith("sweep.")}, **overrides}
+
+
 def _check_loops(entries: list[dict[str, Any]], top: dict[str, Any]) -> list[dict[str, Any]]:
     """Validate the entries against the top-level values; their canonical form."""
     out, names = [], set()
@@ -492,7 +499,7 @@ def _check_loops(entries: list[dict[str, Any]], top: dict[str, Any]) -> list[dic
             raise ScenarioError(f"loops.{name}.count: must be an integer in 1..{MAX_LOOPS}, "
                                 f"got {_fmt(count)}")
         try:  # the loop's whole scenario: its values checked with its own plant's shapes
-            resolved = resolve({**top, **e["overrides"]})
+            resolved = resolve(_loop_flat(top, e["overrides"]))
         except ScenarioError as exc:
             key = str(exc).split(":", 1)[0]
             sep = "." if key in e["overrides"] else ": "
@@ -506,6 +513,11 @@ def _check_loops(entries: list[dict[str, Any]], top: dict[str, Any]) -> list[dic
         out.append(entry)
     if len(names) > MAX_LOOPS:
         raise ScenarioError(f"loops: {len(names)} loops, at most {MAX_LOOPS}")
+    if len(names) > 1:
+        for e in out:
+            if _loop_flat(top, e["overrides"]).get("control.p1") == "joint":
+                raise ScenarioError(f"loops.{e['name']}.control.p1: 'joint' changes its own "
+                                    "bandwidth, which several loops share: use 'two-stage'")
     return out
 
 
@@ -534,7 +546,8 @@ def from_dict(raw: dict[str, Any], overrides: Overrides = ()) -> Scenario:
     return resolve(_apply_overrides(_flatten(raw), overrides))
 
 
-def _override_items(overrides: Overrides) -> Iterable[tuple[str, Any]]:
+def override_items(overrides: Overrides) -> Iterable[tuple[str, Any]]:
+    """(dotted key, value) of overrides given as a mapping or as ``--set`` strings."""
     if isinstance(overrides, Mapping):
         for key, value in overrides.items():
             if key not in KEYS and not key.startswith("loops."):
@@ -550,7 +563,7 @@ def _override_items(overrides: Overrides) -> Iterable[tuple[str, Any]]:
 
 def _apply_overrides(flat: dict[str, Any], overrides: Overrides) -> dict[str, Any]:
     """Apply overrides; an override of snr (snr_db) replaces a given snr_db (snr)."""
-    for key, value in _override_items(overrides):
+    for key, value in override_items(overrides):
         if key.startswith("loops."):
             _set_flat(flat, key, value)
             continue

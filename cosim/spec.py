@@ -7,9 +7,7 @@ Every engine (the SimPy loop, the vector engine), the Monte Carlo worker and
 the model of a sweep point read a :class:`LoopSpec`; none of them re-derives
 times, counts, the allocation, deadlines or seeds from the scenario. Units:
 time in s, data in bit, bandwidth in Hz (docs/model.md sections 1-3).
-
-A scenario describes one loop today; :func:`loop_specs` returns a tuple so
-that several loops sharing one band fit without changing the engines' input.
+:func:`loop_specs` gives one spec per loop of a scenario (section 3.10).
 """
 
 from __future__ import annotations
@@ -257,18 +255,13 @@ def loop_specs(sc: Scenario, seed: int | None = None) -> tuple[LoopSpec, ...]:
     Without ``[[loops]]``, or with one entry of one copy: the one loop of today
     (same streams, summary and log topics). With several, each sharing W_0 by
     FDMA, the network stage is solved jointly for all of them once
-    (:func:`multi_loop_allocations`); the first loop keeps today's random
+    (:func:`cosim.budget.fdma_allocations`); the first loop keeps today's random
     streams and the others' derive from their names (:func:`stream_name`).
     """
     loops = sc.loop_scenarios()
     if len(loops) == 1:
         return (loop_spec(loops[0][1], seed),)
-    allocs = multi_loop_allocations([lsc for _, lsc in loops])
+    allocs = fdma_allocations([lsc for _, lsc in loops])[1]
     return tuple(loop_spec(lsc, seed, name=name, stream="" if i == 0 else name, allocation=a)
                  for i, ((name, lsc), a) in enumerate(zip(loops, allocs, strict=True)))
 
-
-def multi_loop_allocations(scenarios: list[Scenario]) -> list[tuple[Allocation, str]]:
-    """(allocation, status) of each loop sharing W_0 by FDMA (docs/model.md section 2;
-    :func:`cosim.budget.fdma_allocations`)."""
-    return fdma_allocations(scenarios)[1]

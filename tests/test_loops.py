@@ -168,3 +168,41 @@ def test_set_reaches_one_loop_and_validate_refuses_several(tmp_path):
     store = tmp_path / "v.sqlite"
     v = cosim_cli("validate", str(path), "--reps", "1", "--store", str(store))
     assert v.returncode == 2 and "loops" in v.stderr and not store.exists()
+
+
+def test_a_loop_starts_from_the_given_values_not_the_top_levels_defaults(tmp_path):
+    path = write(tmp_path, SHORT + "[control]\nu_min = -3.0\n"
+                 '[[loops]]\nname = "dbl"\nplant.model = "lti"\n'
+                 "plant.A = [[0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0],"
+                 " [0.0, 0.0, 0.0, 0.0]]\n"
+                 "plant.B = [[0.0, 0.0], [1.0, 0.0], [0.0, 0.0], [0.0, 1.0]]\n"
+                 "plant.x0 = [1.0, 0.0, -1.0, 0.0]\n"
+                 '[[loops]]\nname = "agv"\n')
+    sc = scenario.load(path)
+    loops = dict(sc.loop_scenarios())
+    assert loops["dbl"]["plant"]["discretization"] == "zoh"  # the LTI default, not the AGV's
+    assert loops["agv"]["plant"]["discretization"] == "euler"
+    specs = {s.name: s for s in loop_specs(sc)}
+    assert specs["dbl"].control.u_min.tolist() == [-3.0, -3.0]  # a scalar limit per input
+    assert dict(scenario.from_json(sc.to_json()).loop_scenarios())["dbl"].data == \
+        loops["dbl"].data
+    more = cosim.load_scenario(sc, {"loops.agv.sensing.ks": 4})
+    assert dict(more.loop_scenarios())["agv"]["sensing"]["ks"] == 4
+
+
+def test_joint_p1_is_refused_with_several_loops():
+    with pytest.raises(scenario.ScenarioError, match=r"^loops\.b\.control\.p1"):
+        scenario.from_dict({"loops": [{"name": "a"},
+                                      {"name": "b", "control": {"p1": "joint"}}]})
+    one = scenario.from_dict({"loops": [{"name": "a", "control": {"p1": "joint"}}]})
+    assert one.loop_scenarios()[0][1]["control"]["p1"] == "joint"  # one loop may
+
+
+def test_replay_of_a_one_entry_file_reads_the_loops_own_scenario(tmp_path):
+    one = write(tmp_path, SHORT + '[[loops]]\nname = "near"\nsensing.ks = 2\n'
+                "plant.x0 = [30.0, 0.0, 0.0]\n")
+    run = cosim.simulate(one, log=tmp_path / "one.mcap")
+    rep = cosim.replay(tmp_path / "one.mcap")
+    for key in ("rounds", "loss_rate", "cycle_time_p99", "settling_time", "final_state"):
+        assert rep[key] == run.summary[key], key
+    assert rep["settling_threshold"] == pytest.approx(1.5)

@@ -9,6 +9,7 @@ predicts. Times in s.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 from collections.abc import Iterator
@@ -84,9 +85,11 @@ def replay_log(path: str, *, series: bool = False) -> tuple[dict[str, Any], Repl
     """
     reader = LogReader(path)
     meta = reader.metadata
-    loops = _loop_metas(meta, reader.raw_metadata["scenario"])
-    if loops:
+    loops = _logged_loops(meta, reader.raw_metadata["scenario"])
+    if len(loops) > 1:
         return _replay_loops(path, reader, loops, series)
+    if loops:  # a file of one loop entry: that loop's own scenario
+        meta = _loop_meta(meta, loops[0][1])
     rp = Replay(meta, series=series)
     _feed(path, reader, {"": rp})
     missing = [tp for tp in REQUIRED_TOPICS if tp not in rp.counts]
@@ -108,46 +111,46 @@ def replay_log(path: str, *, series: bool = False) -> tuple[dict[str, Any], Repl
 # --- logs of several loops --------------------------------------------------------------
 
 
-def _loop_metas(meta: dict[str, Any], raw_scenario: str) -> dict[str, dict[str, Any]]:
-    """{loop name: its metadata (the loop's own resolved scenario)} for a log of several
-    loops, {} for a single loop's log (or a scenario this version cannot read)."""
+def _logged_loops(meta: dict[str, Any], raw_scenario: str) -> list[tuple[str, Any]]:
+    """The loops of a logged scenario with ``[[loops]]`` as (name, scenario), parsed once;
+    [] for a scenario without them (or one this version cannot read)."""
     sc = meta.get("scenario")
-    import json
-
-    from cosim.scenario import from_json, n_loops
-
-    if not isinstance(sc, dict) or n_loops(sc) < 2:
-        return {}
+    if not isinstance(sc, dict) or not sc.get("loops"):
+        return []
+    from cosim.scenario import from_json
 
     try:
-        loops = from_json(raw_scenario).loop_scenarios()
+        return from_json(raw_scenario).loop_scenarios()
     except Exception:  # noqa: BLE001 - a schema of another version: read it as one loop
-        return {}
-    return {name: {**meta, "scenario": json.loads(lsc.to_json())} for name, lsc in loops}
+        return []
 
 
-def _loop_allocations(raw_scenario: str) -> dict[str, dict[str, Any]]:
-    from cosim.scenario import from_json
-    from cosim.spec import multi_loop_allocations
+def _loop_meta(meta: dict[str, Any], sc: Any) -> dict[str, Any]:
+    """A loop's metadata: the log's, with the loop's own resolved scenario."""
+    return {**meta, "scenario": json.loads(sc.to_json())}
+
+
+def _loop_allocations(loops: list[tuple[str, Any]]) -> dict[str, dict[str, Any]]:
+    from cosim.budget import fdma_allocations
     from cosim.theory import PREDICTED_KEYS
 
-    loops = from_json(raw_scenario).loop_scenarios()
-    allocs = multi_loop_allocations([lsc for _, lsc in loops])
+    allocs = fdma_allocations([lsc for _, lsc in loops])[1]
     return {name: {**a.as_dict(PREDICTED_KEYS), "allocation": status}
             for (name, _), (a, status) in zip(loops, allocs, strict=True)}
 
 
-def _replay_loops(path: str, reader: LogReader, metas: dict[str, dict[str, Any]],
+def _replay_loops(path: str, reader: LogReader, loops: list[tuple[str, Any]],
                   series: bool) -> tuple[dict[str, Any], Replay]:
     """:func:`replay_log` of a log of several loops: one accumulator per loop."""
-    rps = {name: Replay(m, series=series) for name, m in metas.items()}
+    rps = {name: Replay(_loop_meta(reader.metadata, lsc), series=series)
+           for name, lsc in loops}
     _feed(path, reader, rps)
     for name, rp in rps.items():
         if not all(tp in rp.counts for tp in REQUIRED_TOPICS):
             raise LogError(f"{path}: loop {name} lacks the topic(s) "
                            f"{', '.join(REQUIRED_TOPICS)}"
                            + (" (truncated log)" if reader.truncated else ""))
-    allocs = _loop_allocations(reader.raw_metadata["scenario"])
+    allocs = _loop_allocations(loops)
     per = {name: rp.summary(allocs.get(name)) for name, rp in rps.items()}
     summary = {"log": path, "truncated": reader.truncated,
                "cosim_version": reader.metadata["cosim_version"], **combine_loops(per, LINKS)}

@@ -24,7 +24,7 @@ from mcap.writer import CompressionType, Writer
 
 from cosim.jsonsafe import clean
 
-from .schemas import schema_bytes, schema_for, schema_name
+from .schemas import schema_bytes, schema_name
 
 __all__ = ["LogWriter", "PART_SUFFIX", "encode_message", "package_versions"]
 
@@ -157,6 +157,7 @@ class LogWriter:
         self.path: str = os.fspath(path)
         self.part_path: str = self.path + PART_SUFFIX
         self._channels: dict[str, int] = {}
+        self._schema_ids: dict[str, int] = {}  # schema name -> MCAP schema id
         self._seq: dict[int, int] = {}
         self._dirty: dict[int, int] = {}  # channel -> messages left to sanitise directly
         self._closed = False
@@ -206,10 +207,11 @@ class LogWriter:
     def _channel(self, topic: str) -> int:
         if self._closed:
             raise ValueError(f"log {self.path} is closed")
-        schema_for(topic)  # KeyError naming the topic if it has no schema
-        sid = self._writer.register_schema(
-            name=schema_name(topic), encoding="jsonschema", data=schema_bytes(topic)
-        )
+        name = schema_name(topic)  # KeyError naming the topic if it has no schema
+        sid = self._schema_ids.get(name)
+        if sid is None:  # one schema record per schema, however many loops use it
+            sid = self._schema_ids[name] = self._writer.register_schema(
+                name=name, encoding="jsonschema", data=schema_bytes(topic))
         cid = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
         self._channels[topic] = cid
         self._seq[cid] = 0

@@ -127,7 +127,7 @@ def point_bounds(sc: Scenario) -> dict[str, Any]:
     """The analytical model at a point (:func:`cosim.budget.bounds_report`): ``knee``
     (k_s*), ``feasible`` (network stage), ``eps_u``, ``eps_c``, ``D_u_max`` [s],
     ``batch_u`` (one batch's clearance [s]) and ``below_batch`` (D_u,max below it)."""
-    b = bounds_report(sc)
+    b = bounds_report(sc.loop_scenarios()[0][1])  # a file of one loop
     return {"knee": int(b["ks_knee"]), "feasible": bool(b["feasible"]),
             "eps_u": b["eps_u"], "eps_c": b["eps_c"], "D_u_max": b["D_u_max"],
             "batch_u": b["batch_clearance_u"],
