@@ -103,8 +103,8 @@ def _fixed_allocation(sc: Scenario, net: NetworkModel, best: Allocation) -> Allo
 def bounds_report(sc: Scenario) -> dict[str, Any]:
     """Everything ``cosim bounds --json`` prints (SI units, see docs/model.md section 4)."""
     net = network_model(sc)
-    alloc, status = design_allocation(sc, net)
     best = network_stage(net)
+    alloc, status = design_allocation(sc, net, best=best)
     up, dn = net.uplink, net.downlink
     c_u = up.design_capacity(alloc.W_u) / alloc.W_u
     c_d = dn.design_capacity(alloc.W_d) / alloc.W_d if alloc.W_d > 0 else math.nan

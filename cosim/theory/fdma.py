@@ -179,7 +179,7 @@ def fdma_stage(models: Sequence[NetworkModel], bandwidth_total: float) -> FdmaRe
     if bad:  # only at the very edge of feasibility, from round-off
         return _fallback(loops, which, w0, bad[0])
     t = min(-a.log10_eps_c * math.log(10) for a in allocs)
-    return FdmaResult(True, "", t, [allocs[j] for j in which],
+    return FdmaResult(True, "", t, [_copy(allocs[j]) for j in which],
                       ["optimal"] * len(which), w0)
 
 
@@ -188,9 +188,9 @@ def _identical(loop: _Loop, m: int, w0: float) -> FdmaResult:
     a = loop.stage(w0 / m)
     if a.feasible:
         t = -a.log10_eps_c * math.log(10)
-        return FdmaResult(True, "", t, [a] * m, ["optimal"] * m, w0)
+        return FdmaResult(True, "", t, [_copy(a) for _ in range(m)], ["optimal"] * m, w0)
     fb = fallback_allocation(replace(loop.net, bandwidth_total=w0 / m))
-    return FdmaResult(False, a.reason, math.nan, [fb] * m,
+    return FdmaResult(False, a.reason, math.nan, [_copy(fb) for _ in range(m)],
                       ["infeasible_fallback"] * m, w0)
 
 
@@ -231,8 +231,13 @@ def _fallback(loops: list[_Loop], which: list[int], w0: float, reason: str) -> F
     total = sum(lp.count * lp.w_bw for lp in loops)
     fbs = [fallback_allocation(replace(lp.net, bandwidth_total=w0 * lp.w_bw / total))
            for lp in loops]
-    return FdmaResult(False, reason, math.nan, [fbs[j] for j in which],
+    return FdmaResult(False, reason, math.nan, [_copy(fbs[j]) for j in which],
                       ["infeasible_fallback"] * len(which), w0)
+
+
+def _copy(a: Allocation) -> Allocation:
+    """A distinct object per loop (a loop's allocation is never another loop's object)."""
+    return replace(a)
 
 
 def max_loops(model: NetworkModel, bandwidth_total: float | None = None,
