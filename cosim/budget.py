@@ -8,6 +8,7 @@ force before the first P1 solve (closed loop) or throughout (open loop).
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from typing import Any
 
 from cosim.scenario import Scenario
@@ -168,6 +169,53 @@ def fdma_allocations(scenarios: list[Scenario]) -> tuple[list[NetworkModel],
     return models, out, res
 
 
+def shared_model(models: list[NetworkModel]) -> NetworkModel:
+    """The single-loop :class:`NetworkModel` equivalent to ``models`` on one shared pair of links.
+
+    Its traffic is the loops' merged stream (docs/model.md section 2.10, "Several
+    loops on shared links"): lambda_u = sum_i beta_i k_s,i / T_s,i [bit/s] and
+    N gamma / T_s = sum_i N_i gamma_i / T_s,i [bit/s], written as one sensor
+    (k_s = 1, N = 1) sending beta = T_s sum_i lambda_u,i bits per period T_s of
+    the first loop. Links, W_0, D_0, eps_max, the departure model and the frame
+    option are the first loop's (they are network keys, the same for every loop).
+    The approximation: the merged stream is treated as one constant-rate source,
+    so the bound is the single-queue bound with the summed arrival rates.
+    """
+    first = models[0]
+    if len(models) == 1:
+        return first
+    period = first.period
+    lam_u = sum(m.lambda_u for m in models)
+    cmd = sum(m.horizon * m.gamma / m.period for m in models)  # downlink bits per second
+    return replace(first, ks=1, beta=period * lam_u, horizon=1, gamma=period * cmd)
+
+
+def shared_allocations(scenarios: list[Scenario]) -> tuple[list[NetworkModel],
+                                                            list[tuple[Allocation, str]],
+                                                            NetworkModel, Allocation]:
+    """The loops' models, (allocation, status) per loop, the merged model and its stage.
+
+    ``network.sharing = "shared"``: one uplink and one downlink carry every loop,
+    so W_0 is split once between the two links against the aggregate arrivals
+    (:func:`shared_model`), and every loop gets that one allocation (closed loop:
+    the network stage or its fallback; open loop: the fixed allocation, its
+    missing parts from that stage).
+    """
+    models = [network_model(s) for s in scenarios]
+    agg = shared_model(models)
+    best = network_stage(agg)
+    alloc = design_allocation(scenarios[0], agg, best=best)
+    return models, [alloc] * len(scenarios), agg, best
+
+
+def multi_loop_allocations(scenarios: list[Scenario]) -> list[tuple[Allocation, str]]:
+    """(allocation, status) of each of several loops under the scenario's
+    ``network.sharing`` (:func:`fdma_allocations` or :func:`shared_allocations`)."""
+    if scenarios[0]["network"]["sharing"] == "shared":
+        return shared_allocations(scenarios)[1]
+    return fdma_allocations(scenarios)[1]
+
+
 #: per-loop keys of ``cosim bounds --json`` for a scenario of several loops
 LOOP_KEYS = ("W_u", "W_d", "eps_u", "eps_d", "eps_c", "D_u_max", "D_d_max", "lambda_u",
              "lambda_d")
@@ -182,6 +230,8 @@ def loops_report(sc: Scenario) -> dict[str, Any]:
     """
     loops = sc.loop_scenarios()
     w0 = float(sc["network"]["bandwidth_total"])
+    if sc["network"]["sharing"] == "shared":
+        return _shared_report(sc, loops, w0)
     models, allocs, res = fdma_allocations([lsc for _, lsc in loops])
     rows = []
     for (name, _), m, (a, status) in zip(loops, models, allocs, strict=True):
@@ -199,6 +249,43 @@ def loops_report(sc: Scenario) -> dict[str, Any]:
         "reason": res.reason,
         "log10_eps_c_worst": max(r["log10_eps_c"] for r in rows),
         "bandwidth_used": sum(r["W_u"] + r["W_d"] for r in rows),
+        "max_loops": max_loops(models[0], w0),
+        "loops": rows,
+    }
+
+
+def _shared_report(sc: Scenario, loops: list[tuple[str, Scenario]], w0: float) -> dict[str, Any]:
+    """:func:`loops_report` under ``network.sharing = "shared"``: one allocation for all.
+
+    Each row has the shared allocation with the loop's own lambda_u [bit/s] and
+    its share of the merged downlink rate, lambda_d N_i gamma_i / T_s,i over
+    sum_j N_j gamma_j / T_s,j [bit/s]; ``lambda_u``, ``lambda_d`` beside
+    ``loops`` are the merged rates the links were sized for.
+    """
+    models, allocs, agg, best = shared_allocations([lsc for _, lsc in loops])
+    a, status = allocs[0]
+    lam_d = agg.lambda_d(a.W_u)
+    cmd = [m.horizon * m.gamma / m.period for m in models]
+    rows = []
+    for (name, _), m, c in zip(loops, models, cmd, strict=True):
+        row = {"name": name, "allocation": status, "ks": m.ks, **a.as_dict(LOOP_KEYS),
+               "log10_eps_c": a.log10_eps_c, "C_u": a.C_u, "C_d": a.C_d}
+        row["lambda_u"], row["lambda_d"] = m.lambda_u, lam_d * c / sum(cmd)
+        rows.append(row)
+    return {
+        "mode": sc["run"]["mode"],
+        "rate_model": sc["network"]["rate_model"],
+        "W_0": w0,
+        "D_0": float(sc["network"]["cycle_deadline"]),
+        "sharing": "shared",
+        "scheduler": sc["network"]["scheduler"],
+        "n_loops": len(rows),
+        "feasible": bool(best.feasible),
+        "reason": best.reason,
+        "lambda_u": agg.lambda_u,
+        "lambda_d": lam_d,
+        "log10_eps_c_worst": a.log10_eps_c,
+        "bandwidth_used": a.W_u + a.W_d,
         "max_loops": max_loops(models[0], w0),
         "loops": rows,
     }

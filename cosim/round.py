@@ -15,13 +15,15 @@ import numpy as np
 class Round:
     """Round ``j``, sensed at ``t_sense`` = t_j (plant step ``m``), expecting ``expected``
     uplink packets; ``t_ready`` when the last was resolved, ``t_delivered`` when its
-    command arrived (NaN if never), ``t_applied`` when the actuator first used it."""
+    command arrived (NaN if never), ``t_applied`` when the actuator first used it.
+    ``loop``: the loop that sensed it (how a link shared by several loops hands a
+    departing packet back to its loop)."""
 
     __slots__ = ("j", "t_sense", "m", "expected", "resolved", "samples", "any_drop",
                  "t_ready", "command", "u_sequence", "t_delivered", "t_applied", "lost",
-                 "done")
+                 "done", "loop")
 
-    def __init__(self, j: int, t_sense: float, m: int, expected: int) -> None:
+    def __init__(self, j: int, t_sense: float, m: int, expected: int, loop: Any = None) -> None:
         self.j = j
         self.t_sense = t_sense
         self.m = m  # the plant step at which it was sensed
@@ -36,3 +38,4 @@ class Round:
         self.t_applied: float | None = None
         self.lost = False
         self.done = False
+        self.loop = loop

@@ -140,9 +140,18 @@ SCHEMA: dict[str, dict[str, Key]] = {
                                choices=("chang", "paper")),
         "frame_aware": Key("bool", False, "", "add frame and batch limits to the network stage"),
         "ideal": Key("bool", False, "", "lossless zero-delay network (control oracle)"),
+        "sharing": Key("choice", "fdma", "", "several loops: own links each (FDMA), or one "
+                       "uplink and one downlink for all (shared)", choices=("fdma", "shared")),
+        "scheduler": Key("choice", "fifo", "", "order of a shared link's queue (FIFO)",
+                         choices=("fifo",)),
     },
     "network.uplink": _link_keys(20.0, 1e-3, 1e-3),
     "network.downlink": _link_keys(30.0, 2e-3, 2e-3),
+    "edge": {
+        "cores": Key("int", None, "cores", "edge-server cores shared by every loop's "
+                     "controller; ready rounds queue FIFO (not set: unlimited)", check=_ge1,
+                     optional=True),
+    },
     "sweep": {
         "parameter": Key("str", None, "", "dotted key swept (e.g. 'sensing.ks')", optional=True),
         "values": Key("list", None, "", "values of the swept key", optional=True),
@@ -230,6 +239,8 @@ class Scenario:
             if value is None or value == default or (
                     isinstance(value, list) and all(x == default for x in value)):
                 out[section].pop(name, None)
+                if not out[section]:  # a section of omitted keys only (``[edge]``)
+                    del out[section]
         return out
 
     def digest(self) -> str:
@@ -279,7 +290,8 @@ class Scenario:
 #: keys left out of :meth:`Scenario.canonical` when at these defaults
 _OMITTED_AT_DEFAULT: dict[str, Any] = {
     "plant.model": "agv", "plant.A": None, "plant.B": None, "plant.Ad": None, "plant.Bd": None,
-    "control.u_min": -math.inf, "control.u_max": math.inf}
+    "control.u_min": -math.inf, "control.u_max": math.inf,
+    "network.sharing": "fdma", "network.scheduler": "fifo", "edge.cores": None}
 
 
 def _jsonable(x: Any) -> Any:
@@ -377,6 +389,9 @@ def _cross_checks(v: dict[str, Any], given: dict[str, Any], dims: tuple[int, int
             raise ScenarioError(f"{p}rate: required when {p}service = 'deterministic'")
         if v[p + "eps"] is not None and v[p + "deadline"] is not None:
             raise ScenarioError(f"{p}eps: give eps or deadline, not both")
+    if v["network.sharing"] == "shared" and v["control.p1"] == "joint":
+        raise ScenarioError("control.p1: 'joint' changes a loop's own bandwidths and needs "
+                            "network.sharing = 'fdma' (the shared links are split once)")
     if v["run.duration"] < v["plant.dt"]:
         raise ScenarioError("run.duration: must be at least one plant step plant.dt")
     param = v["sweep.parameter"]

@@ -20,7 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from cosim.budget import design_allocation, fdma_allocations, network_model
+from cosim.budget import design_allocation, network_model
+from cosim.budget import multi_loop_allocations as _multi_loop_allocations
 from cosim.scenario import Scenario
 from cosim.scenario_plant import discrete_pair
 from cosim.streams import component_rng, component_seed
@@ -146,6 +147,11 @@ class LoopSpec:
     downlink: LinkSpec = field(repr=False)
     cycle_deadline: float
     plant_model: str = "agv"
+    #: "fdma" (own links) or "shared" (the cell's one uplink and one downlink; the links
+    #: above are then the shared ones' specs, the same for every loop)
+    sharing: str = "fdma"
+    #: edge-server cores shared by the cell's controllers (None: unlimited)
+    cores: int | None = None
 
     @property
     def inputs(self) -> int:
@@ -248,6 +254,7 @@ def loop_spec(sc: Scenario, seed: int | None = None, *, name: str = "", stream: 
         uplink=_link_spec(sc, seed, "uplink", alloc.W_u, alloc.D_u_max, stream),
         downlink=_link_spec(sc, seed, "downlink", alloc.W_d, alloc.D_d_max, stream),
         cycle_deadline=float(sc["network"]["cycle_deadline"]), plant_model=plant["model"],
+        sharing=sc["network"]["sharing"], cores=sc["edge"]["cores"],
     )
 
 
@@ -255,10 +262,13 @@ def loop_specs(sc: Scenario, seed: int | None = None) -> tuple[LoopSpec, ...]:
     """Every loop of ``sc``, in the scenario's order (copies expanded).
 
     Without ``[[loops]]``, or with one entry of one copy: the one loop of today
-    (same streams, summary and log topics). With several, each sharing W_0 by
-    FDMA, the network stage is solved jointly for all of them once
-    (:func:`multi_loop_allocations`); the first loop keeps today's random
-    streams and the others' derive from their names (:func:`stream_name`).
+    (same streams, summary and log topics). With several, the network stage is
+    solved once for all of them (:func:`multi_loop_allocations`): jointly under
+    FDMA, or on the merged traffic of one shared pair of links
+    (``network.sharing = "shared"``, every loop then gets that allocation and the
+    first loop's link streams are the shared links'); the first loop keeps
+    today's random streams and the others' derive from their names
+    (:func:`stream_name`).
     """
     loops = sc.loop_scenarios()
     if len(loops) == 1:
@@ -269,6 +279,6 @@ def loop_specs(sc: Scenario, seed: int | None = None) -> tuple[LoopSpec, ...]:
 
 
 def multi_loop_allocations(scenarios: list[Scenario]) -> list[tuple[Allocation, str]]:
-    """(allocation, status) of each loop sharing W_0 by FDMA (docs/model.md section 2;
-    :func:`cosim.budget.fdma_allocations`)."""
-    return fdma_allocations(scenarios)[1]
+    """(allocation, status) of each of several loops sharing W_0 (docs/model.md section
+    2.10; :func:`cosim.budget.fdma_allocations`, :func:`cosim.budget.shared_allocations`)."""
+    return _multi_loop_allocations(scenarios)

@@ -198,8 +198,10 @@ def _print_loops_bounds(sc: Any, rep: dict[str, Any], as_json: bool) -> int:
         print_json(rep)
         return 0
     feas = "feasible" if rep["feasible"] else f"INFEASIBLE ({rep['reason']})"
-    print(f"cosim bounds: {sc.source}  ({rep['n_loops']} loops, FDMA, W_0 = "
-          f"{si(rep['W_0'], 'Hz')}, D_0 = {si(rep['D_0'], 's')}): joint network stage {feas}; "
+    how, stage = (("FDMA", "joint") if rep["sharing"] == "fdma"
+                  else ("one shared uplink and downlink, FIFO", "merged-traffic"))
+    print(f"cosim bounds: {sc.source}  ({rep['n_loops']} loops, {how}, W_0 = "
+          f"{si(rep['W_0'], 'Hz')}, D_0 = {si(rep['D_0'], 's')}): {stage} network stage {feas}; "
           f"worst log10 eps_c = {rep['log10_eps_c_worst']:.2f}; {rep['max_loops']} copies "
           "of the first loop would fit")
     print(f"  {'loop':<14} {'k_s':>4} {'W_u':>11} {'W_d':>11} {'log10 eps_c':>11} "

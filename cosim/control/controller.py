@@ -4,7 +4,10 @@ One solver used in sequence (docs/model.md section 3): when several rounds are
 ready, the newest is solved and older ones are skipped (lost, ``stale``); a
 round with no delivered sample sends nothing and is lost. The entries k < d
 of a sequence (commands that cannot arrive in time) are fixed to the
-previous sequence's commands for those steps. Times in s.
+previous sequence's commands for those steps. With an edge server of K
+cores shared by several loops (``[edge] cores``), a controller holds a core
+for each solve's compute delay; the rounds ready meanwhile queue FIFO for the
+cores, and the newest-round rule applies once a core is taken. Times in s.
 """
 
 from __future__ import annotations
@@ -44,7 +47,9 @@ class ControllerPort:
     downlink now; ``lose(round, reason)``: the round's command will never arrive;
     ``apply_allocation(W_u, W_d, D_u_max, D_d_max)``: bandwidths [Hz] from the
     next frame, deadlines [s] for packets enqueued from now; ``count(status)``:
-    one P1 outcome, for the loop's counters; ``log``: the log writer or None.
+    one P1 outcome, for the loop's counters; ``log``: the log writer or None;
+    ``core``: the edge server's cores (a ``simpy.Resource`` shared by the loops'
+    controllers), or None for unlimited (every controller its own solver).
     """
 
     env: simpy.Environment
@@ -53,6 +58,7 @@ class ControllerPort:
     apply_allocation: Callable[[float, float, float, float], None]
     count: Callable[[str], None]
     log: Any = None
+    core: simpy.Resource | None = None
 
 
 class EdgeController:
@@ -126,7 +132,8 @@ class EdgeController:
         self.pending.append(rnd)
         if not self.busy:
             self.busy = True
-            self.port.env.process(self._serve())
+            self.port.env.process(self._serve() if self.port.core is None
+                                  else self._serve_on_core(self.port.core))
 
     def _serve(self):
         env = self.port.env
@@ -141,6 +148,27 @@ class EdgeController:
             self.pending = []
             if last is None or newest.j > last:
                 yield from self._solve(newest)
+        self.busy = False
+
+    def _serve_on_core(self, core: simpy.Resource):
+        """:meth:`_serve` on a shared edge server: each solve waits FIFO for one of the
+        cores and holds it until its command is sent (its compute delay)."""
+        env = self.port.env
+        yield events.at_phase(env, 0.0, events.CONTROLLER)
+        while self.pending:
+            req = core.request()
+            yield req
+            yield events.at_phase(env, 0.0, events.CONTROLLER)  # keep the order of the instant
+            newest = max(self.pending, key=lambda r: r.j)
+            last = self.last_solved_j
+            for rnd in self.pending:
+                if rnd is not newest or (last is not None and rnd.j <= last):
+                    self._log_skipped(rnd)
+                    self.port.lose(rnd, "stale")
+            self.pending = []
+            if last is None or newest.j > last:
+                yield from self._solve(newest)
+            core.release(req)
         self.busy = False
 
     def _solve(self, rnd: Round):

@@ -27,6 +27,9 @@ def check(spec: LoopSpec, engine: str = "simpy", *, log: bool = False) -> None:
     if engine == "vector":
         from cosim.engine.vector import vector_ready
 
+        if spec.sharing == "shared" and spec.name:
+            raise EngineError("network.sharing: the vector engine cannot run links shared by "
+                              "several loops ('shared'; use --engine simpy)")
         if log:
             raise EngineError("--out: the vector engine writes no log (use --engine simpy)")
         why = vector_ready(spec)
@@ -57,7 +60,7 @@ def run_cell(specs: Sequence[LoopSpec], engine: str = "simpy", *, log: Any = Non
 
     The SimPy engine runs them in one environment (:class:`cosim.engine.cell.Cell`);
     the vector engine runs each loop on its own, which is the same under FDMA
-    (every loop has its own links).
+    (every loop has its own links); it refuses ``network.sharing = "shared"``.
     """
     for spec in specs:
         check(spec, engine, log=log is not None)

@@ -1,9 +1,15 @@
 """A cell: several loops of one scenario in one SimPy environment (the SimPy engine).
 
-Each loop is a :class:`~cosim.engine.loop.Loop` with its own links (FDMA: its
-share of the band, from the joint network stage), sensors, controller and
-actuator; they share the clock, so their events interleave in time as they
-would on one band, and a log gets every loop's topics under ``/loop/<name>``.
+Each loop is a :class:`~cosim.engine.loop.Loop` with its own sensors,
+controller and actuator, and its own links (FDMA: its share of the band, from
+the joint network stage) or, under ``network.sharing = "shared"``, the one
+uplink and one downlink the cell builds for all of them
+(:func:`cosim.engine.links.shared_links`). They share the clock, so their
+events interleave in time as they would on one band, and a log gets every
+loop's topics under ``/loop/<name>`` (a shared link's packets under
+``/net/<link>/packet``, each with its ``loop``). ``[edge] cores = K``: one
+``simpy.Resource`` of K cores for every loop's controller (not set: each
+controller its own solver, as without it).
 A scenario without ``[[loops]]`` is a cell of one loop, run exactly as that
 loop alone. Times in s.
 """
@@ -16,6 +22,7 @@ from typing import Any
 
 import simpy
 
+from cosim.engine.links import shared_links
 from cosim.engine.loop import Loop
 from cosim.engine.result import CellResult
 from cosim.spec import LoopSpec
@@ -33,7 +40,14 @@ class Cell:
         if not specs:
             raise ValueError("a cell needs at least one loop")
         self.env = simpy.Environment()
-        self.loops = [Loop(s, env=self.env, log=log, progress=progress if i == 0 else None)
+        first = specs[0]
+        #: the edge server's cores shared by the controllers (None: unlimited)
+        self.core = None if first.cores is None else simpy.Resource(self.env, first.cores)
+        #: the shared (uplink, downlink), or None when every loop has its own
+        self.links = shared_links(self.env, first) if (
+            len(specs) > 1 and first.sharing == "shared") else None
+        self.loops = [Loop(s, env=self.env, log=log, progress=progress if i == 0 else None,
+                           links=self.links, core=self.core)
                       for i, s in enumerate(specs)]
 
     def run(self) -> CellResult:

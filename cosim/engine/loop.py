@@ -20,11 +20,10 @@ import simpy
 
 from cosim import events
 from cosim.control.controller import ControllerPort, EdgeController
+from cosim.engine.links import LinkShare, build_link
 from cosim.engine.result import ClosedRounds, LinkCounts, RunResult
 from cosim.log.loop_log import LoopLog
 from cosim.names import LINKS
-from cosim.network.ideal import IdealLink
-from cosim.network.link import make_link
 from cosim.network.packet import Packet
 from cosim.round import Round
 from cosim.spec import LinkSpec, LoopSpec, resolve_deadline
@@ -51,14 +50,26 @@ class Loop:
     (U_m per step: a number, or m of them) and per closed round (in closing order) ``cycle_rounds``,
     ``cycle_times``, ``cycle_lost``, ``cycle_any_drop`` and ``cycle_applied``
     (s, None if never applied).
+
+    ``links``: the (uplink, downlink) a cell shares among its loops
+    (``network.sharing = "shared"``; :mod:`cosim.engine.links`), None for the
+    loop's own; their packets are logged to ``/net/<link>/packet`` with a
+    ``loop`` field. ``core``: the ``simpy.Resource`` of the edge server's cores
+    shared by the cell's controllers (None: unlimited).
     """
 
     def __init__(self, spec: LoopSpec, *, log: Any = None,
                  progress: Callable[[float], None] | None = None,
-                 flush_every: float = 1.0, env: simpy.Environment | None = None) -> None:
+                 flush_every: float = 1.0, env: simpy.Environment | None = None,
+                 links: tuple[Any, Any] | None = None,
+                 core: simpy.Resource | None = None) -> None:
         self.spec = spec
+        #: where link packets are logged, and the ``loop`` field they carry (shared links)
+        self._net_log, self._net_loop = log, spec.name if links is not None else None
         if log is not None and spec.name:  # one of several loops: its topics under /loop/<name>
             log = LoopLog(log, spec.name)
+        if links is None:
+            self._net_log = log
         self.log = log
         self.progress = progress
         self.flush_every = flush_every
@@ -81,8 +92,12 @@ class Loop:
         ctl = spec.control
         #: the actuator's limits (None: none), [input units]
         self.u_box = (ctl.u_min, ctl.u_max) if ctl.bounded else None
-        self.uplink = self._make_link(spec.uplink, self._uplink_depart)
-        self.downlink = self._make_link(spec.downlink, self._downlink_depart)
+        if links is None:
+            self.uplink = self._make_link(spec.uplink, self._uplink_depart)
+            self.downlink = self._make_link(spec.downlink, self._downlink_depart)
+        else:
+            self.uplink = LinkShare(links[0], self._uplink_depart)
+            self.downlink = LinkShare(links[1], self._downlink_depart)
         self.sensor_rngs = [spec.rng("sensor", i) for i in range(self.ks)]
         self.rounds: dict[int, Round] = {}
         self.cycle_times: list[float | None] = []
@@ -105,20 +120,13 @@ class Loop:
             self.controller = EdgeController(spec, ControllerPort(
                 env=self.env, send_command=self.send_command, lose=self.lose,
                 apply_allocation=self._apply_allocation, count=self._count_status,
-                log=log))
+                log=log, core=core))
             self.on_ready = self.controller.on_ready
         self.wall_seconds = math.nan
 
     # -- construction -----------------------------------------------------------------------
     def _make_link(self, ls: LinkSpec, on_depart: Callable[[Packet, float, bool], None]):
-        if ls.ideal:
-            return IdealLink(self.env, ls.name, on_depart=on_depart)
-        return make_link(
-            self.env, ls.name, service=ls.service, bandwidth=ls.bandwidth,
-            blocklength=ls.blocklength, deadline=ls.deadline, on_depart=on_depart,
-            snr=ls.snr, error_prob=ls.error_prob, fading=ls.fading, nakagami_m=ls.nakagami_m,
-            rate_model=ls.rate_model, mu=ls.mu, rate=ls.rate, fading_seed=ls.fading_seed,
-            error_seed=ls.error_seed, service_seed=ls.service_seed)
+        return build_link(self.env, ls, on_depart)
 
     # -- what the controller may do to the loop ---------------------------------------------
     def _apply_allocation(self, w_u: float, w_d: float, d_u: float, d_d: float) -> None:
@@ -135,7 +143,7 @@ class Loop:
 
     # -- sensing ----------------------------------------------------------------------------
     def _new_round(self, j: int, t: float, m: int) -> Round:
-        rnd = Round(j, t, m, self.ks)
+        rnd = Round(j, t, m, self.ks, loop=self)
         self.rounds[j] = rnd
         return rnd
 
@@ -184,11 +192,14 @@ class Loop:
     # -- links ------------------------------------------------------------------------------
     def _uplink_depart(self, p: Packet, t: float, dropped: bool) -> None:
         rnd, sensor, y = p.meta
-        if self.log is not None:
-            self.log.write("/net/uplink/packet", t, {
+        if self._net_log is not None:
+            msg = {
                 "t": t, "seq": p.seq, "round": rnd.j, "sensor": sensor, "bits": p.bits,
                 "t_enqueue": p.t_enqueue, "t_depart": t, "deadline": _none_if_inf(p.deadline),
-                "delay": t - p.t_enqueue, "dropped": dropped})
+                "delay": t - p.t_enqueue, "dropped": dropped}
+            if self._net_loop is not None:
+                msg["loop"] = self._net_loop
+            self._net_log.write("/net/uplink/packet", t, msg)
         if dropped:
             rnd.any_drop = True
         else:
@@ -222,11 +233,14 @@ class Loop:
 
     def _downlink_depart(self, p: Packet, t: float, dropped: bool) -> None:
         rnd: Round = p.meta
-        if self.log is not None:
-            self.log.write("/net/downlink/packet", t, {
+        if self._net_log is not None:
+            msg = {
                 "t": t, "seq": p.seq, "round": rnd.j, "bits": p.bits, "t_enqueue": p.t_enqueue,
                 "t_depart": t, "deadline": _none_if_inf(p.deadline), "delay": t - p.t_enqueue,
-                "dropped": dropped})
+                "dropped": dropped}
+            if self._net_loop is not None:
+                msg["loop"] = self._net_loop
+            self._net_log.write("/net/downlink/packet", t, msg)
         if dropped:
             rnd.any_drop = True
             self.lose(rnd, "downlink drop")

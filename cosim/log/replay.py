@@ -60,11 +60,18 @@ def _allocation(meta: dict[str, Any], raw_scenario: str) -> tuple[dict[str, Any]
 
 
 def _feed(path: str, reader: LogReader, rps: dict[str, Replay]) -> None:
-    """Every message of the log to the accumulator of its loop (``""``: a single loop)."""
+    """Every message of the log to the accumulator of its loop (``""``: a single loop).
+
+    In a log of several loops, a link shared by them logs its packets to the
+    single-loop topic (``/net/uplink/packet``) with the packet's ``loop``
+    field: those messages go to that loop's accumulator.
+    """
     topic, t = "", math.nan
     try:
         for topic, t, msg in _messages(reader):
             name, base = split_topic(topic)
+            if not name and "" not in rps and "loop" in msg:  # a shared link's packet
+                name = msg["loop"]
             rp = rps.get(name)
             if rp is None:
                 raise LogError(f"{path}: topic {topic} of no loop of the logged scenario")

@@ -4,7 +4,11 @@ Every message is a JSON object; every field is required and carries a
 ``description`` that states its unit (``s``, ``bit``, ``Hz``, ``bit/s``, ``1``
 for dimensionless, ...). Numbers that may be NaN, infinite or absent are typed
 ``["number", "null"]``: the writer stores NaN and +-infinity as ``null``.
-Extra fields are allowed, so a topic can grow without breaking old readers.
+Extra fields are allowed, so a topic can grow without breaking old readers:
+in a log of several loops on shared links (``network.sharing = "shared"``),
+``/net/uplink/packet`` and ``/net/downlink/packet`` stand at the top level
+(not under ``/loop/<name>``) and carry an extra string field ``loop``, the
+name of the packet's loop, with ``seq`` counted over the shared link.
 
 :data:`TOPIC_SCHEMAS` maps a topic to its schema; add a topic by adding an
 entry (the writer registers schemas lazily from this table).
