@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from cosim.budget import design_allocation, fdma_allocations, network_model
+from cosim.budget import design_allocation, multi_loop_allocations, network_model
 from cosim.scenario import Scenario
 from cosim.scenario_plant import discrete_pair
 from cosim.streams import component_rng, component_seed
@@ -144,6 +144,11 @@ class LoopSpec:
     downlink: LinkSpec = field(repr=False)
     cycle_deadline: float
     plant_model: str = "agv"
+    #: "fdma" (own links) or "shared" (the cell's one uplink and one downlink; the links
+    #: above are then the shared ones' specs, the same for every loop)
+    sharing: str = "fdma"
+    #: edge-server cores shared by the cell's controllers (None: unlimited)
+    cores: int | None = None
 
     @property
     def inputs(self) -> int:
@@ -246,6 +251,7 @@ def loop_spec(sc: Scenario, seed: int | None = None, *, name: str = "", stream: 
         uplink=_link_spec(sc, seed, "uplink", alloc.W_u, alloc.D_u_max, stream),
         downlink=_link_spec(sc, seed, "downlink", alloc.W_d, alloc.D_d_max, stream),
         cycle_deadline=float(sc["network"]["cycle_deadline"]), plant_model=plant["model"],
+        sharing=sc["network"]["sharing"], cores=sc["edge"]["cores"],
     )
 
 
@@ -253,15 +259,18 @@ def loop_specs(sc: Scenario, seed: int | None = None) -> tuple[LoopSpec, ...]:
     """Every loop of ``sc``, in the scenario's order (copies expanded).
 
     Without ``[[loops]]``, or with one entry of one copy: the one loop of today
-    (same streams, summary and log topics). With several, each sharing W_0 by
-    FDMA, the network stage is solved jointly for all of them once
-    (:func:`cosim.budget.fdma_allocations`); the first loop keeps today's random
-    streams and the others' derive from their names (:func:`stream_name`).
+    (same streams, summary and log topics). With several, the network stage is
+    solved once for all of them (:func:`cosim.budget.multi_loop_allocations`):
+    jointly under FDMA, or on the merged traffic of one shared pair of links
+    (``network.sharing = "shared"``, every loop then gets that allocation and the
+    first loop's link streams are the shared links'); the first loop keeps
+    today's random streams and the others' derive from their names
+    (:func:`stream_name`).
     """
     loops = sc.loop_scenarios()
     if len(loops) == 1:
         return (loop_spec(loops[0][1], seed),)
-    allocs = fdma_allocations([lsc for _, lsc in loops])[1]
+    allocs = multi_loop_allocations([lsc for _, lsc in loops])
     return tuple(loop_spec(lsc, seed, name=name, stream="" if i == 0 else name, allocation=a)
                  for i, ((name, lsc), a) in enumerate(zip(loops, allocs, strict=True)))
 

@@ -61,11 +61,18 @@ def _allocation(meta: dict[str, Any], raw_scenario: str) -> tuple[dict[str, Any]
 
 
 def _feed(path: str, reader: LogReader, rps: dict[str, Replay]) -> None:
-    """Every message of the log to the accumulator of its loop (``""``: a single loop)."""
+    """Every message of the log to the accumulator of its loop (``""``: a single loop).
+
+    In a log of several loops, a link shared by them logs its packets to the
+    single-loop topic (``/net/uplink/packet``) with the packet's ``loop``
+    field: those messages go to that loop's accumulator.
+    """
     topic, t = "", math.nan
     try:
         for topic, t, msg in _messages(reader):
             name, base = split_topic(topic)
+            if not name and "" not in rps and "loop" in msg:  # a shared link's packet
+                name = msg["loop"]
             rp = rps.get(name)
             if rp is None:
                 raise LogError(f"{path}: topic {topic} of no loop of the logged scenario")
@@ -131,10 +138,10 @@ def _loop_meta(meta: dict[str, Any], sc: Any) -> dict[str, Any]:
 
 
 def _loop_allocations(loops: list[tuple[str, Any]]) -> dict[str, dict[str, Any]]:
-    from cosim.budget import fdma_allocations
+    from cosim.budget import multi_loop_allocations
     from cosim.theory import PREDICTED_KEYS
 
-    allocs = fdma_allocations([lsc for _, lsc in loops])[1]
+    allocs = multi_loop_allocations([lsc for _, lsc in loops])
     return {name: {**a.as_dict(PREDICTED_KEYS), "allocation": status}
             for (name, _), (a, status) in zip(loops, allocs, strict=True)}
 
