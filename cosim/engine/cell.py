@@ -16,6 +16,7 @@ loop alone. Times in s.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -46,8 +47,10 @@ class Cell:
         #: the shared (uplink, downlink), or None when every loop has its own
         self.links = shared_links(self.env, first) if (
             len(specs) > 1 and first.sharing == "shared") else None
+        # the first loop alone reports progress and flushes the shared log (each second)
         self.loops = [Loop(s, env=self.env, log=log, progress=progress if i == 0 else None,
-                           links=self.links, core=self.core)
+                           links=self.links, core=self.core,
+                           flush_every=1.0 if i == 0 else math.inf)
                       for i, s in enumerate(specs)]
 
     def run(self) -> CellResult:

@@ -214,7 +214,8 @@ class Loop:
 
     def send_command(self, rnd: Round, u_sequence: list[float]) -> None:
         """Put round ``rnd``'s command packet (N gamma bits) on the downlink now."""
-        rnd.u_sequence = u_sequence
+        # several inputs: one array, whose rows the actuator applies without copying
+        rnd.u_sequence = u_sequence if self.inputs == 1 else np.asarray(u_sequence, dtype=float)
         p = Packet(self.spec.command_bits, rnd)
         rnd.command = p
         self.downlink.put(p)
@@ -305,7 +306,7 @@ class Loop:
         if chosen.t_applied is None:
             chosen.t_applied = t_now
         if self.inputs > 1:
-            return np.array(chosen.u_sequence[m - chosen.m], dtype=float)
+            return chosen.u_sequence[m - chosen.m]
         return float(chosen.u_sequence[m - chosen.m])
 
     # -- the clock --------------------------------------------------------------------------
