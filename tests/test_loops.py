@@ -158,7 +158,7 @@ def test_bad_loops_exit_2_naming_the_key(tmp_path, body, key):
     assert r.stderr.strip().startswith(f"cosim: error: {key}") and "\n" not in r.stderr.strip()
 
 
-def test_set_reaches_one_loop_and_validate_refuses_several(tmp_path):
+def test_set_reaches_one_loop_and_validate_runs_several(tmp_path):
     path = write(tmp_path, SHORT + '[[loops]]\nname = "a"\n[[loops]]\nname = "b"\n')
     sc = scenario.load(path, ["loops.b.sensing.ks=3"])
     ks = {s.name: s.ks for s in loop_specs(sc)}
@@ -167,4 +167,4 @@ def test_set_reaches_one_loop_and_validate_refuses_several(tmp_path):
     assert bad.returncode == 2 and "loops.zz" in bad.stderr
     store = tmp_path / "v.sqlite"
     v = cosim_cli("validate", str(path), "--reps", "1", "--store", str(store))
-    assert v.returncode == 2 and "loops" in v.stderr and not store.exists()
+    assert v.returncode == 0 and "loop a:" in v.stdout and "loop b:" in v.stdout  # issue 10

@@ -167,9 +167,17 @@ def print_validation(res: dict[str, Any]) -> None:
     for i, pt in enumerate(res["points"]):
         ov = ", ".join(f"{k} = {v}" for k, v in pt["overrides"].items()) or "base scenario"
         t = pt["tally"]
-        print(f"  point {i} ({ov}): {t['holds']} holds, {t['violated']} violated, "
+        loops = f", {pt['n_loops']} loops" if pt.get("n_loops") else ""
+        print(f"  point {i} ({ov}{loops}): {t['holds']} holds, {t['violated']} violated, "
               f"{t['inconclusive']} inconclusive")
+        loop = None
         for v in pt["verdicts"]:
+            if "loop" in v and v["loop"] != loop:  # a point of several loops: loop by loop
+                loop = v["loop"]
+                lt = {k: sum(1 for x in pt["verdicts"] if x.get("loop") == loop
+                             and x["verdict"] == k) for k in ("holds", "violated", "inconclusive")}
+                print(f"   loop {loop}: {lt['holds']} holds, {lt['violated']} violated, "
+                      f"{lt['inconclusive']} inconclusive")
             where = " ".join(x for x in (v.get("link") or "", _at(v)) if x)
             print(f"    {v['bound']:<16} {where:<28} predicted {num(v['predicted'], 3):>9}  "
                   f"measured {num(v['measured'], 3):>9}  "

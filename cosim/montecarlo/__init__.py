@@ -4,7 +4,8 @@ N seeded replications of every sweep point, run in batches on a local
 process pool or a Dask cluster (:mod:`~cosim.montecarlo.executors`), stored
 in SQLite so that an interrupted sweep resumes (:mod:`~cosim.montecarlo.store`),
 pooled and judged bound by bound with 95 % intervals
-(:mod:`~cosim.montecarlo.analysis`, :mod:`~cosim.montecarlo.stats`).
+(:mod:`~cosim.montecarlo.analysis`, :mod:`~cosim.montecarlo.stats`); a point of
+several loops loop by loop (:mod:`~cosim.montecarlo.loops`).
 Entry point: :func:`validate`. The names below are imported on first use, so
 that importing a submodule (``cosim.cli.validate`` imports ``cosim.montecarlo.store`` for
 every ``cosim`` command) stays light.

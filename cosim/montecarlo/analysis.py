@@ -38,6 +38,10 @@ ratio, sense, verdict; 95 % intervals, see :mod:`cosim.montecarlo.stats`):
   whose inequality held, with a bootstrap interval over cycles, against 0.
   It is dominated by the approach, where V falls fast; the share above shows
   the noise floor near X = 0, where single cycles often raise V.
+
+A point of several loops is judged loop by loop (:func:`analyse_loops`): every
+verdict above, per loop, from that loop's records and model, with a ``loop``
+field naming the loop.
 """
 
 from __future__ import annotations
@@ -49,6 +53,7 @@ import numpy as np
 from scipy.special import logsumexp
 
 from cosim.montecarlo.codec import unpack_arrays
+from cosim.montecarlo.loops import is_multi, loop_rows
 from cosim.montecarlo.stats import (
     bootstrap_ci,
     make_verdict,
@@ -93,9 +98,53 @@ def analyse_point(model: dict[str, Any], rows: list[tuple[dict[str, Any], bytes 
 
     ``rows``: (record, arrays blob) pairs (:meth:`cosim.montecarlo.store.Store.records`).
     With ``curves``, adds ``curves`` (CCDFs, cycle times, position bands) for the report.
+    A point of several loops: see :func:`analyse_loops`.
     """
+    if is_multi(model):
+        return analyse_loops(model, rows, curves)
     recs = [r for r, _ in rows]
     arrs = [unpack_arrays(a) for _, a in rows] if rows and rows[0][1] is not None else []
+    return _analyse(model, recs, arrs, curves)
+
+
+def analyse_loops(model: dict[str, Any], rows: list[tuple[dict[str, Any], bytes | None]],
+                  curves: bool = False) -> dict[str, Any]:
+    """:func:`analyse_point` of a point of several loops (:mod:`cosim.montecarlo.loops`).
+
+    Every loop is judged exactly as a one-loop point, from its own records and
+    model. Returns ``replications``, ``n_loops``, ``predicted`` and ``measured``
+    ({loop name: the one-loop dict}), ``verdicts`` (every loop's, loop by loop,
+    each with a ``loop`` field, the loop's name) and ``tally`` (over all of them).
+    With ``curves``, ``loops`` = {name: the loop's whole one-loop analysis, curves
+    and ``loop``-tagged verdicts included}, for the report.
+    """
+    per: dict[str, dict[str, Any]] = {}
+    for name, (recs, arrs) in loop_rows(model, rows).items():
+        a = _analyse(model["loops"][name], recs, arrs, curves)
+        a["verdicts"] = [{"loop": name, **v} for v in a["verdicts"]]
+        per[name] = a
+    verdicts = [v for a in per.values() for v in a["verdicts"]]
+    out: dict[str, Any] = {
+        "replications": len(rows),
+        "n_loops": len(per),
+        "predicted": {name: a["predicted"] for name, a in per.items()},
+        "measured": {name: a["measured"] for name, a in per.items()},
+        "verdicts": verdicts,
+        "tally": _tally(verdicts),
+    }
+    if curves:
+        out["loops"] = per
+    return out
+
+
+def _tally(verdicts: list[dict[str, Any]]) -> dict[str, int]:
+    return {v: sum(1 for x in verdicts if x["verdict"] == v)
+            for v in ("holds", "violated", "inconclusive")}
+
+
+def _analyse(model: dict[str, Any], recs: list[dict[str, Any]],
+             arrs: list[dict[str, np.ndarray]], curves: bool) -> dict[str, Any]:
+    """One loop's pooled measurements and verdicts from its records and unpacked arrays."""
     verdicts: list[dict[str, Any]] = []
     predicted = _predicted(model)
     measured: dict[str, Any] = {"links": {}}
@@ -234,8 +283,7 @@ def analyse_point(model: dict[str, Any], rows: list[tuple[dict[str, Any], bytes 
         "predicted": predicted,
         "measured": measured,
         "verdicts": verdicts,
-        "tally": {v: sum(1 for x in verdicts if x["verdict"] == v)
-                  for v in ("holds", "violated", "inconclusive")},
+        "tally": _tally(verdicts),
     }
     if curves:
         curve_out["cycle_times"] = np.sort(ct_ok)

@@ -13,7 +13,9 @@ which the empirical effective bandwidth is compared with Chang's L_u(theta)
 (theta_q = theta*_u).
 
 The model is stored with the point (JSON, NaN and inf as null) and handed to
-the workers, so that all replications of a point count on the same grid.
+the workers, so that all replications of a point count on the same grid. A
+point of several loops has one such model per loop, ``{"loops": {name: model}}``
+(:mod:`cosim.montecarlo.loops`); a point of one loop has the model itself.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from cosim.scenario import Scenario
-from cosim.spec import loop_specs
+from cosim.spec import LoopSpec, loop_specs
 from cosim.theory import uplink_departure_rate
 
 #: predicted violation levels at which Pr{D > d} is checked (besides D_max/2 and D_max)
@@ -71,8 +73,16 @@ def _grid(d_ref: float, frame: float | None, checks: list[float]) -> list[float]
 
 
 def point_model(sc: Scenario) -> dict[str, Any]:
-    """Predictions and grids of one sweep point (see the module docstring)."""
-    spec = loop_specs(sc)[0]  # one loop: cosim validate refuses several
+    """Predictions and grids of one sweep point (see the module docstring): the
+    one-loop model, or ``{"loops": {name: model}}`` for a point of several loops."""
+    specs = loop_specs(sc)
+    if len(specs) == 1:
+        return loop_model(specs[0])
+    return {"loops": {spec.name: loop_model(spec) for spec in specs}}
+
+
+def loop_model(spec: LoopSpec) -> dict[str, Any]:
+    """Predictions and grids of one loop, from its spec (allocation included)."""
     net, alloc, status = spec.net_model, spec.alloc, spec.alloc_status
     up, dn = net.uplink, net.downlink
     d0 = spec.cycle_deadline

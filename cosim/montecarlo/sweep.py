@@ -23,6 +23,13 @@ which gives the very same records and arrays as the SimPy loop (up to
 ``wall_*`` fields). The engine is therefore not part of a stored replication's
 key (scenario digest, point, rep): a store filled by one engine is reused by
 the other.
+
+Several loops (docs/model.md section 3.10): a point whose scenario runs several
+loops runs the whole cell once per replication and is judged loop by loop, every
+verdict with a ``loop`` field (:mod:`cosim.montecarlo.loops`); its ``predicted``
+and ``measured`` are keyed by loop name and it has ``n_loops``. Points may differ
+in their number of loops (a sweep over ``loops.<name>.count``); a point of one
+loop is judged, stored and printed exactly as a scenario without ``[[loops]]``.
 """
 
 from __future__ import annotations
@@ -37,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from cosim.engine import check
-from cosim.errors import EngineError, ScenarioError, StoreError
+from cosim.errors import EngineError, StoreError
 from cosim.jsonsafe import clean
 from cosim.montecarlo.analysis import analyse_point
 from cosim.montecarlo.executors import make_executor
@@ -136,11 +143,9 @@ def validate(
     parse_fail_spec(fail_text)  # refuse a malformed hook before anything runs
     points = prepare(sc)
     for ov, psc in points:  # refuse what the engine cannot run before anything runs
-        if psc.n_loops > 1:
-            raise ScenarioError("loops: cosim validate does not validate scenarios of "
-                                "several loops yet (cosim run and cosim bounds do)")
         try:
-            check(loop_specs(psc)[0], engine)
+            for spec in loop_specs(psc):
+                check(spec, engine)
         except EngineError as exc:
             raise EngineError(f"{exc}{f' at sweep point {ov}' if ov else ''}") from None
     digest = sc.digest()

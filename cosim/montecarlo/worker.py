@@ -18,6 +18,15 @@ Open-loop scenarios may instead run on the vector engine (``cosim validate
 (up to ``wall_*``): both engines return a :class:`~cosim.engine.RunResult`
 with the rounds already closed, and this module only reduces it.
 
+A point of several loops (docs/model.md section 3.10) runs the whole cell once
+per replication (:func:`cosim.engine.run_cell`) and reduces every loop's
+:class:`~cosim.engine.RunResult` against that loop's own model, exactly as a
+one-loop replication is reduced. Its record is ``{"point", "rep", "seed",
+"cosim_version", "loops": {name: that loop's one-loop record}, "wall_seconds",
+"wall_simulation_seconds"}`` and its arrays are every loop's arrays with keys
+``"<name>/<key>"`` (:mod:`cosim.montecarlo.loops`). A point of one loop keeps
+the one-loop record and arrays, key for key.
+
 Failure injection for tests (scenario-independent): the parent reads the
 environment variable ``COSIM_FAIL_REPS`` and passes it along, so it works on
 any executor. Its value is a comma-separated list of ``POINT:REP`` (fail on
@@ -36,8 +45,9 @@ from typing import Any
 
 import numpy as np
 
-from cosim.engine import RunResult, run
+from cosim.engine import RunResult, run, run_cell
 from cosim.montecarlo.codec import pack_arrays
+from cosim.montecarlo.loops import is_multi, nest_arrays
 from cosim.montecarlo.model import SLACK_TOL
 from cosim.scenario import Scenario, from_json
 from cosim.spec import LoopSpec, loop_specs
@@ -94,11 +104,27 @@ def run_replication(sc: Scenario, model: dict[str, Any], point: int, rep: int,
 
     Times in s, bits in bit, the cost J in the units of P and R. Both engines
     give the same record and arrays (up to ``wall_*``) for an open-loop scenario.
+    Several loops: the whole cell, one record and arrays per loop nested by name
+    (see the module docstring).
     """
     w0 = time.perf_counter()
-    spec = loop_specs(sc, seed)[0]  # one loop: cosim validate refuses several
-    res = run(spec, engine)
-    return _reduce(spec, model, point, rep, seed, res, w0)
+    specs = loop_specs(sc, seed)
+    if not is_multi(model):
+        if len(specs) != 1:
+            raise ValueError(f"a one-loop model for a point of {len(specs)} loops")
+        return _reduce(specs[0], model, point, rep, seed, run(specs[0], engine), w0)
+    cell = run_cell(specs, engine)
+    loops: dict[str, Any] = {}
+    arrays: dict[str, list[float]] = {}
+    for res in cell.results:
+        name = res.spec.name
+        rec, arr = _reduce(res.spec, model["loops"][name], point, rep, seed, res, w0)
+        loops[name] = rec
+        arrays.update(nest_arrays(name, arr))
+    record = {"point": point, "rep": rep, "seed": int(seed), "cosim_version": __version__,
+              "loops": loops, "wall_seconds": time.perf_counter() - w0,
+              "wall_simulation_seconds": float(cell.results[0].wall_seconds)}
+    return record, arrays
 
 
 def _stability(spec: LoopSpec, res: RunResult) -> tuple[dict[str, int], list[float],

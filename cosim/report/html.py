@@ -9,6 +9,11 @@ directory:
   per scenario the loss / cycle-time sweep figure, the trajectory bands and,
   per point, the delay and cycle-time CCDFs with the verdict table;
 * ``summary.md``: the same tables in Markdown, linking the figures;
+* for a scenario whose points run several loops: a capacity table (per point,
+  the predicted network stage against the worst loop's measured loss), the
+  comparison figure of every loop against its own prediction
+  (:mod:`cosim.report.loop_figures`) and one part per loop holding the figures
+  and tables above for that loop (:mod:`cosim.report.loops`);
 * ``figures/*.png``: the figures as files.
 
 Files are written to a temporary name and renamed, so a failed report
@@ -28,7 +33,7 @@ from typing import Any
 from cosim.fmt import num
 from cosim.montecarlo.analysis import analyse_point
 from cosim.montecarlo.store import Store
-from cosim.report import mc_figures
+from cosim.report import loop_figures, loops, mc_figures
 
 _CSS = """
 body{font-family:system-ui,-apple-system,Segoe UI,Helvetica,Arial,sans-serif;margin:2em;
@@ -191,16 +196,106 @@ def _sections(st: Store, scenario: str | None, reps: int | None) -> list[dict[st
     for s in scs:
         data = json.loads(s["scenario"])
         pts = st.points(s["hash"])
+        models = [p["model"] for p in pts]
+        multi = loops.section_is_multi(models)
         analysed = []
         for p in pts:
             rows = st.records(s["hash"], p["point"], reps)
             a = analyse_point(p["model"], rows, curves=True)
             a["overrides"] = p["overrides"]
             a["failed"] = sum(1 for f in st.failures(s["hash"], reps) if f["point"] == p["point"])
+            if multi:
+                a["loops"] = loops.per_loop(s["scenario"], p["overrides"], p["model"], a)
             analysed.append(a)
         out.append({"hash": s["hash"], "source": s["source"] or "(scenario)", "data": data,
-                    "points": analysed, "models": [p["model"] for p in pts]})
+                    "points": analysed, "models": models, "multi": multi})
     return out
+
+
+class _Doc:
+    """The HTML and Markdown being written, and the figures saved beside them."""
+
+    def __init__(self, figdir: Path) -> None:
+        self.figdir = figdir
+        self.h: list[str] = []
+        self.md: list[str] = []
+        self.figures: list[str] = []
+
+    def fig(self, name: str, png: bytes, alt: str) -> None:
+        """Save a figure, link it from the Markdown and embed it in the HTML."""
+        path = self.figdir / name
+        _write(path, png)
+        self.figures.append(str(path))
+        b64 = base64.b64encode(png).decode()
+        self.md += [f"![{alt}](figures/{name})", ""]
+        self.h.append(f"<p><img alt='{html.escape(alt)}' src='data:image/png;base64,{b64}'></p>")
+
+    def heading(self, level: int, text: str) -> None:
+        """A heading of ``level`` (2: a scenario) in both documents."""
+        self.h.append(f"<h{level}>{html.escape(text)}</h{level}>")
+        self.md += ["#" * level + " " + text, ""]
+
+
+def _view(doc: _Doc, view: list[tuple[int, dict[str, Any], dict[str, Any]]], tag: str,
+          param: str | None, label: str | None, level: int, loop: str = "") -> None:
+    """The sweep figure, the trajectories and every point of one loop (or of the one loop).
+
+    ``view``: (point index, one-loop analysis, model) per point; ``loop``: the loop's
+    name in a section of several loops."""
+    usable = [(a, m) for _i, a, m in view if a["replications"] > 0]
+    if usable:
+        doc.heading(level, "Loss and cycle time, measured against predicted")
+        doc.fig(f"{tag}-sweep.png", mc_figures.sweep_figure(
+            [a for a, _m in usable], [m for _a, m in usable], param, label),
+            "loss and cycle time per point")
+        doc.heading(level, "Trajectories")
+        doc.fig(f"{tag}-trajectories.png",
+                mc_figures.trajectory_figure([a for a, _m in usable], param, label),
+                "position bands over replications")
+    for i, p, model in view:
+        lab = _label(p["overrides"])
+        doc.heading(level, f"Point {i}{f' (loop {loop})' if loop else ''}: {lab}")
+        doc.h.append(_kv_html(_point_pairs(p)))
+        doc.md += [f"- {k}: {v}" for k, v in _point_pairs(p)] + [""]
+        if p["replications"] > 0:
+            doc.fig(f"{tag}-point{i}-ccdf.png", mc_figures.point_figure(
+                model, p, f"{f'loop {loop}, ' if loop else ''}point {i}: {lab}  "
+                f"({p['replications']} replications)"),
+                f"point {i} delay and cycle-time CCDFs")
+        doc.h.append(_html_table(p["verdicts"]))
+        doc.md += [_md_table(p["verdicts"]), ""]
+
+
+def _loops_part(doc: _Doc, sec: dict[str, Any], tag: str, param: str | None,
+                label: str | None) -> None:
+    """A section of several loops: the capacity table, the comparison figure, then one
+    part per loop with the one-loop figures and tables."""
+    pts = sec["points"]
+    eps_max = sec["data"].get("network", {}).get("eps_max")
+    doc.heading(3, "Capacity: predicted against simulated")
+    note = ("Per point, the worst loop. The network stage is infeasible past the predicted "
+            "capacity (every loop then runs on the fallback allocation); the simulated "
+            f"capacity is where some loop's share of rounds with a drop exceeds eps_max = "
+            f"{num(eps_max, 3)} (yes: every loop's 95 % CI is within it, no: some loop's "
+            "whole CI is above it).")
+    doc.h.append(f"<p class='note'>{html.escape(note)}</p>")
+    doc.md += [note, ""]
+    rows = loops.capacity_rows(pts, [_label(p["overrides"]) for p in pts], eps_max)
+    doc.h.append("<table><tr>" + "".join(f"<th>{html.escape(c)}</th>"
+                                         for c in loops.CAPACITY_HEAD) + "</tr>"
+                 + "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>"
+                           for r in rows) + "</table>")
+    doc.md += ["| " + " | ".join(loops.CAPACITY_HEAD) + " |",
+               "|" + "---|" * len(loops.CAPACITY_HEAD)]
+    doc.md += ["| " + " | ".join(c.replace("|", "/") for c in r) + " |" for r in rows] + [""]
+    xs = mc_figures._sweep_x(pts, param)
+    doc.fig(f"{tag}-loops.png", loop_figures.comparison_figure(
+        [{"x": x, "infeasible": loops.infeasible(p["loops"]), "loops": p["loops"]}
+         for x, p in zip(xs, pts, strict=True)], eps_max=eps_max, parameter=param,
+        label=label), "every loop against its own prediction")
+    for name, view in loops.loop_views(pts).items():
+        doc.heading(3, f"Loop {name}")
+        _view(doc, view, f"{tag}-{name}", param, label, 4, name)
 
 
 def write_report(store: str | Path, out: str | Path, *, scenario: str | None = None,
@@ -215,37 +310,29 @@ def write_report(store: str | Path, out: str | Path, *, scenario: str | None = N
         sections = _sections(st, scenario, reps)
     figdir = out / "figures"
     figdir.mkdir(parents=True, exist_ok=True)
-    h = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>cosim validation report"
-         f"</title><style>{_CSS}</style></head><body>",
-         "<h1>cosim Monte Carlo validation</h1>",
-         f"<p class='note'>Store <code>{html.escape(str(store))}</code>, written "
-         f"{time.strftime('%Y-%m-%d %H:%M:%S')}. {_NOTE}</p>"]
-    md = ["# cosim Monte Carlo validation", "",
-          f"Store `{store}`. " + _NOTE.replace("<b>", "**").replace("</b>", "**")
-          .replace("&le;", "<="), ""]
-    figures: list[str] = []
-
-    def fig(name: str, png: bytes, alt: str) -> str:
-        path = figdir / name
-        _write(path, png)
-        figures.append(str(path))
-        b64 = base64.b64encode(png).decode()
-        md.append(f"![{alt}](figures/{name})")
-        md.append("")
-        return f"<p><img alt='{html.escape(alt)}' src='data:image/png;base64,{b64}'></p>"
-
+    doc = _Doc(figdir)
+    h, md = doc.h, doc.md
+    h += [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>cosim validation report"
+          f"</title><style>{_CSS}</style></head><body>",
+          "<h1>cosim Monte Carlo validation</h1>",
+          f"<p class='note'>Store <code>{html.escape(str(store))}</code>, written "
+          f"{time.strftime('%Y-%m-%d %H:%M:%S')}. {_NOTE}</p>"]
+    md += ["# cosim Monte Carlo validation", "",
+           f"Store `{store}`. " + _NOTE.replace("<b>", "**").replace("</b>", "**")
+           .replace("&le;", "<="), ""]
     for sec in sections:
         tag = sec["hash"][:12]
         sw = sec["data"].get("sweep", {})
         param, label = sw.get("parameter"), sw.get("label")
         pts = sec["points"]
         n_reps = [p["replications"] for p in pts]
-        title = f"{sec['source']} (hash {tag})"
-        h.append(f"<h2>{html.escape(title)}</h2>")
-        md += [f"## {title}", ""]
+        doc.heading(2, f"{sec['source']} (hash {tag})")
         desc = (f"{len(pts)} point(s)" + (f", sweep over <code>{html.escape(param)}</code> = "
                 f"{html.escape(str(sw.get('values')))}" if param else "")
                 + f"; replications per point: {n_reps}.")
+        if sec["multi"]:
+            desc += (" Loops per point: " + str([len(p["loops"]) for p in pts]) + "; every "
+                     "loop is judged on its own (verdicts carry the loop's name).")
         h.append(f"<p>{desc}</p>")
         md += [desc.replace("<code>", "`").replace("</code>", "`"), ""]
         tally_rows = [(i, _label(p["overrides"]), p["replications"], p.get("failed", 0),
@@ -262,30 +349,11 @@ def write_report(store: str | Path, out: str | Path, *, scenario: str | None = N
         md += [f"| {i} | {lab} | {n} | {f} | {t['holds']} | {t['violated']} | "
                f"{t['inconclusive']} |" for i, lab, n, f, t in tally_rows]
         md.append("")
-        usable = [p for p in pts if p["replications"] > 0]
-        if usable:
-            h.append("<h3>Loss and cycle time, measured against predicted</h3>")
-            md += ["### Loss and cycle time, measured against predicted", ""]
-            h.append(fig(f"{tag}-sweep.png", mc_figures.sweep_figure(
-                usable, [sec["models"][pts.index(p)] for p in usable], param, label),
-                "loss and cycle time per point"))
-            h.append("<h3>Trajectories</h3>")
-            md += ["### Trajectories", ""]
-            h.append(fig(f"{tag}-trajectories.png",
-                         mc_figures.trajectory_figure(usable, param, label),
-                         "position bands over replications"))
-        for i, p in enumerate(pts):
-            lab = _label(p["overrides"])
-            h.append(f"<h3>Point {i}: {html.escape(lab)}</h3>")
-            md += [f"### Point {i}: {lab}", ""]
-            h.append(_kv_html(_point_pairs(p)))
-            md += [f"- {k}: {v}" for k, v in _point_pairs(p)] + [""]
-            if p["replications"] > 0:
-                h.append(fig(f"{tag}-point{i}-ccdf.png", mc_figures.point_figure(
-                    sec["models"][i], p, f"point {i}: {lab}  ({p['replications']} replications)"),
-                    f"point {i} delay and cycle-time CCDFs"))
-            h.append(_html_table(p["verdicts"]))
-            md += [_md_table(p["verdicts"]), ""]
+        if sec["multi"]:
+            _loops_part(doc, sec, tag, param, label)
+        else:
+            _view(doc, [(i, p, sec["models"][i]) for i, p in enumerate(pts)], tag, param,
+                  label, 3)
     if not sections:
         h.append("<p>The store holds no scenario.</p>")
         md.append("The store holds no scenario.")
@@ -294,4 +362,4 @@ def write_report(store: str | Path, out: str | Path, *, scenario: str | None = N
     _write(out / "index.html", "\n".join(h))
     _write(out / "summary.md", "\n".join(md) + "\n")
     return {"html": str(out / "index.html"), "markdown": str(out / "summary.md"),
-            "figures": figures}
+            "figures": doc.figures}
