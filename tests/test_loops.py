@@ -206,3 +206,17 @@ def test_replay_of_a_one_entry_file_reads_the_loops_own_scenario(tmp_path):
     for key in ("rounds", "loss_rate", "cycle_time_p99", "settling_time", "final_state"):
         assert rep[key] == run.summary[key], key
     assert rep["settling_threshold"] == pytest.approx(1.5)
+
+
+def test_replay_plots_one_loop_of_several(tmp_path):
+    path = write(tmp_path, SHORT + '[[loops]]\nname = "a"\n[[loops]]\nname = "b"\n'
+                 "plant.x0 = [50.0, 0.0, 0.0]\n")
+    log = tmp_path / "r.mcap"
+    assert cosim_cli("run", str(path), "--out", str(log)).returncode == 0
+    need = cosim_cli("replay", str(log), "--plot", str(tmp_path / "x.png"))
+    assert need.returncode == 2 and "--loop" in need.stderr and "a, b" in need.stderr
+    assert not (tmp_path / "x.png").exists()
+    ok = cosim_cli("replay", str(log), "--plot", str(tmp_path / "b.png"), "--loop", "b")
+    assert ok.returncode == 0 and (tmp_path / "b.png").stat().st_size > 10_000
+    bad = cosim_cli("replay", str(log), "--loop", "zz")
+    assert bad.returncode == 2 and "zz" in bad.stderr

@@ -325,3 +325,22 @@ def test_cli_exits_2_naming_the_key(tmp_path, sets, needle):
     assert r.returncode == 2, (r.returncode, r.stderr)
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0] and "Traceback" not in r.stderr
+
+
+def test_validate_reports_the_starved_cartpole_falling(tmp_path):
+    """Issue 10: where the predicted eps_c exceeds ~0.3 the pole falls, and validate says so."""
+    import cosim
+
+    cart = str(Path(__file__).resolve().parents[1] / "scenarios" / "cartpole-lti.toml")
+    store = tmp_path / "cp.sqlite"
+    fine = cosim.validate(cart, reps=1, workers=1, store=store)["points"][0]
+    sc = cosim.load_scenario(cart, {"network.bandwidth_total": 240e3})
+    bad = cosim.validate(sc, reps=1, workers=1, store=store)["points"][0]
+    assert fine["measured"]["control"]["settled_share"] == 1.0
+    assert bad["predicted"]["eps_c"] > 0.3
+    assert bad["measured"]["control"]["settled_share"] == 0.0
+    assert bad["measured"]["control"]["final_error_max"] > 1e3 * \
+        fine["measured"]["control"]["final_error_max"]
+    verdict = {v["bound"]: v for v in bad["verdicts"] if v.get("link") is None}
+    assert verdict["round_loss"]["measured"] > 0.3
+    assert verdict["round_loss"]["verdict"] != "holds"

@@ -90,6 +90,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="write a figure (.png or .svg): state [m, m/s, m/s^2] and command u "
                         "[m/s^2], per-link delay [ms] against D_max, P1 allocation [Hz] and "
                         "eps_c over time [s]")
+    p.add_argument("--loop", metavar="NAME", default=None,
+                   help="the loop of a log of several loops to --plot (its name, e.g. agv-0)")
     p.add_argument("--verify", action="store_true",
                    help="re-run the logged scenario and seed and check that every message "
                         "(except wall_* fields) is identical; exit 1 naming the first "
@@ -180,15 +182,21 @@ def cmd_replay(args: argparse.Namespace) -> int:
         status, line = verify_log(path)
         print(line)
         return status
-    summary, rp = replay_log(path, series=args.plot is not None)
+    summary, rps = replay_log(path, series=args.plot is not None)
+    if args.loop is not None and args.loop not in rps:
+        raise UsageError(f"--loop: no loop {args.loop!r} in {path} (loops: "
+                         f"{', '.join(n for n in rps if n) or 'none: a single loop'})")
     if summary["truncated"]:
         print(f"cosim: warning: {path} is truncated (no summary/footer: the run did not finish); "
               f"read up to t = {summary['t_last']:.6g} s", file=sys.stderr)
-    if args.plot is not None and "loops" in summary:
-        raise UsageError("--plot: draws one loop; a log of several loops is not drawn yet "
-                         "(use --json, or replay one loop's scenario)")
     if args.plot is not None:
-        _write_plot(args.plot, rp, summary, _title(path, summary, rp.meta["scenario"]))
+        if "loops" in summary and args.loop is None:
+            raise UsageError(f"--loop: required with --plot for a log of several loops "
+                             f"(loops: {', '.join(rps)})")
+        name = args.loop or ""
+        rp, ls = rps[name], summary["loops"][name] if name else summary
+        title = _title(path, ls, rp.meta["scenario"]) + (f", loop {name}" if name else "")
+        _write_plot(args.plot, rp, ls, title)
     status = 0
     if args.verify:
         status, line = verify_log(path)

@@ -84,8 +84,9 @@ def _feed(path: str, reader: LogReader, rps: dict[str, Replay]) -> None:
                        f"({type(exc).__name__}: {exc})") from None
 
 
-def replay_log(path: str, *, series: bool = False) -> tuple[dict[str, Any], Replay]:
-    """Read ``path`` once and return (summary dict, the :class:`Replay` accumulator).
+def replay_log(path: str, *, series: bool = False) -> tuple[dict[str, Any], dict[str, Replay]]:
+    """Read ``path`` once and return (summary dict, {loop name: its :class:`Replay`}); the
+    one loop of a log without ``[[loops]]`` is named "".
 
     :raises LogError: not MCAP, corrupt, no cosim metadata, malformed messages,
         or none of :data:`REQUIRED_TOPICS`.
@@ -112,7 +113,7 @@ def replay_log(path: str, *, series: bool = False) -> tuple[dict[str, Any], Repl
                "cosim_version": meta["cosim_version"], **summary}
     if why:
         summary["allocation_error"] = why
-    return summary, rp
+    return summary, {"": rp}
 
 
 # --- logs of several loops --------------------------------------------------------------
@@ -147,7 +148,7 @@ def _loop_allocations(loops: list[tuple[str, Any]]) -> dict[str, dict[str, Any]]
 
 
 def _replay_loops(path: str, reader: LogReader, loops: list[tuple[str, Any]],
-                  series: bool) -> tuple[dict[str, Any], Replay]:
+                  series: bool) -> tuple[dict[str, Any], dict[str, Replay]]:
     """:func:`replay_log` of a log of several loops: one accumulator per loop."""
     rps = {name: Replay(_loop_meta(reader.metadata, lsc), series=series)
            for name, lsc in loops}
@@ -161,4 +162,4 @@ def _replay_loops(path: str, reader: LogReader, loops: list[tuple[str, Any]],
     per = {name: rp.summary(allocs.get(name)) for name, rp in rps.items()}
     summary = {"log": path, "truncated": reader.truncated,
                "cosim_version": reader.metadata["cosim_version"], **combine_loops(per, LINKS)}
-    return summary, next(iter(rps.values()))
+    return summary, rps
