@@ -9,17 +9,18 @@ to the last flushed (or full) chunk.
 
 from __future__ import annotations
 
+import itertools
 import json
-import math
 import os
 import platform
-from collections.abc import Callable, Mapping
+from collections.abc import Iterator, Mapping
 from importlib.metadata import PackageNotFoundError
 from importlib.metadata import version as _dist_version
 from types import TracebackType
 from typing import IO, Any
 
 import numpy as np
+import orjson
 from mcap.writer import CompressionType, Writer
 
 from cosim.jsonsafe import clean
@@ -54,9 +55,17 @@ def package_versions() -> dict[str, str]:
 
 # --- JSON encoding (hot path) ---------------------------------------------------
 
+#: orjson options: numpy arrays and scalars serialised natively (NaN/inf as null).
+_ORJSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY
+_dumps = orjson.dumps
+
 
 def _default(obj: Any) -> Any:
-    """``json`` fallback for numpy arrays and scalars (returns plain Python)."""
+    """Fallback for what orjson does not serialise itself (returns plain Python).
+
+    numpy arrays orjson refuses (not C-contiguous, 0-d, object dtype) become
+    lists, other numpy scalars Python scalars, sets lists.
+    """
     if isinstance(obj, np.ndarray):
         return obj.tolist()
     if isinstance(obj, np.generic):
@@ -66,58 +75,29 @@ def _default(obj: Any) -> Any:
     raise TypeError(f"cannot log a value of type {type(obj).__name__}")
 
 
-def _make_strict_encoder() -> Callable[[Any], str]:
-    """Compact JSON encoder that raises ``ValueError`` on NaN/inf.
-
-    Uses the C encoder built once (``JSONEncoder.encode`` rebuilds it on every
-    call); falls back to ``JSONEncoder.encode`` if the C API differs.
-    """
-    slow = json.JSONEncoder(allow_nan=False, separators=(",", ":"), default=_default).encode
-    try:
-        from json.encoder import c_make_encoder, encode_basestring_ascii
-
-        it = c_make_encoder(  # markers, default, encoder, indent, separators, sort, skip, nan
-            None, _default, encode_basestring_ascii, None, ":", ",", False, False, False
-        )
-
-        def fast(obj: Any) -> str:
-            return "".join(it(obj, 0))
-
-        probe = {"a": [1.5, True, None, "\u00e9", np.int64(2)]}
-        if fast(probe) != slow(probe):
-            return slow
-        try:
-            fast({"a": math.nan})
-        except ValueError:
-            return fast
-    except Exception:
-        pass
-    return slow
-
-
-_strict_encode = _make_strict_encoder()
+_STRICT = json.JSONEncoder(allow_nan=False, separators=(",", ":"), default=_default)
 _LENIENT = json.JSONEncoder(allow_nan=True, separators=(",", ":"), default=_default)
 
 
-#: The name this module has always exported for :func:`cosim.jsonsafe.clean`.
+def _encode_slow(msg: Mapping[str, Any]) -> bytes:
+    """The cleaner and ``json``, for what orjson refuses (integers beyond 64 bit,
+    non-string keys, float subclasses, lone surrogates, mappings that are not dicts)."""
+    return _STRICT.encode(clean(msg)).encode()
 
 
 def encode_message(msg: Mapping[str, Any]) -> bytes:
     """Serialise ``msg`` to compact strict JSON (NaN/inf as null), UTF-8.
 
-    Fast path: one strict ``json`` encode (numpy handled by the ``default``
-    hook); only if that fails on a non-finite float is the message sanitised
-    and encoded again.
+    orjson first (numpy handled natively, non-finite floats written as
+    null); only if orjson refuses a value is the message sanitised with
+    :func:`cosim.jsonsafe.clean` and encoded with ``json``. Both give the same
+    values; numpy float32/float16 values are written with their own shortest
+    digits. :raises TypeError: a value that is not JSON data.
     """
     try:
-        return _strict_encode(msg).encode()
-    except ValueError:
-        return _strict_encode(clean(msg)).encode()
-
-
-#: After a message of a channel needed sanitising, the next this many messages of
-#: that channel are sanitised directly (skipping the failing fast attempt).
-_DIRTY_RUN = 64
+        return _dumps(msg, default=_default, option=_ORJSON_OPTIONS)
+    except TypeError:  # orjson.JSONEncodeError is a TypeError
+        return _encode_slow(msg)
 
 
 # --- writer ---------------------------------------------------------------------
@@ -156,14 +136,14 @@ class LogWriter:
             ) from None
         self.path: str = os.fspath(path)
         self.part_path: str = self.path + PART_SUFFIX
-        self._channels: dict[str, int] = {}
+        #: topic -> (MCAP channel id, its sequence counter); emptied when closed.
+        self._channels: dict[str, tuple[int, Iterator[int]]] = {}
         self._schema_ids: dict[str, int] = {}  # schema name -> MCAP schema id
-        self._seq: dict[int, int] = {}
-        self._dirty: dict[int, int] = {}  # channel -> messages left to sanitise directly
         self._closed = False
         self._file: IO[bytes] = open(self.part_path, "wb")
         try:
             self._writer = Writer(self._file, chunk_size=chunk_size, compression=ctype)
+            self._add = self._writer.add_message
             self._writer.start(profile="", library=f"cosim {cosim_version}")
             self._writer.add_metadata(
                 "scenario",
@@ -204,7 +184,7 @@ class LogWriter:
         """True after :meth:`close` or :meth:`abort`."""
         return self._closed
 
-    def _channel(self, topic: str) -> int:
+    def _channel(self, topic: str) -> tuple[int, Iterator[int]]:
         if self._closed:
             raise ValueError(f"log {self.path} is closed")
         name = schema_name(topic)  # KeyError naming the topic if it has no schema
@@ -213,10 +193,8 @@ class LogWriter:
             sid = self._schema_ids[name] = self._writer.register_schema(
                 name=name, encoding="jsonschema", data=schema_bytes(topic))
         cid = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
-        self._channels[topic] = cid
-        self._seq[cid] = 0
-        self._dirty[cid] = 0
-        return cid
+        entry = self._channels[topic] = (cid, itertools.count())
+        return entry
 
     def write(self, topic: str, t: float, msg: Mapping[str, Any]) -> None:
         """Log ``msg`` on ``topic`` at simulated time ``t`` [s].
@@ -225,27 +203,18 @@ class LogWriter:
         contain ``t`` itself (the schema requires it). NaN and +-inf become
         null; numpy arrays/scalars are converted to plain JSON.
         """
-        cid = self._channels.get(topic)
-        if cid is None:
-            cid = self._channel(topic)
-        dirty = self._dirty[cid]
-        if dirty:
-            self._dirty[cid] = dirty - 1
-            data = _strict_encode(clean(msg)).encode()
-        else:
-            try:
-                data = _strict_encode(msg).encode()
-            except ValueError:
-                self._dirty[cid] = _DIRTY_RUN
-                data = _strict_encode(clean(msg)).encode()
+        entry = self._channels.get(topic)
+        if entry is None:
+            entry = self._channel(topic)
+        try:
+            data = _dumps(msg, default=_default, option=_ORJSON_OPTIONS)
+        except TypeError:  # orjson refused a value: the cleaner and json
+            data = _encode_slow(msg)
         ns = round(t * 1e9)
         if ns < 0:
             raise ValueError(f"log time must be >= 0 s, got t = {t!r} on {topic}")
-        seq = self._seq[cid]
-        self._seq[cid] = (seq + 1) & 0xFFFFFFFF
-        self._writer.add_message(
-            channel_id=cid, log_time=ns, data=data, publish_time=ns, sequence=seq
-        )
+        # sequence: per channel from 0, modulo 2**32 (the record's field is 32-bit)
+        self._add(entry[0], ns, data, ns, next(entry[1]) & 0xFFFFFFFF)
 
     def flush(self) -> None:
         """Close the chunk in progress, write it and fsync the ``.part`` file.
