@@ -15,3 +15,5 @@ FADINGS = ("rayleigh", "awgn", "nakagami")
 RATE_MODELS = ("fbl", "shannon", "paper")
 #: the packet engines
 ENGINES = ("simpy", "vector")
+#: orders of a shared link's queue: arrival order, or earliest absolute deadline first
+SCHEDULERS = ("fifo", "edf")

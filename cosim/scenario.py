@@ -25,7 +25,7 @@ from typing import Any
 
 from cosim.errors import ScenarioError
 from cosim.fmt import literal as _fmt
-from cosim.names import FADINGS, RATE_MODELS, SERVICES
+from cosim.names import FADINGS, RATE_MODELS, SCHEDULERS, SERVICES
 from cosim.scenario_plant import lti_checks, plant_dims
 from cosim.scenario_values import MATRIX_DOC, Key
 from cosim.scenario_values import ge0 as _ge0
@@ -142,8 +142,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "ideal": Key("bool", False, "", "lossless zero-delay network (control oracle)"),
         "sharing": Key("choice", "fdma", "", "several loops: own links each (FDMA), or one "
                        "uplink and one downlink for all (shared)", choices=("fdma", "shared")),
-        "scheduler": Key("choice", "fifo", "", "order of a shared link's queue (FIFO)",
-                         choices=("fifo",)),
+        "scheduler": Key("choice", "fifo", "", "order of a shared link's queue: arrival "
+                         "(fifo), or earliest absolute deadline first, non-preemptive (edf; "
+                         "needs sharing = 'shared')", choices=SCHEDULERS),
     },
     "network.uplink": _link_keys(20.0, 1e-3, 1e-3),
     "network.downlink": _link_keys(30.0, 2e-3, 2e-3),
@@ -391,6 +392,9 @@ def _cross_checks(v: dict[str, Any], given: dict[str, Any], dims: tuple[int, int
             raise ScenarioError(f"{p}rate: required when {p}service = 'deterministic'")
         if v[p + "eps"] is not None and v[p + "deadline"] is not None:
             raise ScenarioError(f"{p}eps: give eps or deadline, not both")
+    if v["network.scheduler"] == "edf" and v["network.sharing"] != "shared":
+        raise ScenarioError("network.scheduler: 'edf' orders the queue of a shared link and "
+                            "needs network.sharing = 'shared'")
     if v["network.sharing"] == "shared" and v["control.p1"] == "joint":
         raise ScenarioError("control.p1: 'joint' changes a loop's own bandwidths and needs "
                             "network.sharing = 'fdma' (the shared links are split once)")

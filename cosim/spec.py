@@ -147,6 +147,8 @@ class LoopSpec:
     #: "fdma" (own links) or "shared" (the cell's one uplink and one downlink; the links
     #: above are then the shared ones' specs, the same for every loop)
     sharing: str = "fdma"
+    #: order of the shared links' queues: "fifo" or "edf" (network.scheduler)
+    scheduler: str = "fifo"
     #: edge-server cores shared by the cell's controllers (None: unlimited)
     cores: int | None = None
 
@@ -251,7 +253,8 @@ def loop_spec(sc: Scenario, seed: int | None = None, *, name: str = "", stream: 
         uplink=_link_spec(sc, seed, "uplink", alloc.W_u, alloc.D_u_max, stream),
         downlink=_link_spec(sc, seed, "downlink", alloc.W_d, alloc.D_d_max, stream),
         cycle_deadline=float(sc["network"]["cycle_deadline"]), plant_model=plant["model"],
-        sharing=sc["network"]["sharing"], cores=sc["edge"]["cores"],
+        sharing=sc["network"]["sharing"], scheduler=sc["network"]["scheduler"],
+        cores=sc["edge"]["cores"],
     )
 
 

@@ -6,8 +6,9 @@ the :class:`~cosim.engine.cell.Cell` builds one uplink and one downlink for
 every loop (:func:`shared_links`, from the first loop's link specs and random
 streams); each loop sees them through a :class:`LinkShare`, which counts that
 loop's packets, and every departure is dispatched to the loop whose round the
-packet belongs to (``Round.loop``). The queue is one FIFO for all loops
-(docs/model.md section 3.10). Times in s, bandwidths in Hz.
+packet belongs to (``Round.loop``). The queue is one for all loops, FIFO or
+EDF by absolute deadline (``network.scheduler``; docs/model.md section 3.10).
+Times in s, bandwidths in Hz.
 """
 
 from __future__ import annotations
@@ -25,8 +26,10 @@ from cosim.spec import LinkSpec, LoopSpec
 OnDepart = Callable[[Packet, float, bool], None]
 
 
-def build_link(env: simpy.Environment, ls: LinkSpec, on_depart: OnDepart) -> Any:
-    """The SimPy link of ``ls`` (ideal, frame or verification server)."""
+def build_link(env: simpy.Environment, ls: LinkSpec, on_depart: OnDepart,
+               scheduler: str = "fifo") -> Any:
+    """The SimPy link of ``ls`` (ideal, frame or verification server); ``scheduler`` is
+    the order of its queue ("fifo" or "edf")."""
     if ls.ideal:
         return IdealLink(env, ls.name, on_depart=on_depart)
     return make_link(
@@ -34,7 +37,7 @@ def build_link(env: simpy.Environment, ls: LinkSpec, on_depart: OnDepart) -> Any
         blocklength=ls.blocklength, deadline=ls.deadline, on_depart=on_depart,
         snr=ls.snr, error_prob=ls.error_prob, fading=ls.fading, nakagami_m=ls.nakagami_m,
         rate_model=ls.rate_model, mu=ls.mu, rate=ls.rate, fading_seed=ls.fading_seed,
-        error_seed=ls.error_seed, service_seed=ls.service_seed)
+        error_seed=ls.error_seed, service_seed=ls.service_seed, scheduler=scheduler)
 
 
 def _uplink_dispatch(p: Packet, t: float, dropped: bool) -> None:
@@ -47,9 +50,10 @@ def _downlink_dispatch(p: Packet, t: float, dropped: bool) -> None:
 
 def shared_links(env: simpy.Environment, spec: LoopSpec) -> tuple[Any, Any]:
     """(uplink, downlink) shared by every loop of a cell, built from ``spec``'s link specs
-    (the first loop's: its bandwidths, deadlines and random streams)."""
-    return (build_link(env, spec.uplink, _uplink_dispatch),
-            build_link(env, spec.downlink, _downlink_dispatch))
+    (the first loop's: its bandwidths, deadlines and random streams) and its
+    ``scheduler`` (``network.scheduler``: "fifo" or "edf")."""
+    return (build_link(env, spec.uplink, _uplink_dispatch, spec.scheduler),
+            build_link(env, spec.downlink, _downlink_dispatch, spec.scheduler))
 
 
 class LinkShare:

@@ -1,4 +1,4 @@
-"""The frame link: a FIFO bit queue served frame by frame (SimPy), and ``make_link``.
+"""The frame link: a bit queue served frame by frame (SimPy), FIFO or EDF, and ``make_link``.
 
 Units: time in s, data in bit, bandwidth in Hz, deadlines in s.
 
@@ -19,26 +19,31 @@ ordered by deadline in a heap, each packet's drop time fixed arithmetically
 from the frame grid when it is put (and recomputed if the bandwidth changes).
 
 Events and the ``on_depart`` callback follow the rules shared by every link
-(:mod:`cosim.network.packet`). :func:`make_link` builds a scenario link's
-:class:`FrameLink` or verification :class:`~cosim.network.server.ServerLink`.
+(:mod:`cosim.network.packet`). :class:`EdfFrameLink` serves the waiting
+packets earliest absolute deadline first under the same frame rules
+(``scheduler = "edf"``). :func:`make_link` builds a scenario link's
+:class:`FrameLink` or verification :class:`~cosim.network.server.ServerLink`
+(or their EDF variants).
 """
 
 from __future__ import annotations
 
 import math
 from heapq import heappop, heappush
+from typing import Any
 
 import numpy as np
 import simpy
 from simpy.events import URGENT
 
-from cosim.names import SERVICES
+from cosim.names import SCHEDULERS, SERVICES
 from cosim.network.counter import DEFAULT_BLOCK
+from cosim.network.edf import DeadlineQueue
 from cosim.network.packet import INF, Link, OnDepart, Packet, check_bandwidth
-from cosim.network.server import ServerLink
+from cosim.network.server import EdfServerLink, ServerLink
 from cosim.network.service import BIT_TOL, NEVER, FrameService
 
-__all__ = ["FrameLink", "make_link", "SERVICES"]
+__all__ = ["FrameLink", "EdfFrameLink", "make_link", "SERVICES", "SCHEDULERS"]
 
 
 class FrameLink(Link):
@@ -231,7 +236,14 @@ class FrameLink(Link):
             self._head = None
             self._tdep = INF
             return
-        p = q[0]
+        self._plan_head(q[0])
+
+    def _plan_head(self, p: Packet) -> None:
+        """Make ``p`` the head: find the frame that completes it and its departure time [s].
+
+        ``p`` takes the leftover of frame ``_kc`` if it was queued at that
+        frame's start, else it is served from frame ``max(_kc + 1, p._ka)`` on.
+        """
         self._head = p
         kc = self._kc
         if p._ka <= kc and self._left > 0.0:  # queued at the start of frame kc: use its leftover
@@ -289,6 +301,83 @@ class FrameLink(Link):
             self._wake_at(t)
 
 
+class EdfFrameLink(FrameLink):
+    """:class:`FrameLink` serving its waiting packets earliest absolute deadline first.
+
+    Non-preemptive at packet level. The head is in service once the first
+    frame of its plan has started (the frame whose leftover it takes, or the
+    frame its service starts in); it then keeps the link until it departs or
+    is dropped. Every other queued packet waits in a :class:`DeadlineQueue`,
+    ``(deadline, seq)`` order. A head whose first frame has not started yet
+    (the link was idle, or that frame starts now) gives way to a packet put
+    before that frame starts with an earlier deadline. The frame rules are
+    :class:`FrameLink`'s: drops at frame starts, and a frame's leftover goes
+    to the first waiting packet in EDF order that was queued at the frame's
+    start. Equal deadlines are served in arrival order, so with one relative
+    deadline for every packet the results are :class:`FrameLink`'s
+    (docs/model.md section 3.4). Cost: one event per departure or drop, as
+    for :class:`FrameLink` (whose event loop it runs), plus ``O(log n)`` per
+    packet for the order.
+    """
+
+    scheduler = "edf"
+
+    def __init__(self, env: simpy.Environment, name: str, **kwargs: Any) -> None:
+        super().__init__(env, name, **kwargs)
+        self._wait = DeadlineQueue()  # every queued packet but the head; _q holds the head alone
+        self._h_k0 = 0  # the head's first frame: in service once that frame has started
+
+    def queued(self) -> list[Packet]:
+        """Packets still queued, in service order (the head first)."""
+        h = self._head
+        return ([] if h is None else [h]) + list(self._wait.live())
+
+    @property
+    def queued_bits(self) -> float:
+        """Bits of the packets still queued (whole packets, served part included)."""
+        return float(sum(p.bits for p in self.queued()))
+
+    def _enqueue(self, p: Packet, now: float) -> None:
+        p._ka = self._first_start_at_or_after(now)
+        t = INF
+        if p.deadline < INF:
+            p._td = td = self._drop_time(p)
+            heappush(self._heap, (p.deadline, p.seq, p))
+            if self._heap[0][2] is p:
+                t = td
+        h = self._head
+        if h is not None and (self._h_k0 < p._ka or p.deadline >= h.deadline):
+            self._wait.push(p)  # h is in service, or goes first anyway
+        else:
+            if h is not None:  # h's first frame has not started and p's deadline is earlier
+                self._wait.push(h)
+            self._plan(p)
+            if self._tdep < t:
+                t = self._tdep
+        if t < INF:
+            self._wake_at(t)
+
+    def _plan(self, p: Packet) -> None:
+        q = self._q  # the head alone, so FrameLink._advance pops it on departure or drop
+        q.clear()
+        q.append(p)
+        kc = self._kc
+        self._h_k0 = kc if (p._ka <= kc and self._left > 0.0) else max(kc + 1, p._ka)
+        self._plan_head(p)
+
+    def _start_head(self) -> None:
+        """Make the next packet in EDF order the head (the leftover's taker first)."""
+        w = self._wait
+        p = w.pop_queued_by(self._kc) if self._left > 0.0 else None
+        if p is None:
+            p = w.pop()
+        if p is None:
+            self._head = None
+            self._tdep = INF
+            return
+        self._plan(p)
+
+
 def make_link(
     env: simpy.Environment,
     name: str,
@@ -310,27 +399,35 @@ def make_link(
     service_seed: np.random.SeedSequence | int | None = None,
     block_size: int = DEFAULT_BLOCK,
     priority: int = URGENT,
+    scheduler: str = "fifo",
 ) -> Link:
     """Build the link for a scenario's per-link ``service``.
 
     ``"fading"`` (or a ready :class:`FrameService`): a :class:`FrameLink`
     (needs ``snr``, ``blocklength``; seeds ``fading_seed`` unless awgn,
     ``error_seed`` for fbl). ``"exponential"`` (``mu``, ``service_seed``) and
-    ``"deterministic"`` (``rate``): a :class:`ServerLink`.
+    ``"deterministic"`` (``rate``): a :class:`ServerLink`. ``scheduler`` is
+    the order of the waiting packets: ``"fifo"`` (those classes) or ``"edf"``
+    (:class:`EdfFrameLink`, :class:`EdfServerLink`).
     """
+    if scheduler not in SCHEDULERS:
+        raise ValueError(f"scheduler must be one of {SCHEDULERS}, got {scheduler!r}")
+    edf = scheduler == "edf"
+    frame_link = EdfFrameLink if edf else FrameLink
     if isinstance(service, FrameService):
-        return FrameLink(env, name, frames=service, bandwidth=bandwidth, deadline=deadline,
-                         on_depart=on_depart, priority=priority)
+        return frame_link(env, name, frames=service, bandwidth=bandwidth, deadline=deadline,
+                          on_depart=on_depart, priority=priority)
     if service == "fading":
         if snr is None or blocklength is None:
             raise ValueError("service 'fading' needs snr and blocklength")
         frames = FrameService(snr, blocklength, error_prob, fading=fading, nakagami_m=nakagami_m,
                               rate_model=rate_model, fading_seed=fading_seed,
                               error_seed=error_seed, block_size=block_size)
-        return FrameLink(env, name, frames=frames, bandwidth=bandwidth, deadline=deadline,
-                         on_depart=on_depart, priority=priority)
+        return frame_link(env, name, frames=frames, bandwidth=bandwidth, deadline=deadline,
+                          on_depart=on_depart, priority=priority)
     if service in ("exponential", "deterministic"):
-        return ServerLink(env, name, kind=service, mu=mu, rate=rate, seed=service_seed,
-                          bandwidth=bandwidth, deadline=deadline, on_depart=on_depart,
-                          priority=priority, block_size=block_size)
+        server_link = EdfServerLink if edf else ServerLink
+        return server_link(env, name, kind=service, mu=mu, rate=rate, seed=service_seed,
+                           bandwidth=bandwidth, deadline=deadline, on_depart=on_depart,
+                           priority=priority, block_size=block_size)
     raise ValueError(f"service must be one of {SERVICES}, got {service!r}")

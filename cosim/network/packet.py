@@ -1,4 +1,4 @@
-"""A packet and the part every SimPy link shares: FIFO bookkeeping, deadlines, wake-ups.
+"""A packet and the part every SimPy link shares: queue bookkeeping, deadlines, wake-ups.
 
 Units: time in s, data in bit, bandwidth in Hz, deadlines in s.
 
@@ -82,7 +82,15 @@ class Link:
     the domain of every link of both engines
     (:func:`~cosim.network.service.check_deadline`); ``0`` makes every packet
     miss. Negative or NaN: ValueError.
+
+    ``scheduler`` names the order of the waiting packets: ``"fifo"`` (arrival
+    order, the queue ``_q``) here; the EDF subclasses
+    (:class:`cosim.network.link.EdfFrameLink`,
+    :class:`cosim.network.server.EdfServerLink`) say ``"edf"``.
     """
+
+    #: order of the waiting packets: "fifo" (arrival) or "edf" (absolute deadline)
+    scheduler: str = "fifo"
 
     def __init__(
         self,
@@ -138,7 +146,8 @@ class Link:
         return packet
 
     def queued(self) -> list[Packet]:
-        """Packets still queued (FIFO order), e.g. to report them at the end of a run."""
+        """Packets still queued, in service order (FIFO: arrival order), e.g. to report them
+        at the end of a run."""
         return [p for p in self._q if not p._gone]
 
     @property

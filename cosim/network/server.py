@@ -1,4 +1,4 @@
-"""The verification server of the SimPy engine: a single FIFO server with deadlines.
+"""The verification server of the SimPy engine: a single server with deadlines, FIFO or EDF.
 
 Units: time in s, data in bit, ``mu`` in packets/s, ``rate`` in bit/s,
 bandwidth in Hz (recorded only), deadlines in s.
@@ -8,20 +8,24 @@ bandwidth in Hz (recorded only), deadlines in s.
 textbook one, not the radio's); its vectorised counterpart is
 :class:`cosim.network.server_queue.ServerQueue`. Event priorities and the
 ``on_depart`` contract are those of every link (:mod:`cosim.network.packet`).
-See docs/model.md section 3.
+:class:`EdfServerLink` serves its waiting packets earliest deadline first
+(``scheduler = "edf"``). See docs/model.md section 3.
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import numpy as np
 import simpy
 from simpy.events import URGENT
 
 from cosim.network.counter import DEFAULT_BLOCK
+from cosim.network.edf import DeadlineQueue
 from cosim.network.packet import INF, Link, OnDepart, Packet, check_bandwidth
 from cosim.network.service import server_stream
 
-__all__ = ["ServerLink"]
+__all__ = ["ServerLink", "EdfServerLink"]
 
 
 class ServerLink(Link):
@@ -81,7 +85,10 @@ class ServerLink(Link):
         if not q:
             self._t_evt = INF
             return
-        p = q[0]
+        self._plan(q[0], now)
+
+    def _plan(self, p: Packet, now: float) -> None:
+        """``p`` reaches the server at ``now`` [s]: its departure, or its drop at once."""
         if self._exp:
             c = now + self._stream.value(p.seq) / self.mu
         else:
@@ -102,4 +109,63 @@ class ServerLink(Link):
             self._start_head(t)
             self._finish(p, t, dropped)
         if q:
+            self._wake_at(self._t_evt)
+
+
+class EdfServerLink(ServerLink):
+    """:class:`ServerLink` whose waiting packets are served earliest absolute deadline first.
+
+    Non-preemptive: the packet in service stays until it departs (or is
+    dropped at once on reaching the server, by the same deadline rule); when
+    the server frees at ``t``, the next is the waiting packet of earliest
+    absolute deadline (ties: arrival order), chosen among the packets put
+    before that event (one put later at the same instant waits). Service
+    times are those of :class:`ServerLink` (exponential: the draw of the
+    packet's ``seq``; deterministic: the busy period's cumulative bits / rate),
+    so with one relative deadline for every packet the results are
+    :class:`ServerLink`'s. See docs/model.md section 3.4.
+    """
+
+    scheduler = "edf"
+
+    def __init__(self, env: simpy.Environment, name: str, **kwargs: Any) -> None:
+        super().__init__(env, name, **kwargs)
+        self._head: Packet | None = None
+        self._wait = DeadlineQueue()
+
+    def queued(self) -> list[Packet]:
+        """Packets still queued, in service order (the one in service first)."""
+        h = self._head
+        return ([] if h is None else [h]) + list(self._wait.live())
+
+    @property
+    def queued_bits(self) -> float:
+        """Bits of the packets still queued (the one in service included)."""
+        return float(sum(p.bits for p in self.queued()))
+
+    def _enqueue(self, p: Packet, now: float) -> None:
+        if self._head is None:
+            self._busy_t0 = now
+            self._busy_bits = 0.0
+            self._head = p
+            self._plan(p, now)
+            self._wake_at(self._t_evt)
+        else:
+            self._wait.push(p)
+
+    def _advance(self, now: float) -> None:
+        while self._head is not None and self._t_evt <= now:
+            t = self._t_evt
+            dropped = self._evt_drop
+            p = self._head
+            if not dropped:
+                self._busy_bits += p.bits
+            nxt = self._wait.pop()
+            self._head = nxt
+            if nxt is None:
+                self._t_evt = INF
+            else:
+                self._plan(nxt, t)
+            self._finish(p, t, dropped)
+        if self._head is not None:
             self._wake_at(self._t_evt)
