@@ -220,3 +220,19 @@ def test_replay_plots_one_loop_of_several(tmp_path):
     assert ok.returncode == 0 and (tmp_path / "b.png").stat().st_size > 10_000
     bad = cosim_cli("replay", str(log), "--loop", "zz")
     assert bad.returncode == 2 and "zz" in bad.stderr
+
+
+def test_the_factory_log_has_a_schema_per_topic_and_verifies(tmp_path):
+    log = tmp_path / "factory.mcap"
+    r = cosim_cli("run", str(ROOT / "scenarios" / "factory.toml"), "--set", "run.duration=0.5",
+                  "--out", str(log))
+    assert r.returncode == 0, r.stderr
+    summ = make_reader(open(log, "rb")).get_summary()
+    assert all(c.schema_id in summ.schemas for c in summ.channels.values())
+    names = {c.topic.split("/")[2] for c in summ.channels.values()}
+    assert names == {"agv-0", "agv-1", "agv-2", "agv-3", "sparse-0", "sparse-1", "dense",
+                     "cartpole"}
+    v = cosim_cli("replay", str(log), "--verify")
+    assert v.returncode == 0 and "identical" in v.stdout
+    pts = scenario.load(ROOT / "scenarios" / "factory.toml").sweep_points()
+    assert [p["loops.agv.count"] for p in pts] == [1, 4, 8, 12]
