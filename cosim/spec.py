@@ -95,6 +95,8 @@ class ControlSpec:
     actuator: str
     u_min: np.ndarray = field(default_factory=lambda: _frozen([-INF]))
     u_max: np.ndarray = field(default_factory=lambda: _frozen([INF]))
+    #: the two-stage control stage's solver: "ipopt" or "exact" (docs/model.md section 2.10)
+    solver: str = "ipopt"
 
     @property
     def bounded(self) -> bool:
@@ -236,7 +238,8 @@ def loop_spec(sc: Scenario, seed: int | None = None, *, name: str = "", stream: 
         p1=ctl["p1"], stability_constraint=bool(ctl["stability_constraint"]),
         slack_penalty=ctl["slack_penalty"], x_floor=ctl["x_floor"],
         compute_delay=ctl["compute_delay"], estimator=sensing["estimator"],
-        actuator=ctl["actuator"], u_min=_frozen(ctl["u_min"]), u_max=_frozen(ctl["u_max"]))
+        actuator=ctl["actuator"], u_min=_frozen(ctl["u_min"]), u_max=_frozen(ctl["u_max"]),
+        solver=ctl["solver"])
     return LoopSpec(
         name=name, stream=stream, seed=seed, mode=run["mode"], duration=duration, dt=dt,
         period=period,

@@ -22,6 +22,7 @@ import simpy
 
 from cosim import events
 from cosim.control.estimator import KalmanEstimator, MeanEstimator
+from cosim.control.exact import ExactControlStage
 from cosim.control.joint import JointStage
 from cosim.control.p1 import ControlStage
 
@@ -69,7 +70,9 @@ class EdgeController:
         self.dt = spec.dt
         self.horizon = spec.horizon
         ctl = spec.control
-        self.stage = ControlStage(
+        # the joint P1 always solves with IPOPT
+        exact = ctl.solver == "exact" and ctl.p1 != "joint"
+        self.stage = (ExactControlStage if exact else ControlStage)(
             spec.at, spec.bt, ctl.P, ctl.R, s=ctl.S,
             p_l=None if isinstance(ctl.lyapunov, str) else ctl.lyapunov,
             horizon=spec.horizon, stability_constraint=ctl.stability_constraint,
