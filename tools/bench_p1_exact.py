@@ -9,7 +9,7 @@ timed with ``perf_counter`` around the ``solve`` call. Printed: median and p99
 per solve [ms] of each, the ratio IPOPT / exact of the medians, and the largest
 differences of the commands, J (relative) and slack.
 
-    python tools/bench_p1_exact.py [--duration 20] [--repeat 3] [--bounds U]
+    PYTHONPATH=. python tools/bench_p1_exact.py [--duration 20] [--repeat 3] [--bounds U]
 """
 
 from __future__ import annotations
