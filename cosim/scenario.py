@@ -111,9 +111,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "lyapunov": Key("matrix_or_dare", "dare", "", "Lyapunov matrix P_L of Theorem 3: "
                         "'dare' or " + _MATRIX_DOC),
         "p1": Key("choice", "two-stage", "", "how P1 is solved", choices=("two-stage", "joint")),
-        "solver": Key("choice", "ipopt", "", "solver of the two-stage control stage: IPOPT, "
-                      "or exact (numpy; the joint P1 always uses IPOPT)",
-                      choices=("ipopt", "exact")),
+        "solver": Key("choice", "exact", "", "solver of the two-stage control stage: exact "
+                      "(numpy, no IPOPT) or ipopt (the reference; the joint P1 always uses "
+                      "IPOPT)", choices=("exact", "ipopt")),
         "stability_constraint": Key("bool", True, "", "impose Theorem 3 as a penalised slack"),
         "slack_penalty": Key("float", 1.0, "J", "weight of the stability slack", check=_ge0),
         "x_floor": Key("float", 1.0, "state units", "floor of |X_hat| in the minimum-norm gain",
@@ -294,7 +294,7 @@ class Scenario:
 #: keys left out of :meth:`Scenario.canonical` when at these defaults
 _OMITTED_AT_DEFAULT: dict[str, Any] = {
     "plant.model": "agv", "plant.A": None, "plant.B": None, "plant.Ad": None, "plant.Bd": None,
-    "control.u_min": -math.inf, "control.u_max": math.inf, "control.solver": "ipopt",
+    "control.u_min": -math.inf, "control.u_max": math.inf, "control.solver": "exact",
     "network.sharing": "fdma", "network.scheduler": "fifo", "edge.cores": None}
 
 

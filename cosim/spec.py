@@ -96,7 +96,7 @@ class ControlSpec:
     u_min: np.ndarray = field(default_factory=lambda: _frozen([-INF]))
     u_max: np.ndarray = field(default_factory=lambda: _frozen([INF]))
     #: the two-stage control stage's solver: "ipopt" or "exact" (docs/model.md section 2.10)
-    solver: str = "ipopt"
+    solver: str = "exact"
 
     @property
     def bounded(self) -> bool:

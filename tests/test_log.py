@@ -91,6 +91,7 @@ def sample_messages(t: float, j: int) -> dict[str, dict[str, Any]]:
             "status": P1_STATUSES[j % len(P1_STATUSES)],
             "iterations": None if j % 5 == 4 else 12,
             "wall_solve_ms": 1.25,
+            "solver": "exact",  # a field since cosim 0.2.0
         },
         "/loop/cycle": {
             "t": t,

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from scipy import stats as st
 
+import cosim
 from cosim import scenario
 from cosim.montecarlo import stats
 from cosim.montecarlo.analysis import analyse_point, empirical_eb
@@ -427,3 +428,21 @@ def test_cosim_validate_engine_vector_refuses_closed_loop(tmp_path):
     lines = err.strip().splitlines()
     assert len(lines) == 1 and "--engine" in lines[0] and "closed-loop" in lines[0]
     assert not store.exists()
+
+
+def test_replications_of_another_cosim_version_are_run_again(tmp_path):
+    """A store written by another version is not reused: its random streams may differ."""
+    import sqlite3
+
+    store = tmp_path / "v.sqlite"
+    sc = scenario.load(TABLE1, ["run.duration=1.0"])
+    first = validate(sc, 1, workers=1, store=str(store), progress=False)
+    assert first["ran"] == 1
+    with sqlite3.connect(store) as conn:
+        conn.execute("UPDATE replication SET cosim_version = '0.0.1'")
+    again = validate(sc, 1, workers=1, store=str(store), progress=False)
+    assert again["reused"] == 0 and again["ran"] == 1
+    with sqlite3.connect(store) as conn:
+        versions = {v for (v,) in conn.execute("SELECT cosim_version FROM replication")}
+    assert versions == {cosim.__version__}
+    assert validate(sc, 1, workers=1, store=str(store), progress=False)["reused"] == 1

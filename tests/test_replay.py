@@ -295,7 +295,8 @@ def test_plot_with_p1_and_motion(capsys, lossy, tmp_path):
                     "u_sequence": [0.0] * 10, "W_u": 9e4, "W_d": 2e4, "eps_u": 1e-4,
                     "eps_d": 1e-5, "eps_c": 1.1e-4, "D_u_max": 0.03, "D_d_max": 0.12, "C_u": 1.0,
                     "C_d": 1.0, "lambda_u": 1.0, "lambda_d": 1.0, "J": 1.0, "slack": 0.0,
-                    "status": "optimal", "iterations": 5, "wall_solve_ms": 2.5})
+                    "status": "optimal", "iterations": 5, "wall_solve_ms": 2.5,
+                    "solver": "exact"})
             w.write(topic, t, msg)
     png = tmp_path / "closed.png"
     rep = replay_json(capsys, path, "--plot", str(png))

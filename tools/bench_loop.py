@@ -96,7 +96,8 @@ def main(argv: list[str] | None = None) -> None:
                       xhat, eps_c, nv, stage.x_floor, stage.slack_penalty, guess)
         opti_ms.append(1e3 * (time.perf_counter() - t0))
     ratio = np.median(opti_ms) / np.median(built_ms)
-    print(f"same {len(msgs)} NLPs: nlpsol built once median {np.median(built_ms):.2f} ms, "
+    print(f"same {len(msgs)} NLPs: {type(stage).__name__} (the loop's control stage) median "
+          f"{np.median(built_ms):.2f} ms, "
           f"casadi.Opti rebuilt every cycle median {np.median(opti_ms):.2f} ms: "
           f"{ratio:.1f}x faster (goal >= 5)")
 

@@ -39,8 +39,8 @@ def record(duration: float) -> list[tuple]:
 
     ControlStage.solve = spy
     try:
-        api.simulate(api.load_scenario("scenarios/paper-table1.toml",
-                                       [f"run.duration={duration}"]))
+        api.simulate(api.load_scenario("scenarios/paper-table1.toml",  # recorded via IPOPT
+                                       [f"run.duration={duration}", "control.solver=ipopt"]))
     finally:
         ControlStage.solve = orig
     return calls

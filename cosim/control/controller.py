@@ -72,6 +72,8 @@ class EdgeController:
         ctl = spec.control
         # the joint P1 always solves with IPOPT
         exact = ctl.solver == "exact" and ctl.p1 != "joint"
+        #: the solver named in every /control/p1 message
+        self.solver = "exact" if exact else "ipopt"
         self.stage = (ExactControlStage if exact else ControlStage)(
             spec.at, spec.bt, ctl.P, ctl.R, s=ctl.S,
             p_l=None if isinstance(ctl.lyapunov, str) else ctl.lyapunov,
@@ -235,7 +237,8 @@ class EdgeController:
         self.port.log.write("/control/p1", t, {
             "t": t, "round": rnd.j, "xhat": xhat.tolist(), "n_samples": len(rnd.samples),
             "u_sequence": seq.tolist(), **self._alloc_fields(), "J": res.J, "slack": res.slack,
-            "status": status, "iterations": res.iterations, "wall_solve_ms": res.wall_solve_ms})
+            "status": status, "iterations": res.iterations, "wall_solve_ms": res.wall_solve_ms,
+            "solver": self.solver})
 
     def _log_skipped(self, rnd: Round) -> None:
         port = self.port
@@ -246,4 +249,5 @@ class EdgeController:
         port.log.write("/control/p1", t, {
             "t": t, "round": rnd.j, "xhat": None, "n_samples": len(rnd.samples),
             "u_sequence": None, **self._alloc_fields(), "J": None, "slack": None,
-            "status": "skipped", "iterations": None, "wall_solve_ms": None})
+            "status": "skipped", "iterations": None, "wall_solve_ms": None,
+            "solver": self.solver})

@@ -188,6 +188,8 @@ CONTROL_P1 = _object(
             f"command sequence; entry k is for plant step m_j + k [{_U}] (m > 1 inputs: a "
             "list per entry); null if none"),
         **{k: _num(desc, nullable=True) for k, desc in _ALLOCATION_FIELDS.items()},
+        "solver": {"type": "string", "enum": ["exact", "ipopt"],
+                   "description": "the control stage's solver [1]"},
         "J": _num("optimal cost of P1 [1] (units of the quadratic cost)", nullable=True),
         "slack": _num("slack of the stability inequality [1] (units of F1, F2)", nullable=True),
         "status": {

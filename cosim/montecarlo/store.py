@@ -118,16 +118,19 @@ class Store:
 
     # -- replications ---------------------------------------------------------------------------
     def statuses(self, digest: str) -> dict[tuple[int, int], str]:
-        """(point, rep) -> "ok" / "failed" for every stored replication of a scenario."""
+        """(point, rep) -> "ok" / "failed" for every stored replication of a scenario, or
+        "stale" for one written by another cosim version (run again: its results are not
+        this version's, for instance after a change of the random streams)."""
         rows = self.conn.execute(
-            "SELECT point, rep, status FROM replication WHERE hash = ?", (digest,))
-        return {(p, r): s for p, r, s in rows}
+            "SELECT point, rep, status, cosim_version FROM replication WHERE hash = ?",
+            (digest,))
+        return {(p, r): (s if v == __version__ else "stale") for p, r, s, v in rows}
 
     def put_outcomes(self, digest: str, outcomes: Iterable[dict[str, Any]]) -> None:
         """Write finished replications (ok or finally failed) in one transaction.
 
         Each outcome: point, rep, seed, attempt, ok, record, arrays, error,
-        wall_seconds. An existing "ok" row is left as it is.
+        wall_seconds. An existing "ok" row of this cosim version is left as it is.
         """
         rows = []
         for o in outcomes:
@@ -144,7 +147,8 @@ class Store:
                 "status = excluded.status, attempts = replication.attempts + excluded.attempts, "
                 "record = excluded.record, arrays = excluded.arrays, error = excluded.error, "
                 "cosim_version = excluded.cosim_version, wall_seconds = excluded.wall_seconds "
-                "WHERE replication.status != 'ok'", rows)
+                "WHERE replication.status != 'ok' "
+                "OR replication.cosim_version IS NOT excluded.cosim_version", rows)
 
     def records(self, digest: str, point: int, reps: int | None = None,
                 with_arrays: bool = True) -> list[tuple[dict[str, Any], bytes | None]]:

@@ -54,6 +54,7 @@ from cosim.montecarlo.worker import FAIL_ENV, parse_fail_spec
 from cosim.progress import ProgressBar
 from cosim.scenario import Scenario
 from cosim.spec import loop_specs
+from cosim.version import __version__
 
 #: attempts per replication that raised: the first and one retry
 MAX_ATTEMPTS = 2
@@ -231,6 +232,8 @@ def _check_seeds(st: Store, digest: str, n_points: int, root: int,
     """StoreError if a stored ok replication of ``digest`` ran with another seed."""
     for i in range(n_points):
         for rec, _ in st.records(digest, i, with_arrays=False):
+            if rec.get("cosim_version") != __version__:
+                continue  # stale: it is run again
             want = seed_of(root, i, int(rec["rep"]))
             if int(rec["seed"]) != want:
                 raise StoreError(
