@@ -21,7 +21,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from cosim.errors import LogError, LogPathError, ScenarioError, UsageError
+from cosim.errors import EngineError, LogError, LogPathError, ScenarioError, UsageError
 from cosim.progress import ProgressBar
 from cosim.scenario import Scenario, from_json
 from cosim.version import __version__
@@ -141,6 +141,9 @@ def simulate_scenario(
     progress: Callable[[float], None] | None = None,
     handle_signals: bool = False,
     engine: str = "simpy",
+    live_port: int | None = None,
+    realtime: float | None = None,
+    on_live: Callable[[str], None] | None = None,
 ) -> CellResult:
     """Simulate every loop of ``sc``; with ``out``, write the MCAP log there.
 
@@ -149,12 +152,23 @@ def simulate_scenario(
     :class:`Interrupted`. ``engine``: "simpy" (the event-driven loop, any scenario,
     logs) or "vector" (open-loop scenarios only, no log, no progress and no signal
     handling: it is quick); :class:`~cosim.errors.EngineError` if it cannot run ``sc``.
+    ``live_port``: serve the topics over the Foxglove WebSocket protocol on
+    127.0.0.1 at that port (0: a free one) while the run lasts
+    (:class:`cosim.log.live.LiveLog`; ``on_live`` is called with its
+    ``ws://`` address once it listens); ``realtime``: simulated seconds per wall
+    second (:class:`cosim.engine.pacing.Pacer`; None: unpaced). Neither changes
+    the result. :class:`~cosim.errors.UsageError` naming ``--live``/``--port``
+    if the server cannot start.
     """
     from cosim import engine as engines
     from cosim.engine.cell import Cell
+    from cosim.log.live import TeeLog
     from cosim.spec import loop_specs
 
     if engine != "simpy":
+        if live_port is not None or realtime is not None:
+            raise EngineError(f"--engine {engine}: no live view and no real-time pacing "
+                              "(they need the simpy engine)")
         specs = loop_specs(sc, seed)
         for spec in specs:
             engines.check(spec, engine, log=out is not None)
@@ -166,8 +180,13 @@ def simulate_scenario(
         for s in (signal.SIGINT, signal.SIGTERM):
             old[s] = signal.signal(s, guard.handler)
     writer = None
+    live = None
     loop = None
     try:
+        if live_port is not None:
+            live = _start_live(live_port)
+            if on_live is not None:
+                on_live(live.url)
         if out is not None:
             from cosim.log import LogWriter
 
@@ -188,8 +207,9 @@ def simulate_scenario(
             finally:
                 guard.depth -= 1
             guard.check()
-        log: Any = _GuardedLog(writer, guard) if handle_signals and writer is not None else writer
-        loop = Cell(loop_specs(sc, seed), log=log, progress=progress)
+        sink: Any = writer if live is None else live if writer is None else TeeLog(writer, live)
+        log: Any = _GuardedLog(sink, guard) if handle_signals and sink is not None else sink
+        loop = Cell(loop_specs(sc, seed), log=log, progress=progress, realtime=realtime)
         result = loop.run()
         guard.closing = True  # a signal from here on cannot cut the log's summary/footer
         if writer is not None:
@@ -210,9 +230,24 @@ def simulate_scenario(
             writer.abort()
         raise
     finally:
+        if live is not None:
+            live.close()
         for s, h in old.items():
             signal.signal(s, h)
     return result
+
+
+def _start_live(port: int) -> Any:
+    """The live server on 127.0.0.1:``port``; :class:`UsageError` if it cannot start."""
+    from cosim.log.live import LiveLog, LiveUnavailable, PortInUse
+
+    try:
+        return LiveLog(port)
+    except LiveUnavailable:
+        raise UsageError("--live: needs foxglove-sdk, which is not installed "
+                         "(pip install 'cosim[live]')") from None
+    except PortInUse as exc:
+        raise UsageError(f"--port {port}: {exc}") from None
 
 
 # --- verification by re-run ---------------------------------------------------------------

@@ -46,6 +46,14 @@ def add_run_parser(sub: Any) -> argparse.ArgumentParser:
     r.add_argument("--engine", choices=ENGINES, default="simpy",
                    help="simulation engine: simpy (events, MCAP log) or vector (numpy, "
                         "open-loop only, no log; default: simpy)")
+    r.add_argument("--live", action="store_true",
+                   help="serve the run's topics over the Foxglove WebSocket protocol on "
+                        "127.0.0.1 while it runs (needs the 'live' extra: foxglove-sdk)")
+    r.add_argument("--port", type=int, default=None, metavar="PORT",
+                   help="port of --live (default: 8765; 0: a free one)")
+    r.add_argument("--realtime", type=float, default=None, metavar="FACTOR",
+                   help="pace simulated time to wall time: FACTOR simulated s per wall s "
+                        "(1: real time, 0.5: half speed); results are unchanged")
     r.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     r.set_defaults(func=cmd_run)
     return r
@@ -67,6 +75,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     seed = int(sc["run"]["seed"] if args.seed is None else args.seed)
     if args.seed is not None and args.seed < 0:
         raise UsageError("--seed: must be >= 0")
+    if args.realtime is not None and not (math.isfinite(args.realtime) and args.realtime > 0):
+        raise UsageError(f"--realtime: FACTOR must be finite and > 0, got {args.realtime:g}")
+    if args.port is not None and not args.live:
+        raise UsageError("--port: only with --live")
+    port = (8765 if args.port is None else args.port) if args.live else None
+    if port is not None and not 0 <= port <= 65535:
+        raise UsageError(f"--port: must be 0..65535, got {port}")
     if args.engine == "vector" and args.out is None:  # it writes no log: none by default
         args.no_log = True
     out = None if args.no_log else (args.out or str(default_log_path(sc, seed)))
@@ -75,7 +90,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     progress = Progress(float(sc["run"]["duration"]))
     try:
         summary = run_scenario(sc, seed=seed, out=out, progress=progress, handle_signals=True,
-                               engine=args.engine)
+                               engine=args.engine, live_port=port, realtime=args.realtime,
+                               on_live=_announce_live)
     except (LogPathError, EngineError) as exc:
         raise UsageError(str(exc)) from None
     except Interrupted as exc:
@@ -101,6 +117,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     elif out is not None:
         print(f"cosim: log written to {out}", file=sys.stderr)
     return 0
+
+
+def _announce_live(url: str) -> None:
+    """One stderr line with the live server's address (stdout stays the summary)."""
+    print(f"cosim: live view at {url} (Foxglove: Open connection > Foxglove WebSocket)",
+          file=sys.stderr, flush=True)
 
 
 def _print_run(s: dict[str, Any], lti: bool = False, header: bool = True) -> None:

@@ -11,7 +11,8 @@ loop's topics under ``/loop/<name>`` (a shared link's packets under
 ``simpy.Resource`` of K cores for every loop's controller (not set: each
 controller its own solver, as without it).
 A scenario without ``[[loops]]`` is a cell of one loop, run exactly as that
-loop alone. Times in s.
+loop alone. ``realtime``: a :class:`~cosim.engine.pacing.Pacer` paces the
+run to wall time (it only sleeps). Times in s.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import simpy
 
 from cosim.engine.links import shared_links
 from cosim.engine.loop import Loop
+from cosim.engine.pacing import Pacer
 from cosim.engine.result import CellResult
 from cosim.spec import LoopSpec
 
@@ -33,13 +35,16 @@ class Cell:
     """The loops of ``specs`` in one environment, ready to :meth:`run`.
 
     ``log``: a :class:`cosim.log.LogWriter` or None; ``progress``: called with
-    the simulated time [s] now and then (by the first loop).
+    the simulated time [s] now and then (by the first loop); ``realtime``:
+    simulated seconds per wall second (None: as fast as it goes).
     """
 
     def __init__(self, specs: Sequence[LoopSpec], *, log: Any = None,
-                 progress: Callable[[float], None] | None = None) -> None:
+                 progress: Callable[[float], None] | None = None,
+                 realtime: float | None = None) -> None:
         if not specs:
             raise ValueError("a cell needs at least one loop")
+        self.realtime = realtime
         self.env = simpy.Environment()
         first = specs[0]
         #: the edge server's cores shared by the controllers (None: unlimited)
@@ -56,8 +61,11 @@ class Cell:
     def run(self) -> CellResult:
         """Simulate every loop to the end of the run and return their results."""
         clocks = [lp.start() for lp in self.loops]
+        pacer = None if self.realtime is None else Pacer(self.env, self.realtime)
         w0 = time.perf_counter()
         self.env.run(until=clocks[0] if len(clocks) == 1 else self.env.all_of(clocks))
+        if pacer is not None:  # the last instant, too, no earlier than its wall time
+            pacer.wait_until(self.env.now)
         wall = time.perf_counter() - w0
         return CellResult([lp.finish(wall) for lp in self.loops])
 
