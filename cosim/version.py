@@ -1,3 +1,3 @@
 """The version of cosim (a leaf module: logs and stores record it)."""
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"

@@ -540,19 +540,25 @@ def test_frame_bits_by_index(fading, model):
 
 
 def test_stream_contract_regenerates_frames():
+    # The contract changed in 0.2.0 (random access: one Philox counter per frame, uniforms
+    # turned into gains by inversion), so this test now rebuilds frames by the new contract
+    # (cosim/network/counter.py, docs/model.md 3.4) from numpy's own Philox, frame by frame.
     ss_f, ss_e = np.random.SeedSequence(5), np.random.SeedSequence(6)
-    svc = FrameService(20.0, 200, 1e-3, fading="rayleigh", fading_seed=ss_f, error_seed=ss_e,
-                       block_size=128)
-    b = 3
+    svc = FrameService(20.0, 200, 1e-3, fading="rayleigh", fading_seed=ss_f, error_seed=ss_e)
     key_f = ss_f.generate_state(2, np.uint64)
     key_e = ss_e.generate_state(2, np.uint64)
-    g = np.random.Generator(np.random.Philox(key=key_f, counter=b << 128)).standard_exponential(
-        128)
-    u = np.random.Generator(np.random.Philox(key=key_e, counter=b << 128)).random(128)
+    frames = [0, 1, 2, 383, 384, 511, 4095, 4096, 10**6, 2**40 + 3]
+
+    def uniform(key, k):  # numpy increments the counter before drawing: counter k - 1
+        return np.random.Generator(np.random.Philox(key=key, counter=(k - 1) % 2**256)).random()
+
+    g = np.array([-np.log1p(-uniform(key_f, k)) for k in frames])
+    u = np.array([uniform(key_e, k) for k in frames])
     from cosim.theory.fbl import fbl_rate
 
     expect = np.where(u >= 1e-3, 200 * fbl_rate(20.0 * g, 200, 1e-3), 0.0)
-    assert np.array_equal(svc.bits(3 * 128, 4 * 128), expect)
+    assert np.array_equal(svc.bits_at(np.array(frames)), expect)
+    assert np.array_equal(np.array([svc.bits(k, k + 1)[0] for k in frames]), expect)
 
 
 def test_finish_frame_matches_searchsorted():

@@ -1,67 +1,71 @@
-"""Benchmark (not a test): packets per wall-clock second of a FrameLink vs a textbook SimPy M/M/1.
+"""Benchmark (not a test): the full open-loop ``cosim run`` path against a textbook SimPy M/M/1.
 
-Runs, in one process,
+Runs, in one process, for each load in ``--loads`` (default light 0.2 and
+heavy 0.85) and each frame duration T_f = 2 ms and 0.13 ms:
 
-1. a heavily loaded open-loop fading link (Poisson arrivals of 1000-bit
-   packets at ``--load`` of the mean service rate; rayleigh, fbl, snr = 20,
-   n = 200, e = 1e-3) at T_f = 2 ms (W = 100 kHz) and T_f = 0.13 ms
-   (W = 200 / 0.13 ms, about 1.54 MHz; the arrival rate scales with W);
+1. the open-loop Table I scenario through :func:`cosim.runner.run_scenario`
+   (what ``cosim run --json`` does, no log): one Poisson sensor (``k_s = 1``,
+   ``sensing.arrivals = "poisson"``, 1000-bit packets) on an uplink of fixed
+   bandwidth ``W = n / T_f`` (n = 200, rayleigh, fbl, snr = 20, e = 1e-3),
+   the downlink at the same T_f carrying the 200-bit command packets; the
+   plant steps at T_d = T_s. The arrival rate is the same at both frame
+   durations: ``load`` of the uplink's mean service rate at T_f = 2 ms
+   (W = 100 kHz); at T_f = 0.13 ms (W = 1.54 MHz) the same packets meet
+   about 15 times as many frames, nearly all idle;
 2. a textbook SimPy M/M/1 (``simpy.Resource``, a source process and one
    process per customer) at the same load,
 
-and prints packets/s (best of ``--repeat``) and the ratios. Goal: link / M/M/1
->= 1 at both frame lengths, and short frames >= 0.8 of long frames.
+and prints packets per wall-clock second (both links' packets over the run's
+wall time, best of ``--repeat``), the ratio to the M/M/1's customers per
+second, the cost per packet [us] and, per load, the ratio "T_f 0.13 ms ÷
+T_f 2 ms" of packets per second (cost per packet at T_f = 2 ms over cost per
+packet at T_f = 0.13 ms: 1 when idle frames cost nothing). Each case simulates about ``--packets``
+uplink packets.
 
-    PYTHONPATH=. python tools/bench_link.py --packets 200000 --repeat 3
+    PYTHONPATH=. python tools/bench_link.py --packets 20000 --repeat 5
 """
 
 from __future__ import annotations
 
 import argparse
-import math
 import time
 
 import numpy as np
 import simpy
 
-from cosim.network.link import FrameLink
-from cosim.network.packet import Packet
+from cosim import scenario
 from cosim.network.service import FrameService
+from cosim.runner import run_scenario
 
 N, SNR, ERR, BITS = 200, 20.0, 1e-3, 1000
+FRAMES = (("T_f=2ms", 2e-3), ("T_f=0.13ms", 0.13e-3))
+T_REF = 2e-3  # s: the frame duration at which `load` is the uplink's load
 
 
-def run_link(packets: int, bandwidth: float, load: float, seed: int, deadline: float) -> float:
-    """Wall seconds of env.run() for ``packets`` Poisson arrivals into one FrameLink."""
-    ss = np.random.SeedSequence(seed)
-    s_fade, s_err, s_arr = ss.spawn(3)
-    svc = FrameService(SNR, N, ERR, fading="rayleigh", rate_model="fbl", fading_seed=s_fade,
-                       error_seed=s_err)
-    lam = load * svc.mean_bits() * bandwidth / N / BITS  # packets/s
-    gaps = np.random.default_rng(s_arr).exponential(1.0 / lam, packets).tolist()
-    env = simpy.Environment()
-    acc = [0, 0.0]
+def build(load: float, tf: float, packets: int, seed: int) -> scenario.Scenario:
+    """Open-loop Table I, one Poisson sensor, uplink and downlink at W = n / tf [Hz].
 
-    def on_depart(p: Packet, t: float, dropped: bool) -> None:
-        acc[0] += 1
-        acc[1] += t - p.t_enqueue
+    ``load`` is the uplink's load at T_f = 2 ms; about ``packets`` uplink packets.
+    """
+    svc = FrameService(SNR, N, ERR, fading="rayleigh", rate_model="fbl", fading_seed=1,
+                       error_seed=2)
+    w = N / tf
+    lam = load * svc.mean_bits() / T_REF / BITS  # packets/s: `load` at T_f = 2 ms
+    period = 1.0 / lam
+    sets = ['run.mode="open-loop"', f"run.duration={packets * period}", f"run.seed={seed}",
+            "sensing.ks=1", 'sensing.arrivals="poisson"', f"sensing.period={period}",
+            f"plant.dt={period}", f"network.blocklength={N}",
+            f"network.uplink.snr={SNR}", f"network.uplink.decoding_error={ERR}",
+            f"network.uplink.bandwidth={w}", f"network.downlink.bandwidth={w}"]
+    return scenario.load("scenarios/paper-table1.toml", sets)
 
-    link = FrameLink(env, "u", frames=svc, bandwidth=bandwidth, deadline=deadline,
-                     on_depart=on_depart)
 
-    def source():
-        put = link.put
-        timeout = env.timeout
-        for g in gaps:
-            yield timeout(g)
-            put(Packet(BITS))
-
-    env.process(source())
+def run_cosim(sc: scenario.Scenario) -> tuple[float, int]:
+    """Wall seconds of one ``cosim run`` (no log) and the packets of both links."""
     t0 = time.perf_counter()
-    env.run()
+    summary = run_scenario(sc)
     wall = time.perf_counter() - t0
-    assert acc[0] == packets, (acc[0], packets)
-    return wall
+    return wall, int(summary["packets"]["uplink"] + summary["packets"]["downlink"])
 
 
 def run_mm1(packets: int, load: float, seed: int) -> float:
@@ -96,32 +100,36 @@ def run_mm1(packets: int, load: float, seed: int) -> float:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--packets", type=int, default=200_000, help="packets per run")
-    ap.add_argument("--repeat", type=int, default=3, help="runs per case (best is reported)")
-    ap.add_argument("--load", type=float, default=0.85, help="arrival rate / mean service rate")
-    ap.add_argument("--deadline-frames", type=float, default=math.inf,
-                    help="relative deadline in frames (default: none)")
+    ap.add_argument("--packets", type=int, default=20_000, help="uplink packets per run")
+    ap.add_argument("--repeat", type=int, default=5, help="runs per case (best is reported)")
+    ap.add_argument("--loads", type=float, nargs="+", default=[0.2, 0.85],
+                    help="uplink arrival rate / mean service rate")
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args(argv)
 
-    cases = [("link T_f=2ms (W=100kHz)", N / 2e-3), ("link T_f=0.13ms (W=1.54MHz)", N / 0.13e-3)]
-    best: dict[str, float] = {}
-    for label, w in cases:
-        d = args.deadline_frames * N / w
-        walls = [run_link(args.packets, w, args.load, args.seed + r, d) for r in range(args.repeat)]
-        best[label] = min(walls)
-    walls = [run_mm1(args.packets, args.load, args.seed + r) for r in range(args.repeat)]
-    best["SimPy M/M/1 (Resource)"] = min(walls)
-
-    rate = {k: args.packets / v for k, v in best.items()}
-    mm1 = rate["SimPy M/M/1 (Resource)"]
-    print(f"packets={args.packets} repeat={args.repeat} load={args.load} "
-          f"deadline_frames={args.deadline_frames}")
-    print(f"{'case':32s} {'wall s':>8s} {'packets/s':>12s} {'vs M/M/1':>9s}")
-    for k, v in best.items():
-        print(f"{k:32s} {v:8.3f} {rate[k]:12.0f} {rate[k] / mm1:9.2f}")
-    long_, short = (rate[c[0]] for c in cases)
-    print(f"short/long frame ratio: {short / long_:.2f}")
+    print(f"packets={args.packets} repeat={args.repeat} (best of) n={N} snr={SNR} e={ERR}")
+    print(f"{'case':30s} {'wall s':>8s} {'packets':>8s} {'packets/s':>11s} {'us/pkt':>8s} "
+          f"{'vs M/M/1':>9s}")
+    for load in args.loads:
+        mm1 = min(run_mm1(args.packets, load, args.seed + r) for r in range(args.repeat))
+        mm1_rate = args.packets / mm1
+        cost: dict[str, float] = {}
+        rows = []
+        for label, tf in FRAMES:
+            sc = build(load, tf, args.packets, args.seed)
+            runs = [run_cosim(sc) for _ in range(args.repeat)]
+            wall, pk = min(runs)
+            cost[label] = wall / pk
+            rows.append((f"cosim run {label}", wall, pk))
+        rows.append(("SimPy M/M/1", mm1, args.packets))
+        print(f"-- load {load:g} (uplink load at T_f=2ms; M/M/1 at the same load)")
+        for name, wall, pk in rows:
+            rate = pk / wall
+            print(f"{name:30s} {wall:8.3f} {pk:8d} {rate:11.0f} {1e6 * wall / pk:8.2f} "
+                  f"{rate / mm1_rate:9.2f}")
+        long_, short = (cost[c[0]] for c in FRAMES)
+        print(f"load={load:g}: packets/s T_f=0.13ms / T_f=2ms = {long_ / short:.3f} "
+              f"(cost per packet at 2 ms over that at 0.13 ms; 1 = idle frames cost nothing)")
 
 
 if __name__ == "__main__":

@@ -187,8 +187,8 @@ class Replay:
             if math.isnan(self.x0_pos):
                 self.x0_pos = pos
         if abs(pos) < SETTLING_FRACTION * abs(self.x0_pos):
-            if self.settled_since is None:
-                self.settled_since = t
+            if self.settled_since is None:  # the step time as the run computed it (m T_d)
+                self.settled_since = float(msg.get("t", t))
         else:
             self.settled_since = None
         if self.series:

@@ -1,41 +1,61 @@
-"""Counter-based random streams: values indexed by a counter, drawn in Philox blocks.
+"""Counter-based random streams: value k is a pure function of (stream key, k), random access.
 
 Units: none of their own; a stream holds float64 values indexed by a
 non-negative integer counter (a frame index for the links' gains and
 decoding errors, a packet ``seq`` for exponential service times).
 
 Stream definition (the contract a second engine follows to regenerate the very
-same frames). A stream is a :class:`numpy.random.SeedSequence` ``s`` and a
-block size ``B`` (default :data:`DEFAULT_BLOCK`). Its Philox key is
-``s.generate_state(2, numpy.uint64)``. Block ``b`` holds the values of
-indices ``[b*B, (b+1)*B)`` and is drawn, in one call, by::
+same values; docs/model.md section 3.4). A stream is a
+:class:`numpy.random.SeedSequence` ``s`` and a transform. Its Philox key is
+``key = s.generate_state(2, numpy.uint64)``. Index ``k`` owns one Philox4x64-10
+counter, ``(k, 0, 0, 0)``; its 64-bit word ``w_k`` is word 0 of
+Philox4x64-10(counter ``(k, 0, 0, 0)``, ``key``), i.e. the first
+``random_raw()`` of ``numpy.random.Philox(key=key, counter=k - 1)`` (numpy
+increments the counter before each block; ``counter = 2**256 - 1`` for
+``k = 0``). Its uniform is ``u_k = (w_k >> 11) * 2**-53`` in [0, 1) (numpy's
+``random()`` on that generator), and its value is ``transform(u_k)``:
+fading ``"rayleigh"``: ``g = -log1p(-u)`` (Exp(1) by inversion);
+``"nakagami"``: ``g = gammaincinv(m, u) / m`` (Gamma(m, 1/m) by inversion,
+``scipy.special``); ``"awgn"``: no stream (g = 1); decoding errors: ``u``
+itself (frame lost iff ``u < e``); exponential service times
+(:class:`cosim.network.server.ServerLink`): ``-log1p(-u)`` indexed by packet
+``seq``. How frame bits follow from these draws is :mod:`cosim.network.service`.
 
-    rng = numpy.random.Generator(numpy.random.Philox(key=key, counter=b << 128))
-    values = draw(rng, B)
-
-The block index sits in the upper 128 bits of Philox's 256-bit counter, which
-it increments from the low word as it draws, so blocks never overlap. The
-draws are: fading ``"rayleigh"``: ``rng.standard_exponential(B)`` (g ~
-Exp(1)); ``"nakagami"``: ``rng.gamma(m, 1/m, B)``; ``"awgn"``: none (g = 1);
-decoding errors: ``rng.random(B)`` (u ~ U[0, 1)); exponential service times
-(:class:`cosim.network.server.ServerLink`): ``rng.standard_exponential(B)``
-indexed by packet ``seq``. How frame bits follow from these draws is
-:mod:`cosim.network.service`; see docs/model.md section 3.
+Two evaluators give the same 64-bit words (tests check both against numpy's
+Philox): numpy's own Philox for contiguous index ranges (C speed, a few
+microseconds to position it), and :func:`philox_word0`, Philox4x64-10 written
+vectorised in numpy uint64 arithmetic, for arbitrary index sets. Nothing is
+drawn for indices never asked for.
 """
 
 from __future__ import annotations
 
+import ctypes
 from collections.abc import Callable
 
 import numpy as np
 
-__all__ = ["DEFAULT_BLOCK", "BlockRuns", "CounterStream", "Draw", "as_seed_sequence", "gather"]
+__all__ = ["DEFAULT_BLOCK", "CounterStream", "Transform", "as_seed_sequence", "philox_word0",
+           "uniforms_of", "exponential", "identity"]
 
 DEFAULT_BLOCK = 4096
-"""Frames (or packets) per counter block."""
+"""Kept for signatures: the streams have no blocks any more (the argument is ignored)."""
 
-Draw = Callable[[np.random.Generator, int], np.ndarray]
-"""``draw(rng, size)``: ``size`` float64 values from ``rng`` (one block)."""
+Transform = Callable[[np.ndarray], np.ndarray]
+"""``transform(u)``: float64 values of uniforms ``u`` in [0, 1) (elementwise, may work in place)."""
+
+_M0, _M1 = 0xD2E7470EE14C6C93, 0xCA5A826395121157  # Philox4x64 multipliers
+_W0, _W1 = 0x9E3779B97F4A7C15, 0xBB67AE8584CAA73B  # Weyl key increments
+_ROUNDS = 10
+_MASK64 = (1 << 64) - 1
+_LO32 = np.uint64(0xFFFFFFFF)
+_S32 = np.uint64(32)
+_S11 = np.uint64(11)
+_TO_UNIT = 1.0 / 9007199254740992.0  # 2**-53
+_CHUNK = 8192  # indices per vectorised pass (keeps the temporaries in cache)
+READ_AHEAD = 256
+"""Indices drawn at once by :meth:`CounterStream.value`."""
+_RUN_COST, _CALL_COST = 28, 1700  # in units of ~86 ns: see CounterStream.words_at
 
 
 def as_seed_sequence(
@@ -51,125 +71,231 @@ def as_seed_sequence(
     raise ValueError(f"{what} must be a numpy SeedSequence or an int, got {seed!r}")
 
 
-class CounterStream:
-    """Values indexed by a counter k = 0, 1, ..., drawn in Philox blocks keyed by block index.
+def identity(u: np.ndarray) -> np.ndarray:
+    """The uniforms themselves (decoding-error draws)."""
+    return u
 
-    ``draw(rng, size)`` returns ``size`` float64 values; see the module
-    docstring for the exact block construction. Any set of indices can be
-    read (:meth:`at`, :meth:`values`, :meth:`value`); a value depends only on
-    its index, never on the order or grouping of the reads.
+
+def exponential(u: np.ndarray) -> np.ndarray:
+    """Exp(1) by inversion: ``-log1p(-u)`` (in place)."""
+    np.negative(u, out=u)
+    np.log1p(u, out=u)
+    np.negative(u, out=u)
+    return u
+
+
+def _mulhilo(x: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """High and low 64-bit words of ``x * m`` (x uint64 array, m a 64-bit constant)."""
+    ml, mh = np.uint64(m & 0xFFFFFFFF), np.uint64(m >> 32)
+    xl = x & _LO32
+    xh = x >> _S32
+    t = xl * ml
+    u = xh * ml
+    u += t >> _S32
+    w = xl * mh
+    w += u & _LO32
+    hi = xh * mh
+    hi += u >> _S32
+    hi += w >> _S32
+    return hi, x * np.uint64(m)
+
+
+def philox_word0(idx: np.ndarray, key: np.ndarray) -> np.ndarray:
+    """Word 0 of Philox4x64-10 at counters ``(k, 0, 0, 0)`` for each k in ``idx`` (uint64 array).
+
+    ``key``: two uint64 words. Vectorised in numpy (64-bit products split in
+    32-bit halves); equal to numpy's Philox (see the module docstring).
+    """
+    ks = np.asarray(idx, dtype=np.uint64).ravel()
+    out = np.empty(ks.size, dtype=np.uint64)
+    k0, k1 = int(key[0]), int(key[1])
+    keys = [(np.uint64((k0 + r * _W0) & _MASK64), np.uint64((k1 + r * _W1) & _MASK64))
+            for r in range(_ROUNDS)]
+    for s in range(0, ks.size, _CHUNK):
+        c0 = ks[s:s + _CHUNK]
+        # Round 1 with c1 = c2 = c3 = 0: only c0 * M0 is non-zero.
+        hi0, lo0 = _mulhilo(c0, _M0)
+        c0 = np.full(c0.size, keys[0][0], dtype=np.uint64)
+        c1 = np.zeros(c0.size, dtype=np.uint64)
+        c2 = hi0 ^ keys[0][1]
+        c3 = lo0
+        for r in range(1, _ROUNDS - 1):
+            kr0, kr1 = keys[r]
+            hi0, lo0 = _mulhilo(c0, _M0)
+            hi1, lo1 = _mulhilo(c2, _M1)
+            hi1 ^= c1
+            hi1 ^= kr0
+            hi0 ^= c3
+            hi0 ^= kr1
+            c0, c1, c2, c3 = hi1, lo1, hi0, lo0
+        hi1, _ = _mulhilo(c2, _M1)  # the last round: word 0 only
+        hi1 ^= c1
+        hi1 ^= keys[_ROUNDS - 1][0]
+        out[s:s + c0.size] = hi1
+    return out
+
+
+def uniforms_of(words: np.ndarray) -> np.ndarray:
+    """Uniforms in [0, 1) of 64-bit words: ``(w >> 11) * 2**-53`` (float64)."""
+    u = (words >> _S11).astype(np.float64)
+    u *= _TO_UNIT
+    return u
+
+
+def _counter_view(bitgen: np.random.Philox, key: np.ndarray) -> np.ndarray | None:
+    """The 4-word counter of numpy's Philox ``bitgen`` as a writable uint64 view, or None.
+
+    numpy's Philox state (``bitgen.ctypes.state_address``) starts with a
+    pointer to its counter. Writing the counter there repositions the
+    generator in about 0.1 us instead of the 2 us of the ``state`` setter
+    (which a window of a few frames would pay per draw). The view is used
+    only if it checks out here: the counter read through it must follow
+    draws, and a draw after writing it must equal numpy's draw from the
+    same counter set through the official ``state`` setter.
+    """
+    try:
+        addr = ctypes.c_void_p.from_address(bitgen.ctypes.state_address).value
+        if not addr:
+            return None
+        view = np.ctypeslib.as_array((ctypes.c_uint64 * 4).from_address(addr))
+        view.flags.writeable = True
+        probe = np.random.Philox(key=key, counter=12345)
+        ref = probe.random_raw(8)
+        bitgen.random_raw(4)
+        before = view.copy()
+        bitgen.random_raw(4)
+        if int(view[0]) != int(before[0]) + 1:
+            return None
+        view[:] = (12345, 0, 0, 0)
+        if not np.array_equal(bitgen.random_raw(8), ref):
+            return None
+        view[:] = (0, 0, 0, 0)
+        return view
+    except (AttributeError, TypeError, ValueError, OSError):  # pragma: no cover
+        return None
+
+
+class CounterStream:
+    """Values indexed by a counter k = 0, 1, ...: ``transform(u_k)``, ``u_k`` from Philox at k.
+
+    See the module docstring for the exact construction. Any set of indices
+    can be read (:meth:`at`, :meth:`values`, :meth:`value`); a value depends
+    only on its index, never on the order or grouping of the reads, and only
+    the indices read are drawn.
     """
 
-    __slots__ = ("_key", "_draw", "block_size", "_cache", "_cache_max", "_bitgen", "_gen")
+    __slots__ = ("_key", "_transform", "_bitgen", "_gen", "_state", "_next", "_ctr", "_v0",
+                 "_vals")
 
-    def __init__(
-        self,
-        seed: np.random.SeedSequence | int,
-        draw: Draw,
-        block_size: int = DEFAULT_BLOCK,
-        cache_blocks: int = 8,
-    ) -> None:
+    def __init__(self, seed: np.random.SeedSequence | int, transform: Transform = identity,
+                 block_size: int = DEFAULT_BLOCK) -> None:
         if int(block_size) != block_size or block_size < 1:
             raise ValueError("block_size must be a positive integer")
         self._key = as_seed_sequence(seed, "seed").generate_state(2, np.uint64)
         self._key.setflags(write=False)
-        self._draw = draw
-        self.block_size = int(block_size)
-        self._cache: dict[int, np.ndarray] = {}
-        self._cache_max = max(1, int(cache_blocks))
-        # One Philox repositioned per block (cheaper than building one); same draws as generator(b).
+        self._transform = transform
         self._bitgen = np.random.Philox(key=self._key)
         self._gen = np.random.Generator(self._bitgen)
+        self._next = -1  # the index whose word the bitgen draws next (-1: unknown)
+        self._state = {"bit_generator": "Philox",
+                       "state": {"counter": np.zeros(4, dtype=np.uint64), "key": self._key},
+                       "buffer": np.zeros(4, dtype=np.uint64), "buffer_pos": 4,
+                       "has_uint32": 0, "uinteger": 0}
+        self._ctr = _counter_view(self._bitgen, self._key)
+        self._v0 = 0
+        self._vals: list[float] = []  # :meth:`value`'s read-ahead: values of _v0, _v0 + 1, ...
 
     @property
     def key(self) -> np.ndarray:
         """The Philox key (two uint64 words, read-only) derived from the seed."""
         return self._key
 
-    def generator(self, b: int) -> np.random.Generator:
-        """The generator of block ``b`` (fresh, positioned at the block's first draw)."""
-        return np.random.Generator(np.random.Philox(key=self._key, counter=int(b) << 128))
+    def _seek(self, k0: int, n: int) -> None:
+        """Position numpy's Philox so that its next block is index ``k0``'s (``n`` to be drawn)."""
+        step = k0 - self._next
+        if step and self._ctr is not None:  # write the counter in place (buffer_pos stays 4)
+            c = self._ctr
+            if 0 < k0 <= _MASK64:
+                c[0] = k0 - 1
+                if self._next <= 0 or self._next > _MASK64:
+                    c[1:] = 0
+            else:
+                c[:] = _MASK64 if k0 == 0 else ((k0 - 1) & _MASK64, (k0 - 1) >> 64, 0, 0)
+        elif step < 0 or self._next < 0:  # set the state: counter k0 - 1 (numpy pre-increments)
+            c = self._state["state"]["counter"]
+            if k0 == 0:
+                c[:] = _MASK64
+            else:
+                c[0] = (k0 - 1) & _MASK64
+                c[1] = (k0 - 1) >> 64
+                c[2:] = 0
+            self._bitgen.state = self._state
+        elif step:
+            self._bitgen.advance(step)  # relative; it also empties the buffer
+        self._next = k0 + n
 
-    def block(self, b: int) -> np.ndarray:
-        """Values of indices ``[b*B, (b+1)*B)`` (read-only array, cached)."""
-        vals = self._cache.get(b)
-        if vals is None:
-            b = int(b)
-            if b < 0:
-                raise ValueError("block index must be >= 0")
-            # The state of Philox(key, counter=b << 128) before its first draw.
-            self._bitgen.state = {
-                "bit_generator": "Philox",
-                "state": {"counter": np.array([0, 0, b & 0xFFFFFFFFFFFFFFFF, b >> 64],
-                                              dtype=np.uint64), "key": self._key},
-                "buffer": np.zeros(4, dtype=np.uint64), "buffer_pos": 4,
-                "has_uint32": 0, "uinteger": 0}
-            vals = np.asarray(self._draw(self._gen, self.block_size), dtype=float)
-            vals.setflags(write=False)
-            if len(self._cache) >= self._cache_max:
-                self._cache.pop(next(iter(self._cache)))
-            self._cache[b] = vals
-        return vals
+    def _range_words(self, k0: int, n: int) -> np.ndarray:
+        """Words of indices ``[k0, k0 + n)`` from numpy's Philox."""
+        self._seek(k0, n)
+        return self._bitgen.random_raw(4 * n)[::4]
+
+    def uniforms(self, k0: int, k1: int) -> np.ndarray:
+        """Uniforms ``u_k`` of indices ``[k0, k1)`` (numpy's ``random()`` on the same words)."""
+        k0, k1 = int(k0), int(k1)
+        if k0 < 0 or k1 < k0 or k1 >= 1 << 64:
+            raise ValueError(f"need 0 <= k0 <= k1 < 2**64, got [{k0}, {k1})")
+        if k1 == k0:
+            return np.empty(0)
+        self._seek(k0, k1 - k0)
+        return self._gen.random(4 * (k1 - k0))[::4]
+
+    def words(self, k0: int, k1: int) -> np.ndarray:
+        """64-bit words of indices ``[k0, k1)`` (uint64 array)."""
+        k0, k1 = int(k0), int(k1)
+        if k0 < 0 or k1 < k0:
+            raise ValueError(f"need 0 <= k0 <= k1, got [{k0}, {k1})")
+        if k1 >= 1 << 64:
+            raise ValueError("indices must be below 2**64")
+        return self._range_words(k0, k1 - k0) if k1 > k0 else np.empty(0, dtype=np.uint64)
+
+    def words_at(self, indices: np.ndarray) -> np.ndarray:
+        """64-bit words of the given indices (any order, repeats allowed)."""
+        idx = np.asarray(indices, dtype=np.int64).ravel()
+        if idx.size == 0:
+            return np.empty(0, dtype=np.uint64)
+        if int(idx.min()) < 0:
+            raise ValueError("indices must be >= 0")
+        brk = np.flatnonzero(idx[1:] != idx[:-1] + 1) + 1
+        # Cost model (measured): numpy's Philox ~2.4 us per run + 14 ns per index; the
+        # vectorised Philox ~150 us per call + 100 ns per index.
+        if _RUN_COST * (brk.size + 1) < idx.size + _CALL_COST:  # few runs: numpy's Philox
+            starts = [0, *brk.tolist()]
+            ends = [*brk.tolist(), idx.size]
+            out = np.empty(idx.size, dtype=np.uint64)
+            for s, e in zip(starts, ends, strict=True):
+                out[s:e] = self._range_words(int(idx[s]), e - s)
+            return out
+        return philox_word0(idx, self._key)
 
     def values(self, k0: int, k1: int) -> np.ndarray:
         """Values of indices ``[k0, k1)`` as a new float64 array."""
-        return gather(self.block, self.block_size, k0, k1)
+        return self._transform(np.ascontiguousarray(self.uniforms(k0, k1)))
 
     def value(self, k: int) -> float:
-        """Value of index ``k`` as a Python float."""
-        b, j = divmod(k, self.block_size)
-        return float(self.block(b)[j])
+        """Value of index ``k`` as a Python float.
+
+        Reads ahead: indices ``k .. k + READ_AHEAD - 1`` are drawn together and
+        kept, for callers that read consecutive indices one by one (packet seqs).
+        """
+        j = k - self._v0
+        if not 0 <= j < len(self._vals):
+            self._v0, j = int(k), 0
+            self._vals = self.values(k, k + READ_AHEAD).tolist()
+        return self._vals[j]
 
     def at(self, indices: np.ndarray) -> np.ndarray:
         """Values of the given indices (any order, repeats allowed) as a new float64 array.
 
-        Identical to reading them one by one with :meth:`value`; cheapest when
-        ``indices`` is non-decreasing (one slice per block touched).
+        Identical to reading them one by one with :meth:`value`.
         """
-        idx = np.asarray(indices, dtype=np.int64).ravel()
-        if idx.size == 0:
-            return np.empty(0)
-        if int(idx.min()) < 0:
-            raise ValueError("indices must be >= 0")
-        if idx.size > 1 and bool((idx[1:] < idx[:-1]).any()):
-            order = np.argsort(idx, kind="stable")
-            out = np.empty(idx.size)
-            out[order] = self._at_sorted(idx[order], BlockRuns(idx[order], self.block_size))
-            return out
-        return self._at_sorted(idx, BlockRuns(idx, self.block_size))
-
-    def _at_sorted(self, idx: np.ndarray, runs: BlockRuns) -> np.ndarray:
-        """Values at non-decreasing ``idx`` split into per-block ``runs``."""
-        out = np.empty(idx.size)
-        size = self.block_size
-        for b, s, e in zip(runs.blocks, runs.starts, runs.ends, strict=True):
-            out[s:e] = self.block(b)[idx[s:e] - b * size]
-        return out
-
-
-class BlockRuns:
-    """Runs of non-decreasing indices that fall in one block: ``idx[starts[i]:ends[i]]``."""
-
-    __slots__ = ("blocks", "starts", "ends")
-
-    def __init__(self, idx: np.ndarray, size: int) -> None:
-        blk = idx // size
-        cut = np.flatnonzero(blk[1:] != blk[:-1]) + 1
-        self.starts = [0, *cut.tolist()]
-        self.ends = [*cut.tolist(), int(idx.size)]
-        self.blocks = blk[self.starts].tolist()
-
-
-def gather(block: Callable[[int], np.ndarray], size: int, k0: int, k1: int) -> np.ndarray:
-    """Concatenate ``block(b)`` slices covering indices ``[k0, k1)``."""
-    k0, k1 = int(k0), int(k1)
-    if k0 < 0 or k1 < k0:
-        raise ValueError(f"need 0 <= k0 <= k1, got [{k0}, {k1})")
-    out = np.empty(k1 - k0)
-    pos = k0
-    while pos < k1:
-        b, j = divmod(pos, size)
-        take = min(size - j, k1 - pos)
-        out[pos - k0 : pos - k0 + take] = block(b)[j : j + take]
-        pos += take
-    return out
+        return self._transform(uniforms_of(self.words_at(indices)))

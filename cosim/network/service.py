@@ -6,7 +6,8 @@ Units: bits per frame; a frame is ``n = blocklength`` channel uses and lasts
 Frames draw their gains and decoding errors from the counter-based streams of
 :mod:`cosim.network.counter` (whose docstring defines the streams: the
 contract a second engine follows to regenerate the very same frames), frame
-``k`` being index ``k`` of each stream.
+``k`` being index ``k`` of each stream: a pure function of (stream key, k),
+drawn only for the frames asked for.
 
 Bits served by frame ``k`` (gain ``g_k``, uniform ``u_k``):
 
@@ -18,9 +19,10 @@ Bits served by frame ``k`` (gain ``g_k``, uniform ``u_k``):
   the bandwidth ``W``.
 
 This module is the one implementation of frame bits: the SimPy link reads
-frames by range and bisection (:meth:`FrameService.finish_frame`), the vector
-queues read chosen frames (:meth:`FrameService.bits_at`), and a frame's bits
-depend only on its index, never on how it was read. See ``docs/model.md``.
+the frames a packet needs, in short windows from its first frame on
+(:meth:`FrameService.finish_frame`), the vector queues read chosen frames
+(:meth:`FrameService.bits_at`), and a frame's bits depend only on its index,
+never on how it was read. See ``docs/model.md`` section 3.4.
 """
 
 from __future__ import annotations
@@ -30,10 +32,11 @@ from bisect import bisect_left
 
 import numpy as np
 from scipy import integrate
+from scipy.special import gammaincinv
 
 from cosim.names import FADINGS, RATE_MODELS
-from cosim.network.counter import DEFAULT_BLOCK, BlockRuns, CounterStream, as_seed_sequence, gather
-from cosim.theory.fbl import fbl_rate, paper_rate, shannon_rate
+from cosim.network.counter import DEFAULT_BLOCK, CounterStream, as_seed_sequence, exponential
+from cosim.theory.fbl import LOG2E, paper_rate, qinv, shannon_rate
 
 BIT_TOL = 1e-6
 """Bits: a packet needing at most this many more bits than a frame offers
@@ -41,6 +44,12 @@ finishes in that frame (absorbs float rounding of cumulative sums)."""
 
 NEVER = -1
 """Returned by :meth:`FrameService.finish_frame` when no frame ever serves a bit."""
+
+WINDOW_BUSY = 4096
+"""Frames: the largest window opened where the previous one ended (a busy period goes on)."""
+
+WINDOW_MAX = 1 << 16
+"""Frames: the largest search window (a search needing more opens several)."""
 
 
 def check_deadline(deadline: float) -> float:
@@ -64,7 +73,8 @@ class FrameService:
     :data:`FADINGS`, ``nakagami_m`` (>= 0.5), ``rate_model`` in
     :data:`RATE_MODELS`, ``fading_seed`` / ``error_seed`` (SeedSequence or
     int; each required only when its stream is used: fading unless
-    ``"awgn"``, errors for ``"fbl"``), ``block_size`` frames per block.
+    ``"awgn"``, errors for ``"fbl"``); ``block_size`` is accepted and ignored
+    (the streams have no blocks).
 
     Frame bits do not depend on the bandwidth except for ``"paper"``
     (:attr:`bandwidth_dependent`); methods take ``bandwidth`` (Hz) for it and
@@ -111,34 +121,49 @@ class FrameService:
         self._err: CounterStream | None = None
         if rate_model != "paper":
             if fading == "rayleigh":
-                self._gain = CounterStream(
-                    as_seed_sequence(fading_seed, "fading_seed"),
-                    lambda rng, size: rng.standard_exponential(size),
-                    block_size,
-                )
+                self._gain = CounterStream(as_seed_sequence(fading_seed, "fading_seed"),
+                                           exponential)
             elif fading == "nakagami":
                 m = self.nakagami_m
-                self._gain = CounterStream(
-                    as_seed_sequence(fading_seed, "fading_seed"),
-                    lambda rng, size: rng.gamma(m, 1.0 / m, size),
-                    block_size,
-                )
+
+                def gamma(u: np.ndarray) -> np.ndarray:  # Gamma(m, 1/m) by inversion
+                    g = gammaincinv(m, u)
+                    g /= m
+                    return g
+
+                self._gain = CounterStream(as_seed_sequence(fading_seed, "fading_seed"), gamma)
             if rate_model == "fbl":
-                self._err = CounterStream(
-                    as_seed_sequence(error_seed, "error_seed"),
-                    lambda rng, size: rng.random(size),
-                    block_size,
-                )
+                self._err = CounterStream(as_seed_sequence(error_seed, "error_seed"))
+        self._qinv = float(qinv(self.error_prob))
         # Bits of an error-free frame at g = 1 (awgn) decide whether anything is ever served.
-        self._awgn_bits = float(n * self._rate(np.array(self.snr)))
-        self._cum_cache: dict[tuple[int, float | None], list[float]] = {}
+        self._awgn_bits = float(n * self._rate(np.array([self.snr]))[0])
+        # The SimPy link's search window: cumulative bits of frames _w0, _w0 + 1, ...
+        self._w0 = 0
+        self._wcum: list[float] = []
+        self._wbw: float | None = None
+        self._mean: float | None = None  # mean_bits, for the window estimate
 
     # -- per-frame quantities ---------------------------------------------------------------
 
     def _rate(self, snr: np.ndarray) -> np.ndarray:
+        """Rate [bit per channel use] at linear SNRs ``snr`` (float64 array; may be overwritten).
+
+        ``"fbl"``: the operations of :func:`cosim.theory.fbl.fbl_rate`, in its
+        order, without its argument checks (so the same floats).
+        """
         if self.rate_model == "shannon":
             return shannon_rate(snr)
-        return fbl_rate(snr, self._n, self.error_prob)
+        t = 1.0 + snr
+        v = t**2
+        np.divide(1.0, v, out=v)
+        np.subtract(1.0, v, out=v)
+        v *= LOG2E**2
+        v /= self._n
+        np.sqrt(v, out=v)
+        v *= self._qinv
+        np.log2(t, out=t)
+        t -= v
+        return np.maximum(t, 0.0, out=t)
 
     def paper_frame_bits(self, bandwidth: float) -> float:
         """Bits per frame of ``rate_model = "paper"``: ``paper_rate(W, snr, n, e) * n / W``."""
@@ -163,28 +188,31 @@ class FrameService:
             raise ValueError(f"rate_model {self.rate_model!r} draws no decoding errors")
         return self._err.values(k0, k1)
 
-    def _block_bits(self, b: int, bandwidth: float | None) -> np.ndarray:
-        size = self.block_size
-        if self.rate_model == "paper":
-            return np.full(size, self.paper_frame_bits(bandwidth))
-        if self._gain is None:
+    def _bits_of(self, g: np.ndarray | None, u: np.ndarray | None, size: int) -> np.ndarray:
+        """Frame bits from gains ``g`` (None: g = 1) and error uniforms ``u`` (None: no errors)."""
+        if g is None:
             bits = np.full(size, self._awgn_bits)
         else:
-            bits = self._n * self._rate(self.snr * self._gain.block(b))
-        if self._err is not None:
-            bits = np.where(self._err.block(b) >= self.error_prob, bits, 0.0)
+            g *= self.snr
+            bits = self._rate(g)
+            bits *= self._n
+        if u is not None:
+            bits[u < self.error_prob] = 0.0
         return bits
 
     def bits(self, k0: int, k1: int, bandwidth: float | None = None) -> np.ndarray:
         """Bits served by frames ``[k0, k1)`` (float64 array; 0 for a decoding error)."""
-        return gather(lambda b: self._block_bits(b, bandwidth), self.block_size, k0, k1)
+        size = _length(k0, k1)
+        if self.rate_model == "paper":
+            return np.full(size, self.paper_frame_bits(bandwidth))
+        g = None if self._gain is None else self._gain.values(k0, k1)
+        u = None if self._err is None else self._err.values(k0, k1)
+        return self._bits_of(g, u, size)
 
     def bits_at(self, frames: np.ndarray, bandwidth: float | None = None) -> np.ndarray:
-        """Bits served by the given frames (any order), identical to :meth:`bits` at them.
+        """Bits served by the given frames (any order, repeats allowed), as :meth:`bits` gives them.
 
-        The rate is evaluated only at those frames, so frames never asked for
-        cost nothing beyond their block's draws. Cheapest when ``frames`` is
-        non-decreasing.
+        Only those frames are drawn (runs of consecutive frames are cheapest).
         """
         fr = np.asarray(frames, dtype=np.int64).ravel()
         if fr.size and int(fr.min()) < 0:
@@ -193,21 +221,9 @@ class FrameService:
             return np.full(fr.size, self.paper_frame_bits(bandwidth))
         if fr.size == 0:
             return np.empty(0)
-        if self._gain is None and self._err is None:
-            return np.full(fr.size, self._awgn_bits)
-        if fr.size > 1 and bool((fr[1:] < fr[:-1]).any()):
-            order = np.argsort(fr, kind="stable")
-            out = np.empty(fr.size)
-            out[order] = self.bits_at(fr[order], bandwidth)
-            return out
-        runs = BlockRuns(fr, self.block_size)  # the streams share the block size
-        if self._gain is not None:
-            bits = self._n * self._rate(self.snr * self._gain._at_sorted(fr, runs))
-        else:
-            bits = np.full(fr.size, self._awgn_bits)
-        if self._err is not None:
-            bits = np.where(self._err._at_sorted(fr, runs) >= self.error_prob, bits, 0.0)
-        return bits
+        g = None if self._gain is None else self._gain.at(fr)
+        u = None if self._err is None else self._err.at(fr)
+        return self._bits_of(g, u, fr.size)
 
     def nominal_bits(self, bandwidth: float | None = None) -> float:
         """Bits of an error-free frame at gain 1 (``"paper"``: its constant frame bits)."""
@@ -225,21 +241,6 @@ class FrameService:
 
     # -- the link's search ----------------------------------------------------------------------
 
-    def block_cumsum(self, b: int, bandwidth: float | None = None) -> list[float]:
-        """Inclusive cumulative bits within block ``b`` as a list of Python floats (cached)."""
-        key = (b, bandwidth if self.bandwidth_dependent else None)
-        cum = self._cum_cache.get(key)
-        if cum is None:
-            if self.rate_model == "paper":
-                s = self.paper_frame_bits(bandwidth)
-                cum = (s * np.arange(1, self.block_size + 1, dtype=float)).tolist()
-            else:
-                cum = np.cumsum(self._block_bits(b, bandwidth)).tolist()
-            if len(self._cum_cache) >= 4:
-                self._cum_cache.pop(next(iter(self._cum_cache)))
-            self._cum_cache[key] = cum
-        return cum
-
     def serves(self, bandwidth: float | None = None) -> bool:
         """False when no frame can ever serve a bit (zero rate), so a search would not end."""
         if self.rate_model == "paper":
@@ -247,7 +248,14 @@ class FrameService:
         if self._gain is None:
             return self._awgn_bits > 0.0
         # A gain above 50 has probability below 1e-10 under both fading laws (m >= 0.5).
-        return float(self._rate(np.array(self.snr * 50.0))) > 0.0
+        return float(self._rate(np.array([self.snr * 50.0]))[0]) > 0.0
+
+    def _open_window(self, k0: int, frames: int, bandwidth: float | None) -> list[float]:
+        """Make frames ``[k0, k0 + frames)`` the search window; its inclusive cumulative bits."""
+        self._w0 = k0
+        self._wbw = bandwidth if self.bandwidth_dependent else None
+        self._wcum = cum = np.cumsum(self.bits(k0, k0 + frames, bandwidth)).tolist()
+        return cum
 
     def finish_frame(
         self, k_start: int, need: float, bandwidth: float | None = None
@@ -257,23 +265,39 @@ class FrameService:
         Returns ``(k, left)``: ``k`` is the first frame >= ``k_start`` with
         ``sum(S_j, j = k_start..k) >= need - BIT_TOL`` and ``left`` (>= 0) the
         bits of frame ``k`` still unused after them; ``(NEVER, 0.0)`` if no
-        frame ever serves a bit. Cost: one bisection per block crossed.
+        frame ever serves a bit. Only frames from ``k_start`` on are drawn, in
+        a window of about 1.25 times the mean frames ``need`` takes; the next
+        search reuses it if it starts inside it; a search that runs past its
+        end, or starts right at its end (a busy period going on), opens the
+        following window twice as long.
         """
-        size = self.block_size
-        b, j = divmod(k_start, size)
-        cum = self.block_cumsum(b, bandwidth)
+        cum = self._wcum
+        j = k_start - self._w0
+        if not (0 <= j < len(cum)) or (self.bandwidth_dependent and bandwidth != self._wbw):
+            frames = self._window_frames(need, bandwidth)
+            if j == len(cum) and cum:  # the busy period goes on: grow the window
+                frames = max(frames, min(2 * len(cum), WINDOW_BUSY))
+            cum = self._open_window(k_start, frames, bandwidth)
+            j = 0
         target = (cum[j - 1] if j else 0.0) + need
         while True:
             i = bisect_left(cum, target - BIT_TOL, j)
-            if i < size:
+            if i < len(cum):
                 left = cum[i] - target
-                return b * size + i, (left if left > 0.0 else 0.0)
-            if cum[-1] == 0.0 and not self.serves(bandwidth):
+                return self._w0 + i, (left if left > 0.0 else 0.0)
+            if cum[-1] == (cum[j - 1] if j else 0.0) and not self.serves(bandwidth):
                 return NEVER, 0.0
             target -= cum[-1]
-            b += 1
+            k_next = self._w0 + len(cum)
+            cum = self._open_window(k_next, min(2 * len(cum), WINDOW_MAX), bandwidth)
             j = 0
-            cum = self.block_cumsum(b, bandwidth)
+
+    def _window_frames(self, need: float, bandwidth: float | None) -> int:
+        """Frames of a fresh search window for ``need`` bits: 1.25 times the mean need, plus 2."""
+        if self._mean is None or self.bandwidth_dependent:
+            self._mean = self.mean_bits(bandwidth)
+        est = 1.25 * need / self._mean if self._mean > 0.0 else 0.0
+        return 2 + (math.ceil(est) if est < WINDOW_MAX else WINDOW_MAX)
 
     # -- summaries ---------------------------------------------------------------------------
 
@@ -290,7 +314,7 @@ class FrameService:
             m = self.nakagami_m
             c = m**m / math.gamma(m)
             pdf = lambda g: c * g ** (m - 1.0) * math.exp(-m * g)  # noqa: E731
-        f = lambda g: self._n * float(self._rate(np.array(self.snr * g))) * pdf(g)  # noqa: E731
+        f = lambda g: self._n * float(self._rate(np.array([self.snr * g]))[0]) * pdf(g)  # noqa: E731
         val, _ = integrate.quad(f, 0.0, np.inf, limit=200)
         return ok * val
 
@@ -307,13 +331,12 @@ def server_stream(kind: str, mu: float | None, rate: float | None,
     """Checked parameters and service-time stream of a verification server.
 
     ``"exponential"`` (``mu`` packets/s): Exp(1) draws indexed by packet
-    ``seq`` (divide by mu); ``"deterministic"`` (``rate`` bit/s): no stream.
+    ``seq`` (divide by mu; ``block_size`` is ignored); ``"deterministic"`` (``rate`` bit/s): no stream.
     """
     if kind == "exponential":
         if mu is None or not (mu > 0 and math.isfinite(mu)):
             raise ValueError("service 'exponential' needs mu > 0 (packets/s)")
-        return CounterStream(as_seed_sequence(seed, "seed"),
-                             lambda rng, n: rng.standard_exponential(n), block_size)
+        return CounterStream(as_seed_sequence(seed, "seed"), exponential)
     if kind == "deterministic":
         if rate is None or not (rate > 0 and math.isfinite(rate)):
             raise ValueError("service 'deterministic' needs rate > 0 (bit/s)")
