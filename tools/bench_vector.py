@@ -14,11 +14,13 @@ the simulation's own ``wall_seconds``, best of ``--repeat``) and the ratio.
 The uplink carries ``--load`` (default 0.85) of its mean service rate:
 ``W_u = k_s beta / T_s / (load E[S] / n)``. The downlink keeps the scenario's
 allocation (the network stage's ``W_d``) unless ``--downlink-bandwidth`` is
-given; a wide, nearly idle downlink costs the vector engine one Philox draw
-per frame (the frames must be the very ones the SimPy engine draws), so the
-ratio is lower there. Then, unless ``--rare-packets 0``, one long run of at
-least that many packets prints the uplink and downlink delay CCDFs (delivered
-packets) down to 1e-6 and its wall time.
+given. Both engines draw only the frames that serve bits (random-access
+counter-based draws, :mod:`cosim.network.counter`), so a wide, nearly idle
+downlink costs neither of them its idle frames. ``--ks 1 --period 0.005
+--downlink-bandwidth 1e5`` is the heavy uplink case. Then, unless
+``--rare-packets 0``, one long run of at least that many packets prints the
+uplink and downlink delay CCDFs (delivered packets) down to 1e-6 and its wall
+time.
 
     PYTHONPATH=. python tools/bench_vector.py                        # ks = 10, T_s = 50 ms
     PYTHONPATH=. python tools/bench_vector.py --ks 1 --period 0.005 --downlink-bandwidth 1e5

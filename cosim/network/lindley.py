@@ -158,8 +158,8 @@ class FrameBits:
     """Bits served by chosen frames of a :class:`FrameService` at one bandwidth [Hz].
 
     A view of :meth:`FrameService.bits_at` (so bit for bit its :meth:`bits`):
-    the rate is evaluated only at the frames asked for, which is what makes
-    idle frames cheap.
+    only the frames asked for are drawn (counter-based, random access), so
+    idle frames cost nothing.
     """
 
     def __init__(self, frames: FrameService, bandwidth: float) -> None:

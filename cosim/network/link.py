@@ -14,7 +14,8 @@ queued at the frame start; a decoding-error frame serves 0 bits.
 
 Cost grows with packets, not frames: one SimPy event per departure, drop or
 change of plan. The frame in which the head finishes is found by bisection
-over cumulative frame bits (:meth:`FrameService.finish_frame`); drops are
+over the cumulative bits of the frames from its first one on, drawn only
+there (:meth:`FrameService.finish_frame`: idle frames are never drawn); drops are
 ordered by deadline in a heap, each packet's drop time fixed arithmetically
 from the frame grid when it is put (and recomputed if the bandwidth changes).
 

@@ -331,7 +331,8 @@ def server_stream(kind: str, mu: float | None, rate: float | None,
     """Checked parameters and service-time stream of a verification server.
 
     ``"exponential"`` (``mu`` packets/s): Exp(1) draws indexed by packet
-    ``seq`` (divide by mu; ``block_size`` is ignored); ``"deterministic"`` (``rate`` bit/s): no stream.
+    ``seq`` (divide by mu; ``block_size`` is ignored); ``"deterministic"``
+    (``rate`` bit/s): no stream.
     """
     if kind == "exponential":
         if mu is None or not (mu > 0 and math.isfinite(mu)):
