@@ -66,3 +66,21 @@ def test_nakagami_inversion_is_exact():
     g = svc.gains(0, 1000)
     u = uniforms_of(CounterStream(np.random.SeedSequence(1)).words(0, 1000))
     assert np.allclose(gammainc(2.0, 2.0 * g), u, rtol=0, atol=1e-13)
+
+
+@pytest.mark.parametrize("lookahead", [0, 7, 300])
+def test_search_does_not_depend_on_the_window(lookahead, monkeypatch):
+    def searches(look):
+        monkeypatch.setattr(FrameService, "lookahead", look)
+        svc = FrameService(20.0, 200, 0.05, fading="rayleigh", fading_seed=1, error_seed=2)
+        rng = np.random.default_rng(0)
+        k, out = 0, []
+        for _ in range(300):  # busy stretches and idle gaps, forward and backward
+            k = max(0, k + int(rng.choice([-40, 0, 1, 2, 50, 900])))
+            out.append(svc.finish_frame(k, float(rng.uniform(1.0, 5000.0))))
+        return out
+
+    ref = searches(0)
+    got = searches(lookahead)
+    assert [k for k, _ in got] == [k for k, _ in ref]
+    assert np.allclose([x for _, x in got], [x for _, x in ref], rtol=0, atol=1e-6)

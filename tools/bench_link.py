@@ -105,9 +105,14 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--loads", type=float, nargs="+", default=[0.2, 0.85],
                     help="uplink arrival rate / mean service rate")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--lookahead", type=int, default=0,
+                    help="FrameService.lookahead: frames drawn past each search window "
+                         "(0: only the frames that serve bits; results do not depend on it)")
     args = ap.parse_args(argv)
+    FrameService.lookahead = args.lookahead
 
-    print(f"packets={args.packets} repeat={args.repeat} (best of) n={N} snr={SNR} e={ERR}")
+    print(f"packets={args.packets} repeat={args.repeat} (best of) n={N} snr={SNR} e={ERR} "
+          f"lookahead={args.lookahead}")
     print(f"{'case':30s} {'wall s':>8s} {'packets':>8s} {'packets/s':>11s} {'us/pkt':>8s} "
           f"{'vs M/M/1':>9s}")
     for load in args.loads:

@@ -240,14 +240,26 @@ class CounterStream:
         return self._bitgen.random_raw(4 * n)[::4]
 
     def uniforms(self, k0: int, k1: int) -> np.ndarray:
-        """Uniforms ``u_k`` of indices ``[k0, k1)`` (numpy's ``random()`` on the same words)."""
+        """Uniforms ``u_k`` of indices ``[k0, k1)`` (numpy's ``random()`` on the same words).
+
+        A new contiguous float64 array (contiguous, so that numpy's vectorised
+        loops, the ones :meth:`uniforms_at` meets, transform it).
+        """
         k0, k1 = int(k0), int(k1)
         if k0 < 0 or k1 < k0 or k1 >= 1 << 64:
             raise ValueError(f"need 0 <= k0 <= k1 < 2**64, got [{k0}, {k1})")
         if k1 == k0:
             return np.empty(0)
-        self._seek(k0, k1 - k0)
-        return self._gen.random(4 * (k1 - k0))[::4]
+        return self.fresh(k0, k1 - k0)
+
+    def fresh(self, k0: int, n: int) -> np.ndarray:
+        """:meth:`uniforms` of ``[k0, k0 + n)``, ``n >= 1``, unchecked (the SimPy link's path)."""
+        self._seek(k0, n)
+        return self._gen.random(4 * n)[::4].copy()
+
+    def uniforms_at(self, indices: np.ndarray) -> np.ndarray:
+        """Uniforms of the given indices (any order, repeats allowed), contiguous float64."""
+        return uniforms_of(self.words_at(indices))
 
     def words(self, k0: int, k1: int) -> np.ndarray:
         """64-bit words of indices ``[k0, k1)`` (uint64 array)."""
@@ -279,7 +291,7 @@ class CounterStream:
 
     def values(self, k0: int, k1: int) -> np.ndarray:
         """Values of indices ``[k0, k1)`` as a new float64 array."""
-        return self._transform(np.ascontiguousarray(self.uniforms(k0, k1)))
+        return self._transform(self.uniforms(k0, k1))
 
     def value(self, k: int) -> float:
         """Value of index ``k`` as a Python float.
@@ -298,4 +310,4 @@ class CounterStream:
 
         Identical to reading them one by one with :meth:`value`.
         """
-        return self._transform(uniforms_of(self.words_at(indices)))
+        return self._transform(self.uniforms_at(indices))

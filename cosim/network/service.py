@@ -42,6 +42,8 @@ BIT_TOL = 1e-6
 """Bits: a packet needing at most this many more bits than a frame offers
 finishes in that frame (absorbs float rounding of cumulative sums)."""
 
+_LOG2E_SQ = LOG2E**2
+
 NEVER = -1
 """Returned by :meth:`FrameService.finish_frame` when no frame ever serves a bit."""
 
@@ -76,10 +78,17 @@ class FrameService:
     ``"awgn"``, errors for ``"fbl"``); ``block_size`` is accepted and ignored
     (the streams have no blocks).
 
+    :attr:`lookahead` (frames, class default 0) is drawn past each fresh search
+    window of :meth:`finish_frame`: a pure cost knob (frame bits are a function
+    of the frame index, so results never depend on it); 0 draws only the
+    frames that serve bits, more lets nearby packets share one draw.
+
     Frame bits do not depend on the bandwidth except for ``"paper"``
     (:attr:`bandwidth_dependent`); methods take ``bandwidth`` (Hz) for it and
     ignore it otherwise.
     """
+
+    lookahead: int = 0
 
     def __init__(
         self,
@@ -119,19 +128,20 @@ class FrameService:
 
         self._gain: CounterStream | None = None
         self._err: CounterStream | None = None
+        self._gain_of = exponential
+        if fading == "nakagami":
+            m = self.nakagami_m
+
+            def gamma(u: np.ndarray) -> np.ndarray:  # Gamma(m, 1/m) by inversion
+                g = gammaincinv(m, u)
+                g /= m
+                return g
+
+            self._gain_of = gamma
         if rate_model != "paper":
-            if fading == "rayleigh":
+            if fading != "awgn":
                 self._gain = CounterStream(as_seed_sequence(fading_seed, "fading_seed"),
-                                           exponential)
-            elif fading == "nakagami":
-                m = self.nakagami_m
-
-                def gamma(u: np.ndarray) -> np.ndarray:  # Gamma(m, 1/m) by inversion
-                    g = gammaincinv(m, u)
-                    g /= m
-                    return g
-
-                self._gain = CounterStream(as_seed_sequence(fading_seed, "fading_seed"), gamma)
+                                           self._gain_of)
             if rate_model == "fbl":
                 self._err = CounterStream(as_seed_sequence(error_seed, "error_seed"))
         self._qinv = float(qinv(self.error_prob))
@@ -153,16 +163,16 @@ class FrameService:
         """
         if self.rate_model == "shannon":
             return shannon_rate(snr)
-        t = 1.0 + snr
-        v = t**2
+        t = np.add(snr, 1.0)
+        v = np.multiply(t, t)  # (1 + snr) ** 2, as numpy's power computes it
         np.divide(1.0, v, out=v)
         np.subtract(1.0, v, out=v)
-        v *= LOG2E**2
-        v /= self._n
+        np.multiply(v, _LOG2E_SQ, out=v)
+        np.divide(v, self._n, out=v)
         np.sqrt(v, out=v)
-        v *= self._qinv
+        np.multiply(v, self._qinv, out=v)
         np.log2(t, out=t)
-        t -= v
+        np.subtract(t, v, out=t)
         return np.maximum(t, 0.0, out=t)
 
     def paper_frame_bits(self, bandwidth: float) -> float:
@@ -188,16 +198,27 @@ class FrameService:
             raise ValueError(f"rate_model {self.rate_model!r} draws no decoding errors")
         return self._err.values(k0, k1)
 
-    def _bits_of(self, g: np.ndarray | None, u: np.ndarray | None, size: int) -> np.ndarray:
-        """Frame bits from gains ``g`` (None: g = 1) and error uniforms ``u`` (None: no errors)."""
-        if g is None:
+    def _bits_of(self, ug: np.ndarray | None, ue: np.ndarray | None, size: int) -> np.ndarray:
+        """Frame bits from fading uniforms ``ug`` (None: g = 1) and error uniforms ``ue``.
+
+        The one computation of frame bits (both engines): ``ug`` (contiguous,
+        overwritten) becomes ``snr g`` with ``g`` the stream's gain, exactly
+        ``snr * gains()``; ``ue`` None means no decoding errors.
+        """
+        if ug is None:
             bits = np.full(size, self._awgn_bits)
         else:
-            g *= self.snr
-            bits = self._rate(g)
+            if self.fading == "rayleigh":  # snr g = snr (-log1p(-u)) = log1p(-u) (-snr), exactly
+                np.negative(ug, out=ug)
+                np.log1p(ug, out=ug)
+                ug *= -self.snr
+            else:
+                ug = self._gain_of(ug)
+                ug *= self.snr
+            bits = self._rate(ug)
             bits *= self._n
-        if u is not None:
-            bits[u < self.error_prob] = 0.0
+        if ue is not None:
+            np.copyto(bits, 0.0, where=ue < self.error_prob)
         return bits
 
     def bits(self, k0: int, k1: int, bandwidth: float | None = None) -> np.ndarray:
@@ -205,9 +226,11 @@ class FrameService:
         size = _length(k0, k1)
         if self.rate_model == "paper":
             return np.full(size, self.paper_frame_bits(bandwidth))
-        g = None if self._gain is None else self._gain.values(k0, k1)
-        u = None if self._err is None else self._err.values(k0, k1)
-        return self._bits_of(g, u, size)
+        if size == 0:
+            return np.empty(0)
+        ug = None if self._gain is None else self._gain.fresh(k0, size)
+        ue = None if self._err is None else self._err.fresh(k0, size)
+        return self._bits_of(ug, ue, size)
 
     def bits_at(self, frames: np.ndarray, bandwidth: float | None = None) -> np.ndarray:
         """Bits served by the given frames (any order, repeats allowed), as :meth:`bits` gives them.
@@ -221,9 +244,9 @@ class FrameService:
             return np.full(fr.size, self.paper_frame_bits(bandwidth))
         if fr.size == 0:
             return np.empty(0)
-        g = None if self._gain is None else self._gain.at(fr)
-        u = None if self._err is None else self._err.at(fr)
-        return self._bits_of(g, u, fr.size)
+        ug = None if self._gain is None else self._gain.uniforms_at(fr)
+        ue = None if self._err is None else self._err.uniforms_at(fr)
+        return self._bits_of(ug, ue, fr.size)
 
     def nominal_bits(self, bandwidth: float | None = None) -> float:
         """Bits of an error-free frame at gain 1 (``"paper"``: its constant frame bits)."""
@@ -253,8 +276,14 @@ class FrameService:
     def _open_window(self, k0: int, frames: int, bandwidth: float | None) -> list[float]:
         """Make frames ``[k0, k0 + frames)`` the search window; its inclusive cumulative bits."""
         self._w0 = k0
-        self._wbw = bandwidth if self.bandwidth_dependent else None
-        self._wcum = cum = np.cumsum(self.bits(k0, k0 + frames, bandwidth)).tolist()
+        if self.bandwidth_dependent:
+            self._wbw = bandwidth
+            bits = self.bits(k0, k0 + frames, bandwidth)
+        else:
+            bits = self._bits_of(None if self._gain is None else self._gain.fresh(k0, frames),
+                                 None if self._err is None else self._err.fresh(k0, frames),
+                                 frames)
+        self._wcum = cum = bits.cumsum().tolist()
         return cum
 
     def finish_frame(
@@ -297,7 +326,7 @@ class FrameService:
         if self._mean is None or self.bandwidth_dependent:
             self._mean = self.mean_bits(bandwidth)
         est = 1.25 * need / self._mean if self._mean > 0.0 else 0.0
-        return 2 + (math.ceil(est) if est < WINDOW_MAX else WINDOW_MAX)
+        return 2 + self.lookahead + (math.ceil(est) if est < WINDOW_MAX else WINDOW_MAX)
 
     # -- summaries ---------------------------------------------------------------------------
 
