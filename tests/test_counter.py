@@ -7,19 +7,26 @@ import pytest
 from scipy import stats
 from scipy.special import gammainc
 
-from cosim.network.counter import CounterStream, exponential, philox_word0, uniforms_of
+from cosim.network.counter import (
+    CounterStream,
+    exponential,
+    philox4x64,
+    stream_words,
+    uniforms_of,
+)
 from cosim.network.service import FrameService
 
 
 def numpy_word(key: np.ndarray, k: int) -> int:
-    """Word 0 of Philox4x64-10 at counter (k, 0, 0, 0), from numpy (which pre-increments)."""
-    return int(np.random.Philox(key=key, counter=(k - 1) % 2**256).random_raw())
+    """Output k of numpy's Philox(key=key) from its start: block k // 4 (counter k // 4 + 1)."""
+    return int(np.random.Philox(key=key, counter=k >> 2).random_raw(4)[k & 3])
 
 
 def test_known_answer():
     # Random123's known-answer vector for Philox4x64-10: counter 0, key 0.
-    assert int(philox_word0(np.array([0], dtype=np.uint64), np.zeros(2, np.uint64))[0]) == \
-        0x16554D9ECA36314C
+    got = philox4x64(np.array([0], dtype=np.uint64), np.zeros(2, np.uint64))[:, 0]
+    assert [int(w) for w in got] == [0x16554D9ECA36314C, 0xDB20FE9D672D0FDC,
+                                     0xD7E772CEE186176B, 0x7E68B68AEC7BA23B]
 
 
 @pytest.mark.parametrize("seed", [0, 5, 2**63 + 11])
@@ -28,8 +35,12 @@ def test_vectorised_philox_is_numpys(seed):
     rng = np.random.default_rng(seed % 2**32)
     ks = np.concatenate([np.arange(50), rng.integers(0, 2**63, 200, dtype=np.int64),
                          [2**63 - 1, 2**32 - 1, 2**32]]).astype(np.uint64)
-    got = philox_word0(ks, key)
-    assert [int(w) for w in got] == [numpy_word(key, int(k)) for k in ks]
+    expect = [numpy_word(key, int(k)) for k in ks]
+    assert [int(w) for w in stream_words(ks, key)] == expect  # unsorted: one block per index
+    order = np.argsort(ks)
+    assert [int(w) for w in stream_words(ks[order], key)] == [expect[i] for i in order]
+    start = np.random.Generator(np.random.Philox(key=key)).random(1000)  # the stream itself
+    assert np.array_equal(uniforms_of(stream_words(np.arange(1000), key)), start)
 
 
 def test_range_and_random_access_agree():

@@ -540,17 +540,17 @@ def test_frame_bits_by_index(fading, model):
 
 
 def test_stream_contract_regenerates_frames():
-    # The contract changed in 0.2.0 (random access: one Philox counter per frame, uniforms
-    # turned into gains by inversion), so this test now rebuilds frames by the new contract
-    # (cosim/network/counter.py, docs/model.md 3.4) from numpy's own Philox, frame by frame.
+    # The contract changed in 0.2.0 (random access: frame k's uniform is output k of numpy's
+    # Philox(key) stream, turned into a gain by inversion), so this test now rebuilds frames
+    # by the new contract (cosim/network/counter.py, docs/model.md 3.4), frame by frame.
     ss_f, ss_e = np.random.SeedSequence(5), np.random.SeedSequence(6)
     svc = FrameService(20.0, 200, 1e-3, fading="rayleigh", fading_seed=ss_f, error_seed=ss_e)
     key_f = ss_f.generate_state(2, np.uint64)
     key_e = ss_e.generate_state(2, np.uint64)
     frames = [0, 1, 2, 383, 384, 511, 4095, 4096, 10**6, 2**40 + 3]
 
-    def uniform(key, k):  # numpy increments the counter before drawing: counter k - 1
-        return np.random.Generator(np.random.Philox(key=key, counter=(k - 1) % 2**256)).random()
+    def uniform(key, k):  # block k // 4 of the stream (numpy increments the counter first)
+        return np.random.Generator(np.random.Philox(key=key, counter=k // 4)).random(4)[k % 4]
 
     g = np.array([-np.log1p(-uniform(key_f, k)) for k in frames])
     u = np.array([uniform(key_e, k) for k in frames])

@@ -7,25 +7,26 @@ decoding errors, a packet ``seq`` for exponential service times).
 Stream definition (the contract a second engine follows to regenerate the very
 same values; docs/model.md section 3.4). A stream is a
 :class:`numpy.random.SeedSequence` ``s`` and a transform. Its Philox key is
-``key = s.generate_state(2, numpy.uint64)``. Index ``k`` owns one Philox4x64-10
-counter, ``(k, 0, 0, 0)``; its 64-bit word ``w_k`` is word 0 of
-Philox4x64-10(counter ``(k, 0, 0, 0)``, ``key``), i.e. the first
-``random_raw()`` of ``numpy.random.Philox(key=key, counter=k - 1)`` (numpy
-increments the counter before each block; ``counter = 2**256 - 1`` for
-``k = 0``). Its uniform is ``u_k = (w_k >> 11) * 2**-53`` in [0, 1) (numpy's
-``random()`` on that generator), and its value is ``transform(u_k)``:
-fading ``"rayleigh"``: ``g = -log1p(-u)`` (Exp(1) by inversion);
-``"nakagami"``: ``g = gammaincinv(m, u) / m`` (Gamma(m, 1/m) by inversion,
-``scipy.special``); ``"awgn"``: no stream (g = 1); decoding errors: ``u``
-itself (frame lost iff ``u < e``); exponential service times
+``key = s.generate_state(2, numpy.uint64)``. Index ``k``'s 64-bit word ``w_k``
+is output ``k`` of ``numpy.random.Philox(key=key)`` read from its start: word
+``k mod 4`` of Philox4x64-10 at counter ``(k // 4 + 1, 0, 0, 0)`` (numpy
+increments its counter, from 0, before each block of four words). Its uniform
+is ``u_k = (w_k >> 11) * 2**-53`` in [0, 1), so ``u_0, u_1, ...`` is
+``numpy.random.Generator(numpy.random.Philox(key=key)).random(...)`` read at
+random positions. Its value is ``transform(u_k)``: fading ``"rayleigh"``:
+``g = -log1p(-u)`` (Exp(1) by inversion); ``"nakagami"``: ``g =
+gammaincinv(m, u) / m`` (Gamma(m, 1/m) by inversion, ``scipy.special``);
+``"awgn"``: no stream (g = 1); decoding errors: ``u`` itself (frame lost iff
+``u < e``); exponential service times
 (:class:`cosim.network.server.ServerLink`): ``-log1p(-u)`` indexed by packet
 ``seq``. How frame bits follow from these draws is :mod:`cosim.network.service`.
 
-Two evaluators give the same 64-bit words (tests check both against numpy's
-Philox): numpy's own Philox for contiguous index ranges (C speed, a few
-microseconds to position it), and :func:`philox_word0`, Philox4x64-10 written
-vectorised in numpy uint64 arithmetic, for arbitrary index sets. Nothing is
-drawn for indices never asked for.
+Two evaluators give the same words (tests check both against numpy's Philox
+and the known-answer vector): numpy's own Philox for contiguous index ranges
+(C speed, repositioned in about 0.1 us), and :func:`philox4x64`,
+Philox4x64-10 written vectorised in numpy uint64 arithmetic, for arbitrary
+index sets (:func:`stream_words`). Nothing is drawn for indices never asked
+for beyond the rest of their block of four.
 """
 
 from __future__ import annotations
@@ -35,8 +36,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-__all__ = ["DEFAULT_BLOCK", "CounterStream", "Transform", "as_seed_sequence", "philox_word0",
-           "uniforms_of", "exponential", "identity"]
+__all__ = ["DEFAULT_BLOCK", "CounterStream", "Transform", "as_seed_sequence", "philox4x64",
+           "stream_words", "uniforms_of", "exponential", "identity"]
 
 DEFAULT_BLOCK = 4096
 """Kept for signatures: the streams have no blocks any more (the argument is ignored)."""
@@ -55,7 +56,7 @@ _TO_UNIT = 1.0 / 9007199254740992.0  # 2**-53
 _CHUNK = 8192  # indices per vectorised pass (keeps the temporaries in cache)
 READ_AHEAD = 256
 """Indices drawn at once by :meth:`CounterStream.value`."""
-_RUN_COST, _CALL_COST = 28, 1700  # in units of ~86 ns: see CounterStream.words_at
+_RUN_COST, _CALL_COST = 40, 6000  # in units of ~25 ns: see CounterStream.words_at
 
 
 def as_seed_sequence(
@@ -100,26 +101,26 @@ def _mulhilo(x: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
     return hi, x * np.uint64(m)
 
 
-def philox_word0(idx: np.ndarray, key: np.ndarray) -> np.ndarray:
-    """Word 0 of Philox4x64-10 at counters ``(k, 0, 0, 0)`` for each k in ``idx`` (uint64 array).
+def philox4x64(ctr: np.ndarray, key: np.ndarray) -> np.ndarray:
+    """Philox4x64-10 at counters ``(c, 0, 0, 0)``, c in ``ctr``: a (4, n) uint64 array of words.
 
     ``key``: two uint64 words. Vectorised in numpy (64-bit products split in
-    32-bit halves); equal to numpy's Philox (see the module docstring).
+    32-bit halves); numpy's Philox computes the same blocks.
     """
-    ks = np.asarray(idx, dtype=np.uint64).ravel()
-    out = np.empty(ks.size, dtype=np.uint64)
+    cs = np.asarray(ctr, dtype=np.uint64).ravel()
+    out = np.empty((4, cs.size), dtype=np.uint64)
     k0, k1 = int(key[0]), int(key[1])
     keys = [(np.uint64((k0 + r * _W0) & _MASK64), np.uint64((k1 + r * _W1) & _MASK64))
             for r in range(_ROUNDS)]
-    for s in range(0, ks.size, _CHUNK):
-        c0 = ks[s:s + _CHUNK]
+    for s in range(0, cs.size, _CHUNK):
+        c0 = cs[s:s + _CHUNK]
         # Round 1 with c1 = c2 = c3 = 0: only c0 * M0 is non-zero.
         hi0, lo0 = _mulhilo(c0, _M0)
         c0 = np.full(c0.size, keys[0][0], dtype=np.uint64)
         c1 = np.zeros(c0.size, dtype=np.uint64)
         c2 = hi0 ^ keys[0][1]
         c3 = lo0
-        for r in range(1, _ROUNDS - 1):
+        for r in range(1, _ROUNDS):
             kr0, kr1 = keys[r]
             hi0, lo0 = _mulhilo(c0, _M0)
             hi1, lo1 = _mulhilo(c2, _M1)
@@ -128,11 +129,29 @@ def philox_word0(idx: np.ndarray, key: np.ndarray) -> np.ndarray:
             hi0 ^= c3
             hi0 ^= kr1
             c0, c1, c2, c3 = hi1, lo1, hi0, lo0
-        hi1, _ = _mulhilo(c2, _M1)  # the last round: word 0 only
-        hi1 ^= c1
-        hi1 ^= keys[_ROUNDS - 1][0]
-        out[s:s + c0.size] = hi1
+        e = s + c0.size
+        out[0, s:e], out[1, s:e], out[2, s:e], out[3, s:e] = c0, c1, c2, c3
     return out
+
+
+def stream_words(idx: np.ndarray, key: np.ndarray) -> np.ndarray:
+    """Words ``w_k`` of a stream with Philox ``key`` at indices ``idx`` (any order), vectorised.
+
+    Word ``k mod 4`` of :func:`philox4x64` at counter ``k // 4 + 1``; a block
+    shared by neighbouring indices is computed once when ``idx`` is sorted.
+    """
+    ks = np.asarray(idx, dtype=np.uint64).ravel()
+    if ks.size == 0:
+        return np.empty(0, dtype=np.uint64)
+    ctr = (ks >> np.uint64(2)) + np.uint64(1)
+    lane = (ks & np.uint64(3)).astype(np.intp)
+    if ks.size > 1 and bool((ctr[1:] >= ctr[:-1]).all()):
+        new = np.empty(ks.size, dtype=bool)
+        new[0] = True
+        np.not_equal(ctr[1:], ctr[:-1], out=new[1:])
+        blocks = philox4x64(ctr[new], key)
+        return blocks[lane, np.cumsum(new) - 1]
+    return philox4x64(ctr, key)[lane, np.arange(ks.size)]
 
 
 def uniforms_of(words: np.ndarray) -> np.ndarray:
@@ -196,7 +215,7 @@ class CounterStream:
         self._transform = transform
         self._bitgen = np.random.Philox(key=self._key)
         self._gen = np.random.Generator(self._bitgen)
-        self._next = -1  # the index whose word the bitgen draws next (-1: unknown)
+        self._next = -1  # the block (index // 4) the bitgen draws next (-1: unknown)
         self._state = {"bit_generator": "Philox",
                        "state": {"counter": np.zeros(4, dtype=np.uint64), "key": self._key},
                        "buffer": np.zeros(4, dtype=np.uint64), "buffer_pos": 4,
@@ -210,34 +229,26 @@ class CounterStream:
         """The Philox key (two uint64 words, read-only) derived from the seed."""
         return self._key
 
-    def _seek(self, k0: int, n: int) -> None:
-        """Position numpy's Philox so that its next block is index ``k0``'s (``n`` to be drawn)."""
-        step = k0 - self._next
-        if step and self._ctr is not None:  # write the counter in place (buffer_pos stays 4)
-            c = self._ctr
-            if 0 < k0 <= _MASK64:
-                c[0] = k0 - 1
-                if self._next <= 0 or self._next > _MASK64:
-                    c[1:] = 0
-            else:
-                c[:] = _MASK64 if k0 == 0 else ((k0 - 1) & _MASK64, (k0 - 1) >> 64, 0, 0)
-        elif step < 0 or self._next < 0:  # set the state: counter k0 - 1 (numpy pre-increments)
-            c = self._state["state"]["counter"]
-            if k0 == 0:
-                c[:] = _MASK64
-            else:
-                c[0] = (k0 - 1) & _MASK64
-                c[1] = (k0 - 1) >> 64
-                c[2:] = 0
-            self._bitgen.state = self._state
-        elif step:
-            self._bitgen.advance(step)  # relative; it also empties the buffer
-        self._next = k0 + n
+    def _range(self, k0: int, n: int, raw: bool) -> np.ndarray:
+        """Words (``raw``) or uniforms of indices ``[k0, k0 + n)``, ``n >= 1``, from numpy's Philox.
 
-    def _range_words(self, k0: int, n: int) -> np.ndarray:
-        """Words of indices ``[k0, k0 + n)`` from numpy's Philox."""
-        self._seek(k0, n)
-        return self._bitgen.random_raw(4 * n)[::4]
+        Draws whole blocks of four from block ``k0 // 4`` on, so numpy's buffer
+        is always empty between draws.
+        """
+        b, r = k0 >> 2, k0 & 3
+        m = (r + n + 3) & ~3
+        if b != self._next:  # position: counter b (numpy increments it before a block)
+            c = self._ctr
+            if c is not None:
+                c[0] = b  # the other counter words stay 0 (b < 2**62)
+            elif b > self._next >= 0:
+                self._bitgen.advance(b - self._next)  # relative; it also empties the buffer
+            else:
+                self._state["state"]["counter"][0] = b
+                self._bitgen.state = self._state
+        self._next = b + (m >> 2)
+        out = self._bitgen.random_raw(m) if raw else self._gen.random(m)
+        return out[r:r + n]
 
     def uniforms(self, k0: int, k1: int) -> np.ndarray:
         """Uniforms ``u_k`` of indices ``[k0, k1)`` (numpy's ``random()`` on the same words).
@@ -250,12 +261,11 @@ class CounterStream:
             raise ValueError(f"need 0 <= k0 <= k1 < 2**64, got [{k0}, {k1})")
         if k1 == k0:
             return np.empty(0)
-        return self.fresh(k0, k1 - k0)
+        return self._range(k0, k1 - k0, False)
 
     def fresh(self, k0: int, n: int) -> np.ndarray:
         """:meth:`uniforms` of ``[k0, k0 + n)``, ``n >= 1``, unchecked (the SimPy link's path)."""
-        self._seek(k0, n)
-        return self._gen.random(4 * n)[::4].copy()
+        return self._range(k0, n, False)
 
     def uniforms_at(self, indices: np.ndarray) -> np.ndarray:
         """Uniforms of the given indices (any order, repeats allowed), contiguous float64."""
@@ -268,7 +278,7 @@ class CounterStream:
             raise ValueError(f"need 0 <= k0 <= k1, got [{k0}, {k1})")
         if k1 >= 1 << 64:
             raise ValueError("indices must be below 2**64")
-        return self._range_words(k0, k1 - k0) if k1 > k0 else np.empty(0, dtype=np.uint64)
+        return self._range(k0, k1 - k0, True) if k1 > k0 else np.empty(0, dtype=np.uint64)
 
     def words_at(self, indices: np.ndarray) -> np.ndarray:
         """64-bit words of the given indices (any order, repeats allowed)."""
@@ -278,16 +288,16 @@ class CounterStream:
         if int(idx.min()) < 0:
             raise ValueError("indices must be >= 0")
         brk = np.flatnonzero(idx[1:] != idx[:-1] + 1) + 1
-        # Cost model (measured): numpy's Philox ~2.4 us per run + 14 ns per index; the
-        # vectorised Philox ~150 us per call + 100 ns per index.
+        # Cost model (measured): numpy's Philox ~1 us per run + 4 ns per index; the
+        # vectorised Philox ~150 us per call + 30 ns per index in runs.
         if _RUN_COST * (brk.size + 1) < idx.size + _CALL_COST:  # few runs: numpy's Philox
             starts = [0, *brk.tolist()]
             ends = [*brk.tolist(), idx.size]
             out = np.empty(idx.size, dtype=np.uint64)
             for s, e in zip(starts, ends, strict=True):
-                out[s:e] = self._range_words(int(idx[s]), e - s)
+                out[s:e] = self._range(int(idx[s]), e - s, True)
             return out
-        return philox_word0(idx, self._key)
+        return stream_words(idx, self._key)
 
     def values(self, k0: int, k1: int) -> np.ndarray:
         """Values of indices ``[k0, k1)`` as a new float64 array."""
