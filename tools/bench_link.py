@@ -105,7 +105,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--loads", type=float, nargs="+", default=[0.2, 0.85],
                     help="uplink arrival rate / mean service rate")
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--lookahead", type=int, default=0,
+    ap.add_argument("--lookahead", type=int, default=4096,
                     help="FrameService.lookahead: frames drawn past each search window "
                          "(0: only the frames that serve bits; results do not depend on it)")
     args = ap.parse_args(argv)

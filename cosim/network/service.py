@@ -78,17 +78,21 @@ class FrameService:
     ``"awgn"``, errors for ``"fbl"``); ``block_size`` is accepted and ignored
     (the streams have no blocks).
 
-    :attr:`lookahead` (frames, class default 0) is drawn past each fresh search
-    window of :meth:`finish_frame`: a pure cost knob (frame bits are a function
-    of the frame index, so results never depend on it); 0 draws only the
-    frames that serve bits, more lets nearby packets share one draw.
+    :attr:`lookahead` (frames, class default 4096) is drawn past each fresh
+    search window of :meth:`finish_frame`: a pure cost knob (frame bits are a
+    function of the frame index, so results never depend on it); 0 draws only
+    the frames that serve bits, more lets nearby packets share one draw. A
+    numpy draw costs about 11 us of calls plus about 4 ns per frame, so 4096
+    frames per fresh window is the SimPy link's cheapest setting at light and
+    heavy load (``tools/bench_link.py --lookahead``); the vector engine draws
+    busy frames only, whatever it is.
 
     Frame bits do not depend on the bandwidth except for ``"paper"``
     (:attr:`bandwidth_dependent`); methods take ``bandwidth`` (Hz) for it and
     ignore it otherwise.
     """
 
-    lookahead: int = 0
+    lookahead: int = 4096
 
     def __init__(
         self,
