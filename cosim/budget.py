@@ -235,16 +235,9 @@ def loops_report(sc: Scenario) -> dict[str, Any]:
     models, allocs, res = fdma_allocations([lsc for _, lsc in loops])
     rows = []
     for (name, _), m, (a, status) in zip(loops, models, allocs, strict=True):
-        rows.append({"name": name, "allocation": status, "ks": m.ks,
-                     **a.as_dict(LOOP_KEYS), "log10_eps_c": a.log10_eps_c,
-                     "C_u": a.C_u, "C_d": a.C_d})
+        rows.append(_loop_row(name, status, m, a))
     return {
-        "mode": sc["run"]["mode"],
-        "rate_model": sc["network"]["rate_model"],
-        "W_0": w0,
-        "D_0": float(sc["network"]["cycle_deadline"]),
-        "sharing": "fdma",
-        "n_loops": len(rows),
+        **_report_head(sc, w0, len(rows)),
         "feasible": bool(res.feasible),
         "reason": res.reason,
         "log10_eps_c_worst": max(r["log10_eps_c"] for r in rows),
@@ -252,6 +245,19 @@ def loops_report(sc: Scenario) -> dict[str, Any]:
         "max_loops": max_loops(models[0], w0),
         "loops": rows,
     }
+
+
+def _report_head(sc: Scenario, w0: float, n: int) -> dict[str, Any]:
+    """The keys every ``cosim bounds --json`` of several loops starts with."""
+    return {"mode": sc["run"]["mode"], "rate_model": sc["network"]["rate_model"], "W_0": w0,
+            "D_0": float(sc["network"]["cycle_deadline"]), "sharing": sc["network"]["sharing"],
+            "n_loops": n}
+
+
+def _loop_row(name: str, status: str, m: NetworkModel, a: Allocation) -> dict[str, Any]:
+    """One loop's row of ``loops``: its allocation status, k_s, LOOP_KEYS, C_u, C_d."""
+    return {"name": name, "allocation": status, "ks": m.ks, **a.as_dict(LOOP_KEYS),
+            "log10_eps_c": a.log10_eps_c, "C_u": a.C_u, "C_d": a.C_d}
 
 
 def _shared_report(sc: Scenario, loops: list[tuple[str, Scenario]], w0: float) -> dict[str, Any]:
@@ -268,18 +274,12 @@ def _shared_report(sc: Scenario, loops: list[tuple[str, Scenario]], w0: float) -
     cmd = [m.horizon * m.gamma / m.period for m in models]
     rows = []
     for (name, _), m, c in zip(loops, models, cmd, strict=True):
-        row = {"name": name, "allocation": status, "ks": m.ks, **a.as_dict(LOOP_KEYS),
-               "log10_eps_c": a.log10_eps_c, "C_u": a.C_u, "C_d": a.C_d}
+        row = _loop_row(name, status, m, a)
         row["lambda_u"], row["lambda_d"] = m.lambda_u, lam_d * c / sum(cmd)
         rows.append(row)
     return {
-        "mode": sc["run"]["mode"],
-        "rate_model": sc["network"]["rate_model"],
-        "W_0": w0,
-        "D_0": float(sc["network"]["cycle_deadline"]),
-        "sharing": "shared",
+        **_report_head(sc, w0, len(rows)),
         "scheduler": sc["network"]["scheduler"],
-        "n_loops": len(rows),
         "feasible": bool(best.feasible),
         "reason": best.reason,
         "lambda_u": agg.lambda_u,

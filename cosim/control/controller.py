@@ -144,16 +144,21 @@ class EdgeController:
         env = self.port.env
         yield events.at_phase(env, 0.0, events.CONTROLLER)
         while self.pending:
-            newest = max(self.pending, key=lambda r: r.j)
-            last = self.last_solved_j
-            for rnd in self.pending:
-                if rnd is not newest or (last is not None and rnd.j <= last):
-                    self._log_skipped(rnd)
-                    self.port.lose(rnd, "stale")
-            self.pending = []
-            if last is None or newest.j > last:
-                yield from self._solve(newest)
+            yield from self._solve_newest()
         self.busy = False
+
+    def _solve_newest(self):
+        """Solve the newest pending round; the older ones (and any already superseded) are
+        stale and lost."""
+        newest = max(self.pending, key=lambda r: r.j)
+        last = self.last_solved_j
+        for rnd in self.pending:
+            if rnd is not newest or (last is not None and rnd.j <= last):
+                self._log_skipped(rnd)
+                self.port.lose(rnd, "stale")
+        self.pending = []
+        if last is None or newest.j > last:
+            yield from self._solve(newest)
 
     def _serve_on_core(self, core: simpy.Resource):
         """:meth:`_serve` on a shared edge server: each solve waits FIFO for one of the
@@ -164,15 +169,7 @@ class EdgeController:
             req = core.request()
             yield req
             yield events.at_phase(env, 0.0, events.CONTROLLER)  # keep the order of the instant
-            newest = max(self.pending, key=lambda r: r.j)
-            last = self.last_solved_j
-            for rnd in self.pending:
-                if rnd is not newest or (last is not None and rnd.j <= last):
-                    self._log_skipped(rnd)
-                    self.port.lose(rnd, "stale")
-            self.pending = []
-            if last is None or newest.j > last:
-                yield from self._solve(newest)
+            yield from self._solve_newest()
             core.release(req)
         self.busy = False
 

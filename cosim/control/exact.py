@@ -307,18 +307,8 @@ class ExactControlStage(ControlStage):
         :meth:`cosim.control.p1.ControlStage.solve`)."""
         t0 = time.perf_counter()
         n, mi = self.horizon, self.inputs
-        nx, nu = self.at.shape[0], n * mi
-        xh = np.asarray(xhat, dtype=float).reshape(nx)
-        d = max(0, int(d))
-        uf = np.zeros(nu)
-        if u_fixed is not None and d > 0:
-            src = np.asarray(u_fixed, dtype=float).reshape(-1)
-            k = min(d, n) * mi
-            if src.size < k:
-                raise ValueError(f"u_fixed needs at least d = {d} entries, got {src.size}")
-            uf[:k] = src[:k]
-        eps_c = float(eps_c)
-        noise_var = float(noise_var)
+        nu = n * mi
+        xh, eps_c, noise_var, d, uf = self._arguments(xhat, eps_c, noise_var, d, u_fixed)
         stab = self.stability_constraint
         # a sum is finite only when every term is (inf - inf is nan)
         finite = (math.isfinite(float(xh.sum())) and math.isfinite(eps_c)

@@ -294,6 +294,22 @@ class ControlStage:
         return u
 
     # ------------------------------------------------------------------ solve
+    def _arguments(self, xhat: Any, eps_c: float, noise_var: float, d: int,
+                   u_fixed: Any) -> tuple[np.ndarray, float, float, int, np.ndarray]:
+        """The solve's arguments as arrays: x_hat (n), eps_c, noise, d >= 0 and the committed
+        commands as the first d m entries of a vector of N m (zeros after)."""
+        n, mi = self.horizon, self.inputs
+        xh = np.asarray(xhat, dtype=float).reshape(self.at.shape[0])
+        d = max(0, int(d))
+        uf = np.zeros(n * mi)
+        if u_fixed is not None and d > 0:
+            src = np.asarray(u_fixed, dtype=float).reshape(-1)
+            k = min(d, n) * mi
+            if src.size < k:
+                raise ValueError(f"u_fixed needs at least d = {d} entries, got {src.size}")
+            uf[:k] = src[:k]
+        return xh, float(eps_c), float(noise_var), d, uf
+
     def solve(
         self,
         xhat: Any,
@@ -314,18 +330,8 @@ class ControlStage:
         """
         t0 = time.perf_counter()
         n, mu = self.horizon, self.inputs
-        nx, nu = self.at.shape[0], n * self.inputs
-        xh = np.asarray(xhat, dtype=float).reshape(nx)
-        d = max(0, int(d))
-        uf = np.zeros(nu)
-        if u_fixed is not None and d > 0:
-            src = np.asarray(u_fixed, dtype=float).reshape(-1)
-            m = min(d, n) * mu
-            if src.size < m:
-                raise ValueError(f"u_fixed needs at least d = {d} entries, got {src.size}")
-            uf[:m] = src[:m]
-        eps_c = float(eps_c)
-        noise_var = float(noise_var)
+        nx, nu = self.at.shape[0], n * mu
+        xh, eps_c, noise_var, d, uf = self._arguments(xhat, eps_c, noise_var, d, u_fixed)
 
         guess = self._guess(xh, eps_c, min(d, n), uf, int(shift))
         par = self._p

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from heapq import heappop, heappush
+from typing import Any
 
 from cosim.network.packet import Packet
 
@@ -77,3 +78,22 @@ class DeadlineQueue:
     def live(self) -> Iterator[Packet]:
         """The live packets in EDF order (not removed)."""
         return (item[2] for item in sorted(self._heap) if not item[2]._gone)
+
+
+class EdfOrder:
+    """What an EDF link reports of its queue: the packet in service (``_head``) first,
+    then the waiting ones (``_wait``, a :class:`DeadlineQueue`) in deadline order.
+    Mixed into the EDF frame link and server."""
+
+    _head: Any
+    _wait: DeadlineQueue
+
+    def queued(self) -> list[Any]:
+        """Packets still queued, in service order (the one in service first)."""
+        h = self._head
+        return ([] if h is None else [h]) + list(self._wait.live())
+
+    @property
+    def queued_bits(self) -> float:
+        """Bits of the packets still queued (whole packets, the one in service included)."""
+        return float(sum(p.bits for p in self.queued()))

@@ -39,7 +39,7 @@ from simpy.events import URGENT
 
 from cosim.names import SCHEDULERS, SERVICES
 from cosim.network.counter import DEFAULT_BLOCK
-from cosim.network.edf import DeadlineQueue
+from cosim.network.edf import DeadlineQueue, EdfOrder
 from cosim.network.packet import INF, Link, OnDepart, Packet, check_bandwidth
 from cosim.network.server import EdfServerLink, ServerLink
 from cosim.network.service import BIT_TOL, NEVER, FrameService
@@ -212,15 +212,19 @@ class FrameLink(Link):
             k_start = self._ke
         return self.frames.finish_frame(k_start, need, self.bandwidth)
 
-    def _enqueue(self, p: Packet, now: float) -> None:
+    def _admit(self, p: Packet, now: float) -> float:
+        """Fix ``p``'s first frame and drop time; the drop time if it is now the earliest."""
         p._ka = self._first_start_at_or_after(now)
-        self._q.append(p)
-        t = INF
         if p.deadline < INF:
             p._td = td = self._drop_time(p)
             heappush(self._heap, (p.deadline, p.seq, p))
             if self._heap[0][2] is p:
-                t = td
+                return td
+        return INF
+
+    def _enqueue(self, p: Packet, now: float) -> None:
+        t = self._admit(p, now)
+        self._q.append(p)
         if self._head is None:
             self._start_head()
             if self._tdep < t:
@@ -302,7 +306,7 @@ class FrameLink(Link):
             self._wake_at(t)
 
 
-class EdfFrameLink(FrameLink):
+class EdfFrameLink(EdfOrder, FrameLink):
     """:class:`FrameLink` serving its waiting packets earliest absolute deadline first.
 
     Non-preemptive at packet level. The head is in service once the first
@@ -328,24 +332,8 @@ class EdfFrameLink(FrameLink):
         self._wait = DeadlineQueue()  # every queued packet but the head; _q holds the head alone
         self._h_k0 = 0  # the head's first frame: in service once that frame has started
 
-    def queued(self) -> list[Packet]:
-        """Packets still queued, in service order (the head first)."""
-        h = self._head
-        return ([] if h is None else [h]) + list(self._wait.live())
-
-    @property
-    def queued_bits(self) -> float:
-        """Bits of the packets still queued (whole packets, served part included)."""
-        return float(sum(p.bits for p in self.queued()))
-
     def _enqueue(self, p: Packet, now: float) -> None:
-        p._ka = self._first_start_at_or_after(now)
-        t = INF
-        if p.deadline < INF:
-            p._td = td = self._drop_time(p)
-            heappush(self._heap, (p.deadline, p.seq, p))
-            if self._heap[0][2] is p:
-                t = td
+        t = self._admit(p, now)
         h = self._head
         if h is not None and (self._h_k0 < p._ka or p.deadline >= h.deadline):
             self._wait.push(p)  # h is in service, or goes first anyway

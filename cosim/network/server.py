@@ -21,7 +21,7 @@ import simpy
 from simpy.events import URGENT
 
 from cosim.network.counter import DEFAULT_BLOCK
-from cosim.network.edf import DeadlineQueue
+from cosim.network.edf import DeadlineQueue, EdfOrder
 from cosim.network.packet import INF, Link, OnDepart, Packet, check_bandwidth
 from cosim.network.service import server_stream
 
@@ -112,7 +112,7 @@ class ServerLink(Link):
             self._wake_at(self._t_evt)
 
 
-class EdfServerLink(ServerLink):
+class EdfServerLink(EdfOrder, ServerLink):
     """:class:`ServerLink` whose waiting packets are served earliest absolute deadline first.
 
     Non-preemptive: the packet in service stays until it departs (or is
@@ -132,16 +132,6 @@ class EdfServerLink(ServerLink):
         super().__init__(env, name, **kwargs)
         self._head: Packet | None = None
         self._wait = DeadlineQueue()
-
-    def queued(self) -> list[Packet]:
-        """Packets still queued, in service order (the one in service first)."""
-        h = self._head
-        return ([] if h is None else [h]) + list(self._wait.live())
-
-    @property
-    def queued_bits(self) -> float:
-        """Bits of the packets still queued (the one in service included)."""
-        return float(sum(p.bits for p in self.queued()))
 
     def _enqueue(self, p: Packet, now: float) -> None:
         if self._head is None:
