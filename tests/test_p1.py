@@ -212,21 +212,30 @@ def test_loop_never_stops_on_slack(euler, constrained):
 
 
 # ---------------------------------------------------------------- warm start
-def test_warm_start_reduces_iterations(euler):
+@pytest.mark.parametrize("seed", [None, 0, 1, 2])
+def test_warm_start_reduces_iterations(euler, seed):
+    """Warm starts save at least a fifth of IPOPT's iterations over a 40-cycle approach.
+
+    Measured: warm / cold = 0.53 on the noise-free approach from X_ini and 0.63-0.65
+    with estimation noise (seeds 0-9), so the 0.8 margin holds with room; a warm start
+    switched off gives 1.0.
+    """
     at, bt, s = euler
     totals = {}
     for warm in (True, False):
         cs = ControlStage(at, bt, P, R, s, horizon=N, stability_constraint=True,
                           warm_start=warm)
+        rng = None if seed is None else np.random.default_rng(seed)
         x = X_INI.copy()
         it = 0
         for _ in range(40):
-            res = cs.solve(x, eps_c=1e-111, noise_var=NOISE_VAR, shift=1)
+            xhat = x if rng is None else x + rng.normal(0.0, np.sqrt(NOISE_VAR), 3)
+            res = cs.solve(xhat, eps_c=1e-111, noise_var=NOISE_VAR, shift=1)
             assert res.status in ("optimal", "acceptable")
             it += res.iterations
             x = at @ x + bt[:, 0] * res.u_sequence[0]
         totals[warm] = it
-    assert totals[True] <= totals[False], totals
+    assert totals[True] <= 0.8 * totals[False], totals
 
 
 # ---------------------------------------------------------------- failure path
