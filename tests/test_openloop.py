@@ -12,6 +12,7 @@ from jsonschema import Draft202012Validator
 from mcap.reader import make_reader
 from scipy import stats
 
+import cosim
 from cosim import scenario
 from cosim.engine.loop import Loop
 from cosim.log import LogReader
@@ -32,15 +33,42 @@ def packets(path, topic):
     return [m for _, _, m in LogReader(path).messages(topic)]
 
 
-def test_tandem_mm1_end_to_end_is_hypoexponential(tmp_path):
-    lam, mu1, mu2 = 0.5, 1.0, 1.5
-    sc = make({
-        "run": {"duration": 60000.0, "seed": 7},
+# Successive sojourns of an M/M/1 queue are correlated (at load 1/2 over some ten
+# packets), and KS needs independent samples: unthinned, the test below rejected
+# at 1 % for 11 of 31 seeds. Every THIN-th packet (40 s apart) is nearly independent:
+# over 100 seeds (vector engine) the thinned tests reject at 5 % for 3-5 of them.
+THIN = 20
+TANDEM = (0.5, 1.0, 1.5)  # lambda, mu_u, mu_d [packet/s]
+
+
+def tandem_scenario(seed: int, duration: float = 60000.0) -> scenario.Scenario:
+    lam, mu1, mu2 = TANDEM
+    return make({
+        "run": {"duration": duration, "seed": seed},
         "plant": {"dt": 2.0},
         "sensing": {"ks": 1, "arrivals": "poisson", "period": 1 / lam},
         "network": {"uplink": {"service": "exponential", "mu": mu1, "deadline": math.inf},
                     "downlink": {"service": "exponential", "mu": mu2, "deadline": math.inf}},
     })
+
+
+def tandem_pvalues(s1: np.ndarray, s2: np.ndarray) -> tuple[float, float, float]:
+    """KS p-values of the thinned sojourns at each node (Exp(mu - lambda)) and end to end
+    (hypoexponential(mu_u - lambda, mu_d - lambda))."""
+    lam, mu1, mu2 = TANDEM
+    a, b = mu1 - lam, mu2 - lam
+
+    def cdf(x):
+        return 1 - (b * np.exp(-a * x) - a * np.exp(-b * x)) / (b - a)
+
+    return (stats.kstest(s1[::THIN], "expon", args=(0, 1 / a)).pvalue,
+            stats.kstest(s2[::THIN], "expon", args=(0, 1 / b)).pvalue,
+            stats.kstest((s1 + s2)[::THIN], cdf).pvalue)
+
+
+def test_tandem_mm1_end_to_end_is_hypoexponential(tmp_path):
+    lam, mu1, mu2 = TANDEM
+    sc = tandem_scenario(7)
     out = tmp_path / "mm1.mcap"
     summary = run_scenario(sc, out=out)
     up = {m["round"]: m["delay"] for m in packets(out, "/net/uplink/packet")}
@@ -48,25 +76,33 @@ def test_tandem_mm1_end_to_end_is_hypoexponential(tmp_path):
     rounds = sorted(set(up) & set(dn))[200:]  # drop the warm-up
     s1 = np.array([up[r] for r in rounds])
     s2 = np.array([dn[r] for r in rounds])
-    a, b = mu1 - lam, mu2 - lam
-    # each node: sojourn ~ Exp(mu - lam)
-    assert stats.kstest(s1, "expon", args=(0, 1 / a)).pvalue > 0.01
-    assert stats.kstest(s2, "expon", args=(0, 1 / b)).pvalue > 0.01
-    assert s1.mean() == pytest.approx(1 / a, rel=0.05)
-
-    # end to end: hypoexponential(a, b)
-    def cdf(x):
-        return 1 - (b * np.exp(-a * x) - a * np.exp(-b * x)) / (b - a)
-
-    total = s1 + s2
-    assert stats.kstest(total, cdf).pvalue > 0.01
-    # Reich: the sojourns of one customer at the two nodes are independent
-    assert abs(stats.pearsonr(s1, s2)[0]) < 0.03
+    # each node: sojourn ~ Exp(mu - lam); end to end: hypoexponential (thinned samples)
+    assert min(tandem_pvalues(s1, s2)) > 0.01
+    assert s1.mean() == pytest.approx(1 / (mu1 - lam), rel=0.05)
+    # Reich: the sojourns of one customer at the two nodes are independent (|r| <= 0.038
+    # over 60 seeds of this length)
+    assert abs(stats.pearsonr(s1, s2)[0]) < 0.05
     # the loop's cycle time is the end-to-end delay (release at once on delivery)
     cycles = {m["round"]: m["cycle_time"] for m in packets(out, "/loop/cycle")}
     for r in rounds[:500]:
         assert cycles[r] == pytest.approx(up[r] + dn[r], abs=1e-9)
     assert summary["links"]["uplink"]["dropped"] == 0
+
+
+def test_tandem_mm1_ks_false_rejections_over_seeds():
+    """The thinned KS tests reject a correct tandem at about their level: over 24 seeds
+    (vector engine, the same 60000 s), each test's rejections at alpha = 5 % stay within
+    the 99.9 % quantile of Binomial(24, alpha), and so does their total over the three."""
+    seeds, alpha = range(100, 124), 0.05
+    rejections = np.zeros(3, dtype=int)
+    for seed in seeds:
+        run = cosim.simulate(tandem_scenario(seed), engine="vector")
+        s1, s2 = (np.asarray(run.delays[k]) for k in ("uplink", "downlink"))
+        n = min(s1.size, s2.size)  # FIFO, no drops: delivery order is round order
+        rejections += np.array(tandem_pvalues(s1[200:n], s2[200:n])) < alpha
+    limit = stats.binom.ppf(0.999, len(seeds), alpha)
+    assert np.all(rejections <= limit), (rejections, limit)
+    assert rejections.sum() <= stats.binom.ppf(0.999, 3 * len(seeds), alpha), rejections
 
 
 def test_deterministic_service_by_hand(tmp_path):
