@@ -25,6 +25,18 @@ from cosim.theory.bounds import (
 from cosim.theory.capacity import capacity_per_hz, effective_capacity, mean_frame_bits
 from cosim.theory.fbl import dispersion, fbl_rate, paper_rate, qinv, shannon_rate
 from cosim.theory.fdma import FdmaResult, fdma_stage, max_loops
+from cosim.theory.snc import (
+    Arrivals,
+    Service,
+    decay_exponent,
+    exponential_service,
+    frame_service,
+)
+from cosim.theory.snc import delay_bound as snc_delay_bound
+from cosim.theory.snc import delay_quantile as snc_delay_quantile
+from cosim.theory.snc import log_cycle_bound as snc_log_cycle_bound
+from cosim.theory.snc import log_delay_bound as snc_log_delay_bound
+from cosim.theory.snc import log_loss_bound as snc_log_loss_bound
 from cosim.theory.stability import (
     agv_continuous,
     agv_discrete,
@@ -34,6 +46,9 @@ from cosim.theory.stability import (
 )
 
 __all__ = [
+    "Arrivals", "Service", "decay_exponent", "exponential_service", "frame_service",
+    "snc_delay_bound", "snc_delay_quantile", "snc_log_cycle_bound", "snc_log_delay_bound",
+    "snc_log_loss_bound",
     "PREDICTED_KEYS", "Allocation", "FdmaResult", "LinkModel", "NetworkModel", "agv_continuous",
     "agv_discrete", "capacity_per_hz", "dare_lyapunov", "decay_rate", "delay_bound", "dispersion",
     "downlink_arrival_rate", "effective_capacity", "fallback_allocation", "fbl_rate",
