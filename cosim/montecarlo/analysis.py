@@ -20,6 +20,8 @@ ratio, sense, verdict; 95 % intervals, see :mod:`cosim.montecarlo.stats`):
   (it would have exceeded its deadline D_max), so the estimate is
   (delivered with delay > d + dropped) / (delivered + dropped). Checked at
   the d where the design bound is 0.1, 0.01 and 0.001, at D_max/2 and at D_max.
+* ``snc_delay``, ``snc_loss`` (per link) and ``snc_cycle``: the SNC bounds
+  (:mod:`cosim.montecarlo.snc_checks`).
 * ``departure_eb`` (at = theta in 1/bit): the empirical effective bandwidth
   of the uplink departures, L_hat(theta) = ln(mean exp(theta A)) / (theta
   tau) [bit/s] over the pooled blocks A (bits departed per block of length
@@ -54,6 +56,7 @@ from scipy.special import logsumexp
 
 from cosim.montecarlo.codec import unpack_arrays
 from cosim.montecarlo.loops import is_multi, loop_rows
+from cosim.montecarlo.snc_checks import snc_verdicts
 from cosim.montecarlo.stats import (
     bootstrap_ci,
     make_verdict,
@@ -228,6 +231,7 @@ def _analyse(model: dict[str, Any], recs: list[dict[str, Any]],
         "cycle_time_p99": p99[0], "cycle_time_p99_ci": [p99[1], p99[2]],
     }
     verdicts.extend(link_verdicts)
+    verdicts.extend(snc_verdicts(model, recs, arrs))
 
     # -- Theorem 2: departures -----------------------------------------------------------------
     dep = model["departure"]

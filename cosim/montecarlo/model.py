@@ -10,7 +10,8 @@ violation bound is checked and the grid of d [s] on which each replication
 counts its delays (CCDF). For the loop: eps_c, D_c,max [s]. For Theorem 2:
 the block length tau [s] of the departure process and the thetas [1/bit] at
 which the empirical effective bandwidth is compared with Chang's L_u(theta)
-(theta_q = theta*_u).
+(theta_q = theta*_u). The SNC bounds (``links[i]["snc"]``, ``snc_cycle``) are
+:func:`cosim.montecarlo.snc_checks.snc_predictions`'.
 
 The model is stored with the point (JSON, NaN and inf as null) and handed to
 the workers, so that all replications of a point count on the same grid. A
@@ -25,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from cosim.montecarlo.snc_checks import snc_predictions
 from cosim.scenario import Scenario
 from cosim.spec import LoopSpec, loop_specs
 from cosim.theory import uplink_departure_rate
@@ -132,6 +134,9 @@ def loop_model(spec: LoopSpec) -> dict[str, Any]:
                 lambda x, w=w_u: up.capacity(x, w)))
         else:
             th["L_u"] = None
+    snc_links, snc_cycle = snc_predictions(spec, links, [_num(alloc.D_c_max), d0])
+    for name, sn in snc_links.items():
+        links[name]["snc"] = sn
     return {
         "allocation": status,
         "feasible": bool(alloc.feasible),
@@ -148,4 +153,5 @@ def loop_model(spec: LoopSpec) -> dict[str, Any]:
         "scale": net.scale,
         "links": links,
         "departure": {"tau": tau, "thetas": thetas},
+        "snc_cycle": snc_cycle,
     }

@@ -167,13 +167,15 @@ def _log_frames(arr: Arrivals, svc: Service, d: np.ndarray, position: int | None
     if terms is None:
         return _log_poisson_frames(arr, svc, d, th, kap)
     h, f, inv, npos, logw = terms
-    k = _frames_in(svc, d)
-    # exponent[d, term, theta] = theta h + (K + f) kappa, minimised over the grid
+    # the bound depends on d only through K(d): evaluate each K once
+    k, back = np.unique(_frames_in(svc, d), return_inverse=True)
+    # exponent[K, term, theta] = theta h + (K + f) kappa, minimised over the grid
     e = (h[None, :, None] * th[None, None, :]
          + (k[:, None, None] + f[None, :, None]) * kap[None, None, :]).min(axis=2)
     # per position: union over its terms (log-sum-exp through an indicator), capped at 1
     out = np.minimum(0.0, _lse_rows(e, inv, npos))
-    return np.minimum(0.0, _lse_rows(out + logw[None, :], np.zeros(npos, dtype=int), 1)[:, 0])
+    out = np.minimum(0.0, _lse_rows(out + logw[None, :], np.zeros(npos, dtype=int), 1)[:, 0])
+    return out[back.ravel()]
 
 
 def _log_poisson_frames(arr: Arrivals, svc: Service, d: np.ndarray, th: np.ndarray,
@@ -192,9 +194,9 @@ def _log_poisson_frames(arr: Arrivals, svc: Service, d: np.ndarray, th: np.ndarr
     out = np.empty(d.size)
     if arr.jitter > 0:
         c = lam * (arr.jitter + tf)
-        k = _frames_in(svc, d)
+        k, back = np.unique(_frames_in(svc, d), return_inverse=True)
         e = th[None, :] * beta + c * x[None, :] + k[:, None] * kap[None, :]
-        return np.minimum(0.0, e.min(axis=1))
+        return np.minimum(0.0, e.min(axis=1))[back.ravel()]
     c = lam * tf
     cx = np.maximum(c * x, 1e-300)
     for i, dl in enumerate(delta):
