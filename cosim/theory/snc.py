@@ -191,7 +191,6 @@ def _log_poisson_frames(arr: Arrivals, svc: Service, d: np.ndarray, th: np.ndarr
     with np.errstate(over="ignore"):
         x = np.expm1(th * beta)  # e^{theta beta} - 1 >= 0
     delta = d / tf
-    out = np.empty(d.size)
     if arr.jitter > 0:
         c = lam * (arr.jitter + tf)
         k, back = np.unique(_frames_in(svc, d), return_inverse=True)
@@ -199,22 +198,23 @@ def _log_poisson_frames(arr: Arrivals, svc: Service, d: np.ndarray, th: np.ndarr
         return np.minimum(0.0, e.min(axis=1))[back.ravel()]
     c = lam * tf
     cx = np.maximum(c * x, 1e-300)
-    for i, dl in enumerate(delta):
-        kf = math.floor(dl)
-        split = min(1.0, max(0.0, dl - kf - ETA))
-        parts = []
-        for w0, w1, kk in ((0.0, split, kf), (split, 1.0, kf - 1)):
-            if w1 <= w0:
-                continue
-            kk = max(0, kk)
+    small = (c * x < 1e-12)[None, :]
+    kf = np.floor(delta)
+    split = np.clip(delta - kf - ETA, 0.0, 1.0)
+    parts = []
+    for w0, w1, kk in ((np.zeros_like(split), split, kf),
+                       (split, np.ones_like(split), np.maximum(0.0, kf - 1.0))):
+        span = w1 - w0
+        with np.errstate(divide="ignore", invalid="ignore"):
             # int_{w0}^{w1} e^{c x (1 - w)} dw = e^{c x (1 - w0)} (1 - e^{-c x (w1 - w0)}) / (c x)
-            integ = cx * (1.0 - w0) + np.log(-np.expm1(-cx * (w1 - w0))) - np.log(cx)
-            small = c * x < 1e-12
-            integ = np.where(small, math.log(w1 - w0), integ)
-            e = th * beta + kk * kap + integ
-            parts.append(min(math.log(w1 - w0), float(e.min())))
-        out[i] = min(0.0, float(np.logaddexp.reduce(parts)))
-    return out
+            integ = (cx[None, :] * (1.0 - w0[:, None])
+                     + np.log(-np.expm1(-cx[None, :] * span[:, None])) - np.log(cx)[None, :])
+            lspan = np.log(span)
+        integ = np.where(small, lspan[:, None], integ)
+        e = (th * beta)[None, :] + kk[:, None] * kap[None, :] + integ
+        e = np.where(span[:, None] > 0, e, -np.inf)
+        parts.append(np.minimum(lspan, e.min(axis=1)))
+    return np.minimum(0.0, np.logaddexp(parts[0], parts[1]))
 
 
 # -- per-packet server ----------------------------------------------------------------------
