@@ -5,12 +5,12 @@ Units: bits, seconds, Hz. The uplink's arrivals are the sensing model: k_s
 packets of beta bits every T_s at once ("synchronous"), evenly spread
 ("staggered"), or Poisson (``sensing.arrivals = "poisson"``). The downlink
 carries one command packet of N gamma bits per round, put when the round's
-last uplink packet is resolved plus the compute delay: at most ``jitter`` =
-(last sensor's offset) + (the latest an uplink packet is resolved) + (compute
-delay) after the round's sensing time. A frame uplink resolves a packet by
-max(D_u, T_f) after its arrival; a verification server may drop a packet
-later than its deadline, so its jitter is unbounded (the downlink bound is
-then 1).
+last uplink packet is resolved plus the wait for the solver and the compute
+delay c (at most 2 c): at most ``jitter`` = (last sensor's offset) + (the
+latest an uplink packet is resolved) + 2 c after the round's sensing time.
+A frame uplink resolves a packet by max(D_u, T_f) after its arrival; a
+verification server may drop a packet later than its deadline, so its jitter
+is unbounded (the downlink bound is then 1).
 """
 
 from __future__ import annotations
@@ -34,8 +34,12 @@ class SncLoop:
     """Both links of a loop as SNC objects, with what the cycle bound needs.
 
     ``deadline_u``, ``deadline_d``: enforced deadlines [s] (inf: none);
-    ``compute``: the compute delay [s] between a round's readiness and its
-    command's put.
+    ``compute``: the longest time [s] between a round's readiness and its
+    command's put (twice the compute delay: the wait for the solver, the solve);
+    ``cycle_cap_u`` [s]: the uplink budget beyond which the round is lost or
+    stale: min(D_u, T_s - offset) in closed loop with c = 0 (a round is stale
+    only if a newer one is ready no later, which needs its last packet's
+    sojourn >= T_s - offset), D_u otherwise.
     """
 
     arr_u: Arrivals
@@ -45,6 +49,7 @@ class SncLoop:
     deadline_u: float
     deadline_d: float
     compute: float
+    cycle_cap_u: float
 
 
 def _service(spec: LoopSpec, name: str) -> Service:
@@ -60,12 +65,22 @@ def _service(spec: LoopSpec, name: str) -> Service:
 
 
 def _compute_delay(spec: LoopSpec) -> float:
+    """Longest time [s] from a round's readiness to its command's put.
+
+    A solve takes the compute delay c; a round that becomes ready while the
+    loop's solver is busy waits at most c for it (only the newest waiting
+    round is solved), so 2 c. Cores shared by several controllers
+    (``edge.cores``) make the wait unbounded unless c = 0.
+    """
     if not spec.closed:
         return 0.0
     c = spec.control.compute_delay
     if c == "measured":
         raise SncUnsupported("control.compute_delay: measured compute delays have no bound")
-    return float(c)
+    c = float(c)
+    if c > 0 and spec.cores is not None:
+        raise SncUnsupported("edge.cores: a shared edge server's queue has no SNC model")
+    return 2.0 * c
 
 
 def _uplink_arrivals(spec: LoopSpec) -> Arrivals:
@@ -111,5 +126,10 @@ def snc_loop(spec: LoopSpec) -> SncLoop:
     """Both links of ``spec`` and the cycle bound's constants (:class:`SncLoop`)."""
     arr_u, svc_u = snc_link(spec, "uplink")
     arr_d, svc_d = snc_link(spec, "downlink")
-    return SncLoop(arr_u, svc_u, arr_d, svc_d, float(spec.uplink.deadline),
-                   float(spec.downlink.deadline), _compute_delay(spec))
+    d_u, c = float(spec.uplink.deadline), _compute_delay(spec)
+    cap = d_u
+    if spec.closed and c == 0:
+        offset = (arr_u.packets - 1) * arr_u.period / arr_u.packets \
+            if arr_u.kind == "staggered" else 0.0
+        cap = min(d_u, (spec.period - offset) * (1 - 1e-9))
+    return SncLoop(arr_u, svc_u, arr_d, svc_d, d_u, float(spec.downlink.deadline), c, cap)

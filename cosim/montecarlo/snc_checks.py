@@ -9,7 +9,8 @@ bound at the enforced deadline, the delays [s] where the bound is 1e-3 and
 two SNC points); for the loop, the cycle-time bound at D_c,max, D_0 and at its
 own 1e-3 and 1e-6 points. A link whose SNC model does not exist (ideal,
 deterministic or shared links, the joint P1 changing the allocation during
-the run, a measured compute delay) gets ``{"available": false, "why": ...}``.
+the run, a measured compute delay) gets ``{"available": false, "why": ...}``;
+so does the cycle under a compute delay > 0 (stale rounds are lost).
 
 :func:`snc_verdicts` judges them against the replications:
 
@@ -51,7 +52,7 @@ def cycle_quantile(lp, eps: float) -> float:
 
     def ok(x: float) -> bool:
         return snc.log_cycle_bound(lp.arr_u, lp.svc_u, lp.arr_d, lp.svc_d, x,
-                                   deadline_u=lp.deadline_u, deadline_d=lp.deadline_d,
+                                   deadline_u=lp.cycle_cap_u, deadline_d=lp.deadline_d,
                                    compute=lp.compute) <= target
 
     hi = 1e-3
@@ -117,12 +118,15 @@ def snc_predictions(spec: LoopSpec, links: dict[str, Any], cycle_at: list[float]
             "points": [{"at": d, "point": tag, "log_bound": _num(b), "bound": math.exp(b)}
                        for (d, tag), b in zip(pts, lb, strict=True)],
         }
+    if lp.compute > 0:
+        return out, _unavailable("control.compute_delay: a busy solver loses rounds as stale, "
+                                 "which the cycle bound does not cover")
     cq = {tag: cycle_quantile(lp, eps) for tag, eps in LEVELS}
     cpts = sorted({(float(d), "check") for d in cycle_at if d is not None and d > 0}
                   | {(q, tag) for tag, q in cq.items() if math.isfinite(q)})
     cat = np.array([d for d, _ in cpts], dtype=float)
     clb = snc.log_cycle_bound(lp.arr_u, lp.svc_u, lp.arr_d, lp.svc_d, cat,
-                              deadline_u=lp.deadline_u, deadline_d=lp.deadline_d,
+                              deadline_u=lp.cycle_cap_u, deadline_d=lp.deadline_d,
                               compute=lp.compute) if cat.size else np.zeros(0)
     cycle = {
         "available": True, "compute": lp.compute, **{f"d_{tag}": _num(q) for tag, q in cq.items()},

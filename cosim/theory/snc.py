@@ -365,7 +365,7 @@ def log_cycle_bound(arr_u: Arrivals, svc_u: Service, arr_d: Arrivals, svc_d: Ser
 
     Composition: a union bound over the split of d. The round is ready when its
     last uplink packet is resolved (x after the round's start: the last
-    packet's offset plus its sojourn); the command then waits ``compute`` s
+    packet's offset plus its sojourn); the command is put at most ``compute`` s later
     and its downlink sojourn. For every x, {cycle > d} is contained in {last
     uplink packet's sojourn > min(x - offset, D_u)} or {downlink sojourn >
     min(d - x - compute, D_d)} (a lost round, by drops, is in the first or the
