@@ -167,3 +167,31 @@ def test_snc_loop_of_table1_and_cycle_bound():
     # the cycle takes at least the uplink's last packet's time: the bound is above its bound
     lu = log_delay_bound(lp.arr_u, lp.svc_u, d, position=10)
     assert np.all(lc >= lu - 1e-12)
+
+
+def test_adapter_jitter_compute_delay_and_unsupported_links():
+    from cosim.montecarlo.snc_checks import snc_predictions
+    from cosim.snc_model import SncUnsupported
+
+    t1 = ROOT / "scenarios" / "paper-table1.toml"
+    base = loop_spec(scenario.load(t1))
+    slow = loop_spec(scenario.load(t1, {"control.compute_delay": 0.004}))
+    a0, a1 = snc_link(base, "downlink")[0], snc_link(slow, "downlink")[0]
+    assert a1.jitter - a0.jitter == pytest.approx(0.008)  # wait for the solver + the solve
+    # staggered: the last sensor's offset (k_s - 1) T_s / k_s is in the jitter
+    st = loop_spec(scenario.load(t1, {"sensing.phase": "staggered"}))
+    assert snc_link(st, "downlink")[0].jitter - a0.jitter == pytest.approx(0.045)
+    assert snc_link(st, "uplink")[0].kind == "staggered"
+    # closed loop, c = 0: a round is stale only after a period of uplink sojourn
+    assert snc_loop(base).cycle_cap_u == pytest.approx(base.period, rel=1e-6)
+    for over in ({"network.ideal": True}, {"run.mode": "open-loop",
+                                           "network.uplink.service": "deterministic",
+                                           "network.uplink.rate": 1e6}):
+        with pytest.raises(SncUnsupported):
+            snc_loop(loop_spec(scenario.load(t1, over)))
+    joint = loop_spec(scenario.load(t1, {"control.p1": "joint"}))
+    links, cycle = snc_predictions(joint, {}, [])
+    assert not cycle["available"] and not links["uplink"]["available"]
+    links, cycle = snc_predictions(slow, {n: {"check_d": []} for n in ("uplink", "downlink")},
+                                   [0.15])
+    assert links["uplink"]["available"] and not cycle["available"]  # stale rounds at c > 0
