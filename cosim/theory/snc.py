@@ -139,9 +139,8 @@ def _plan(arr: Arrivals, svc: Service, position: int | None):
     if arr.kind == "poisson":
         return th, kap, None
     t = frame_terms(arr, svc.frame_time, position)
-    pos = np.asarray(t.pos)
-    uniq, inv = np.unique(pos, return_inverse=True)
-    logw = np.log(np.array([t.weight[int(np.flatnonzero(pos == u)[0])] for u in uniq]))
+    uniq, first, inv = np.unique(np.asarray(t.pos), return_index=True, return_inverse=True)
+    logw = np.log(np.asarray(t.weight)[first])
     return th, kap, (np.asarray(t.h), np.asarray(t.f), inv, uniq.size, logw)
 
 

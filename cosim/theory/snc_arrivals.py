@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 #: floating-point slack [frames] on every frame count (the grids are computed in floats)
 ETA = 1e-6
@@ -124,6 +125,24 @@ def _pack(rows, step_packets: float, step_frames: int, step_time: float) -> Term
                  float(step_time))
 
 
+def walk_periods(ratio: float) -> int:
+    """Periods per walk step for ``ratio`` frames per period.
+
+    A step of P periods holds floor(P ratio) whole frames for sure, so its
+    service rate floor(P ratio) / P frames per period grows towards ratio with
+    the right P (15.33 frames per period: 15 for P = 1, 46/3 for P = 3). The
+    fewest periods within 0.1 % of the best rate over P <= max(8, 4/ratio),
+    at most 256: more periods per step cost union terms (P per place).
+    """
+    top = min(256, max(8, math.ceil(4.0 / ratio)))
+    rates = [(_frames(p * ratio) / p, p) for p in range(1, top + 1)]
+    best = max(r for r, _ in rates)
+    if best <= 0:
+        return top
+    return min(p for r, p in rates if r >= best * (1 - 1e-3))
+
+
+@lru_cache(maxsize=4096)
 def frame_terms(arr: Arrivals, frame_time: float, position: int | None = None) -> Terms:
     """Terms of a frame server (frames of ``frame_time`` s); bits in ``h``, frames in ``f``.
 
@@ -133,8 +152,7 @@ def frame_terms(arr: Arrivals, frame_time: float, position: int | None = None) -
     """
     beta, tf, per = arr.packet_bits, frame_time, arr.period
     ratio = per / tf  # frames per period
-    # periods per walk step: the fewest whose span holds a whole frame
-    p_step = 1 if _frames(ratio) >= 1 else math.ceil((1.0 + 2 * ETA) / ratio)
+    p_step = walk_periods(ratio)
     n_step = _frames(p_step * ratio)
     rows: list[tuple[int, float, float, float, bool]] = []
     if arr.kind == "batch":
@@ -165,6 +183,7 @@ def frame_terms(arr: Arrivals, frame_time: float, position: int | None = None) -
     raise ValueError("poisson arrivals have no static terms")
 
 
+@lru_cache(maxsize=1024)
 def packet_terms(arr: Arrivals, position: int | None = None) -> Terms:
     """Terms of a per-packet server: head packets in ``h``, time credit [s] in ``f``.
 
