@@ -105,8 +105,9 @@ SHIPPED = sorted(p.name for p in ROOT.glob("*.toml"))
 
 @pytest.mark.parametrize("name", SHIPPED)
 def test_shipped_scenarios_have_no_violated_snc_verdict(name):
-    """Every shipped scenario, every sweep point, short runs (one replication; 0.5 s for
-    factory.toml's cells of up to 16 loops): no SNC verdict is violated."""
+    """Every shipped scenario, every sweep point (factory.toml: its first, 7 loops), short
+    runs, one replication: no SNC verdict is violated (all points of all scenarios, longer:
+    the report's command)."""
     from cosim.montecarlo.analysis import analyse_point
     from cosim.montecarlo.codec import pack_arrays
     from cosim.montecarlo.sweep import prepare
@@ -116,7 +117,8 @@ def test_shipped_scenarios_have_no_violated_snc_verdict(name):
     sc = scenario.load(ROOT / name, {"run.duration": dur})
     engine = "vector" if sc["run"]["mode"] == "open-loop" else "simpy"
     seen = 0
-    for i, (_, psc) in enumerate(prepare(sc)):
+    points = prepare(sc)[:1] if name == "factory.toml" else prepare(sc)  # 7 loops; 19 at the end
+    for i, (_, psc) in enumerate(points):
         model = json.loads(json.dumps(clean(point_model(psc))))
         record, arrays = run_replication(psc, model, i, 0, 11 + i, engine)
         res = analyse_point(model, [(record, pack_arrays(arrays))])
