@@ -7,11 +7,31 @@ the network stage of P1) lives in :mod:`cosim.theory`; scenarios in
 line in :mod:`cosim.cli`. The Python API (:mod:`cosim.api`):
 :func:`load_scenario`, :func:`simulate`, :func:`bounds`, :func:`replay` and
 :func:`validate`; bad input raises :class:`ScenarioError`.
+
+The API names are imported on first use, so that ``import cosim`` (and the
+command line's start, which installs its signal handlers first) stays light.
 """
 
-from cosim.api import Simulation, bounds, load_scenario, replay, simulate, validate
+from __future__ import annotations
+
+from typing import Any
+
 from cosim.errors import EngineError, ScenarioError
 from cosim.version import __version__
 
 __all__ = ["EngineError", "ScenarioError", "Simulation", "__version__", "bounds",
            "load_scenario", "replay", "simulate", "validate"]
+
+_API = ("Simulation", "bounds", "load_scenario", "replay", "simulate", "validate")
+
+
+def __getattr__(name: str) -> Any:
+    if name in _API:
+        from cosim import api
+
+        return getattr(api, name)
+    raise AttributeError(f"module 'cosim' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_API))

@@ -10,8 +10,8 @@ This module imports nothing from cosim, so that any module may import it.
 
 from __future__ import annotations
 
-__all__ = ["EngineError", "LogError", "LogPathError", "ScenarioError", "StoreError",
-           "UsageError"]
+__all__ = ["EngineError", "LogError", "LogPathError", "OutputError", "ScenarioError",
+           "StoreError", "UsageError"]
 
 
 class UsageError(Exception):
@@ -39,3 +39,15 @@ class EngineError(ValueError):
 
 class LogPathError(ValueError):
     """The log file cannot be created (a bad ``--out``)."""
+
+
+class OutputError(Exception):
+    """An output (log, store, report, figure) cannot be written; one line naming the argument.
+
+    ``status``: 2 for a bad path (a directory, under a regular file, read-only),
+    1 for an I/O failure (a full disk).
+    """
+
+    def __init__(self, message: str, status: int = 2) -> None:
+        super().__init__(message)
+        self.status = status

@@ -216,7 +216,9 @@ def simulate_scenario(
             writer.close()
     except (Interrupted, KeyboardInterrupt) as exc:
         guard.closing = True
-        status = exc.status if isinstance(exc, Interrupted) else 130
+        # a KeyboardInterrupt from a solve the signal cut (cosim.control.p1): its signal
+        status = (exc.status if isinstance(exc, Interrupted)
+                  else 128 + guard.signum if guard.signum is not None else 130)
         if writer is not None:
             writer.close()
         try:

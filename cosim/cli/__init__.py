@@ -1,26 +1,28 @@
 """The ``cosim`` command line.
 
 Bad input ends with exit status 2 and one line ``cosim: error: ...`` naming
-the dotted key or argument; nothing is left half-written.
+the dotted key or argument; nothing is left half-written. Every command runs
+inside one error boundary (:mod:`~cosim.cli.boundary`, which documents every
+exit status; ``--debug`` or ``COSIM_DEBUG=1`` shows tracebacks).
 
 One module per group of subcommands, each registering its parsers:
 :mod:`~cosim.cli.run` (``bounds``, ``run``, ``keys``), :mod:`~cosim.cli.replay`
 (``replay``), :mod:`~cosim.cli.validate` (``validate``, ``report``);
-:mod:`~cosim.cli.output` prints. The command line may import any part of
-cosim; no part of cosim imports it (``cosim/__main__.py`` aside).
+:mod:`~cosim.cli.output` prints; :mod:`~cosim.cli.paths` checks output paths.
+The command line may import any part of cosim; no part of cosim imports it
+(``cosim/__main__.py`` aside). This module imports the subcommands (numpy,
+CasADi, ...) only inside :func:`main`, after the signal handlers are set.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from collections.abc import Sequence
-from typing import NoReturn
+from typing import Any, NoReturn
 
-from cosim.cli import replay, run, validate
-from cosim.cli.output import print_json
-from cosim.errors import LogError, ScenarioError, UsageError
+from cosim.cli.boundary import early_handlers, guarded
+from cosim.errors import UsageError
 from cosim.version import __version__
 
 __all__ = ["UsageError", "build_parser", "main", "print_json"]
@@ -33,9 +35,14 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every subcommand."""
+    from cosim.cli import replay, run, validate
+
     p = _Parser(prog="cosim", description="Network-control co-simulator of wireless "
                 "industrial control loops (finite-blocklength links, P1 receding horizon).")
     p.add_argument("--version", action="version", version=f"cosim {__version__}")
+    p.add_argument("--debug", action="store_true",
+                   help="print the traceback of an error (also: COSIM_DEBUG=1); "
+                        "anywhere on the command line")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
     run.add_bounds_parser(sub)
     run.add_run_parser(sub)
@@ -46,18 +53,27 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _command(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.func(args) or 0)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the console script; returns the exit status."""
-    try:
-        args = build_parser().parse_args(argv)
-        return int(args.func(args) or 0)
-    except (UsageError, ScenarioError, LogError) as exc:
-        print(f"cosim: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("cosim: interrupted", file=sys.stderr)
-        return 130
-    except BrokenPipeError:  # the reader went away (| head): stop quietly, as Unix tools do
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, sys.stdout.fileno())  # no second error when Python flushes stdout
-        return 141
+    """Entry point of the console script; returns the exit status.
+
+    Without ``argv`` (the program itself) SIGINT/SIGTERM end it at once until
+    the command starts, and are ignored once its output is written; with
+    ``argv`` (an in-process call) the caller's handlers are restored.
+    """
+    process = argv is None
+    if process:
+        early_handlers()
+    return guarded(list(sys.argv[1:] if argv is None else argv), _command, process=process)
+
+
+def __getattr__(name: str) -> Any:
+    if name == "print_json":
+        from cosim.cli.output import print_json
+
+        return print_json
+    raise AttributeError(f"module 'cosim.cli' has no attribute {name!r}")

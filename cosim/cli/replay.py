@@ -13,7 +13,9 @@ import os
 import sys
 from typing import Any
 
+from cosim.atomic import atomic_path
 from cosim.cli.output import loops_header, per_loop, print_json
+from cosim.cli.paths import check_file_target, writing
 from cosim.errors import UsageError
 from cosim.fmt import num, si
 from cosim.log import LogReader
@@ -105,8 +107,9 @@ def _check_plot_path(path: str) -> None:
     if ext not in _PLOT_EXT:
         raise UsageError(f"--plot: the figure file must end in .png or .svg, got {path!r}")
     parent = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(parent):
+    if not os.path.exists(parent):
         raise UsageError(f"--plot: directory {parent!r} does not exist")
+    check_file_target("--plot", path)
 
 
 def _title(path: str, s: dict[str, Any], meta_sc: dict[str, Any]) -> str:
@@ -150,16 +153,8 @@ def _float(x: Any) -> float:
 def _write_plot(path: str, rp: Replay, summary: dict[str, Any], title: str) -> None:
     from cosim.report.figures import replay_figure
 
-    ext = os.path.splitext(path)[1].lower()
-    tmp = f"{path}.tmp{os.getpid()}{ext}"
-    try:
-        replay_figure(figure_data(rp, title, summary), tmp)
-        os.replace(tmp, path)
-    except OSError as exc:
-        raise UsageError(f"--plot: cannot write {path!r} ({exc.strerror or exc})") from None
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    with writing("--plot", path), atomic_path(path) as tmp:  # whole or not at all
+        replay_figure(figure_data(rp, title, summary), str(tmp))
 
 
 def cmd_replay(args: argparse.Namespace) -> int:

@@ -9,6 +9,7 @@ import sys
 from typing import Any
 
 from cosim.cli.output import loops_header, print_json
+from cosim.cli.paths import check_file_target, writing
 from cosim.errors import EngineError, LogPathError, UsageError
 from cosim.fmt import si
 from cosim.names import ENGINES
@@ -87,11 +88,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     out = None if args.no_log else (args.out or str(default_log_path(sc, seed)))
     if out is not None and not out.endswith(".mcap"):
         raise UsageError(f"--out: the log file must end in .mcap, got {out!r}")
+    if out is not None:
+        check_file_target("--out", out)
     progress = Progress(float(sc["run"]["duration"]))
     try:
-        summary = run_scenario(sc, seed=seed, out=out, progress=progress, handle_signals=True,
-                               engine=args.engine, live_port=port, realtime=args.realtime,
-                               on_live=_announce_live)
+        with writing("--out", out or ""):  # a full disk while logging: one line, exit 1
+            summary = run_scenario(sc, seed=seed, out=out, progress=progress,
+                                   handle_signals=True, engine=args.engine, live_port=port,
+                                   realtime=args.realtime, on_live=_announce_live)
     except (LogPathError, EngineError) as exc:
         raise UsageError(str(exc)) from None
     except Interrupted as exc:

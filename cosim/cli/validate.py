@@ -13,13 +13,16 @@ from __future__ import annotations
 import argparse
 import os
 import signal
+import sqlite3
 import sys
 from pathlib import Path
 from typing import Any
 
 from cosim.cli.output import print_json
+from cosim.cli.paths import check_dir_target, check_file_target, writing
 from cosim.errors import EngineError, StoreError, UsageError
 from cosim.fmt import num
+from cosim.montecarlo.address import check_address
 from cosim.montecarlo.store import DEFAULT_STORE
 from cosim.names import ENGINES
 
@@ -98,8 +101,11 @@ def cmd_validate(args: argparse.Namespace) -> int:
             raise UsageError("--executor dask: needs dask[distributed] (pip install 'cosim[dask]')")
     sc = scenario.load(args.scenario, args.overrides)
     engine = getattr(args, "engine", None) or "simpy"
-    if Path(args.store).is_dir():
-        raise UsageError(f"--store: {args.store} is a directory")
+    check_file_target("--store", args.store)
+    if args.report:
+        check_dir_target("--report", args.report)
+    if args.scheduler:
+        check_address(args.scheduler)
 
     def _term(signum: int, frame: Any) -> None:  # noqa: ARG001
         raise _Terminated()
@@ -118,6 +124,9 @@ def cmd_validate(args: argparse.Namespace) -> int:
         raise UsageError(f"--store: {exc}") from None
     except EngineError as exc:
         raise UsageError(f"--engine {engine}: {exc}") from None
+    except sqlite3.OperationalError as exc:  # the store's disk is full, say
+        with writing("--store", args.store):
+            raise exc from None
     except OSError as exc:
         if args.scheduler:
             raise UsageError(f"--scheduler: cannot reach {args.scheduler} ({exc})") from None
@@ -127,8 +136,9 @@ def cmd_validate(args: argparse.Namespace) -> int:
     if args.report:
         from cosim.report.html import write_report
 
-        paths = write_report(args.store, args.report, scenario=res["scenario_hash"],
-                             reps=args.reps)
+        with writing("--report", args.report):
+            paths = write_report(args.store, args.report, scenario=res["scenario_hash"],
+                                 reps=args.reps)
         where = f"report written to {paths['html']} and {paths['markdown']}"
         print(("cosim: " + where) if args.json else where,
               file=sys.stderr if args.json else sys.stdout)
@@ -145,8 +155,10 @@ def cmd_report(args: argparse.Namespace) -> int:
 
     if not Path(args.store).is_file():
         raise UsageError(f"STORE: {args.store}: no such file")
+    check_dir_target("--out", args.out)
     try:
-        paths = write_report(args.store, args.out, scenario=args.scenario)
+        with writing("--out", args.out):
+            paths = write_report(args.store, args.out, scenario=args.scenario)
     except StoreError as exc:
         raise UsageError(f"STORE: {exc}") from None
     except LookupError as exc:

@@ -21,7 +21,15 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from cosim.control.p1 import _BASE_OPTIONS, _STATUS, ControlResult, ControlStage, control_terms
+from cosim.control.p1 import (
+    _BASE_OPTIONS,
+    _STATUS,
+    ControlResult,
+    ControlStage,
+    control_terms,
+    holding_signals,
+    raise_if_interrupted,
+)
 from cosim.theory import Allocation, NetworkModel
 
 
@@ -91,6 +99,7 @@ class JointStage:
         self.prev = np.concatenate([np.zeros(n), [start.W_u / w0, start.W_d / w0],
                                     [l_u, l_d], [0.0]])
 
+    @holding_signals
     def solve(self, xhat: Any, noise_var: float, d: int, u_fixed: Any) -> JointResult:
         """Solve for this cycle from the estimate; entries k < d fixed to ``u_fixed``."""
         t0 = time.perf_counter()
@@ -110,6 +119,7 @@ class JointStage:
             lbx[:d] = ubx[:d] = x0[:d] = uf[:d]
         sol = self.solver(x0=x0, p=par, lbx=lbx, ubx=ubx, lbg=self.lbg, ubg=self.ubg)
         st = self.solver.stats()
+        raise_if_interrupted(str(st.get("return_status")), sol)
         status = _STATUS.get(str(st.get("return_status")), "solver_fallback")
         x = sol["x"].full().ravel()
         if status == "solver_fallback" or not np.all(np.isfinite(x)):

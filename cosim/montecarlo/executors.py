@@ -34,8 +34,10 @@ import os
 import signal
 import sys
 import threading
+import time
 from typing import Any
 
+from cosim.montecarlo.address import HANDSHAKE_TIMEOUT, probe
 from cosim.montecarlo.worker import run_batch, warm_up
 
 #: modules the forkserver imports once, so that workers start warm
@@ -83,7 +85,45 @@ LOCAL_CLUSTER_CONFIG = {
 }
 
 
-def _init_worker() -> None:
+#: Linux prctl option: the signal a process gets when its parent dies
+PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent(parent: int | None = None) -> str:
+    """End this process when ``parent`` (the pid that started it; None: the current
+    parent) ends; returns how ("pdeathsig" or "watch").
+
+    Linux: ``prctl(PR_SET_PDEATHSIG, SIGKILL)`` (the kernel kills the worker
+    when the process that forked it ends; a forkserver's worker dies with the
+    forkserver, which ends with the pool's owner); elsewhere, or if prctl
+    fails, a daemon thread that polls the parent pid every 0.5 s. Either way
+    a worker whose parent is already gone exits at once.
+    """
+    parent = os.getppid() if parent is None else parent
+    how = "watch"
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            if libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) == 0:
+                how = "pdeathsig"
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent:  # the parent died before the death signal was armed
+        os._exit(1)
+    if how == "watch":
+        def watch() -> None:
+            while os.getppid() == parent:
+                time.sleep(0.5)
+            os._exit(1)
+
+        threading.Thread(target=watch, name="cosim-parent-watch", daemon=True).start()
+    return how
+
+
+def _init_worker(parent: int | None) -> None:
+    die_with_parent(parent)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)  # not the parent's handler, if forked
     warm_up()
@@ -112,8 +152,10 @@ class LocalExecutor:
         self.pool = self._new_pool()
 
     def _new_pool(self) -> cf.ProcessPoolExecutor:
+        # a worker's parent: this process (fork, spawn) or the forkserver
+        parent = os.getpid() if self._method != "forkserver" else None
         return cf.ProcessPoolExecutor(self.workers, mp_context=mp.get_context(self._method),
-                                      initializer=_init_worker)
+                                      initializer=_init_worker, initargs=(parent,))
 
     def submit(self, payload: dict[str, Any]) -> Any:
         """Start one batch; returns a handle for :meth:`wait` and :meth:`result`."""
@@ -186,9 +228,10 @@ class DaskExecutor:
                     dashboard_address=None, silence_logs=logging.ERROR)
             self.client = distributed.Client(self.cluster)
         else:
+            probe(address)  # a Dask scheduler's handshake within 10 s, or an OSError
             try:
-                self.client = distributed.Client(address, timeout=10)
-            except ValueError as exc:  # a malformed address: say so as a connection failure
+                self.client = distributed.Client(address, timeout=HANDSHAKE_TIMEOUT)
+            except (ValueError, TypeError) as exc:  # a malformed address: a connection failure
                 raise OSError(f"bad scheduler address: {exc}") from None
         self.client.run(warm_up)
         self._n = 0

@@ -24,12 +24,14 @@ again (and replaced if it succeeds) when the sweep is run again.
 from __future__ import annotations
 
 import json
+import os
 import sqlite3
 import time
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+from cosim.atomic import temp_name
 from cosim.errors import StoreError
 from cosim.jsonsafe import clean
 from cosim.version import __version__
@@ -51,29 +53,107 @@ CREATE TABLE IF NOT EXISTS replication (
 """
 
 
+#: the columns of each table of a cosim store (a file whose tables differ is refused)
+_COLUMNS = {
+    "scenario": {"hash", "source", "scenario", "cosim_version", "created"},
+    "point": {"hash", "point", "overrides", "model"},
+    "replication": {"hash", "point", "rep", "seed", "status", "attempts", "record", "arrays",
+                    "error", "cosim_version", "wall_seconds"},
+}
+_MAGIC = b"SQLite format 3\x00"
+
+
+def check_store_file(path: str | Path) -> None:
+    """Refuse (StoreError) an existing file that is not a cosim store, writing nothing to it.
+
+    It must be an SQLite database (its 16-byte header) whose tables are exactly
+    ``scenario``, ``point`` and ``replication`` with their columns. It is read
+    as immutable (no lock, no journal files), so the check writes nothing at all.
+    """
+    p = Path(path)
+    if p.is_dir():
+        raise StoreError(f"{path}: is a directory, not a store")
+    try:
+        with open(p, "rb") as fh:
+            head = fh.read(len(_MAGIC))
+    except OSError as exc:
+        raise StoreError(f"{path}: cannot read store ({exc.strerror or exc})") from None
+    if head != _MAGIC:
+        what = "an empty file" if not head else "not an SQLite database"
+        raise StoreError(f"{path}: {what}, so not a cosim validation store")
+    try:
+        conn = sqlite3.connect(f"{p.resolve().as_uri()}?mode=ro&immutable=1", uri=True)
+        try:
+            tables = {r[0]: {c[1] for c in conn.execute(f"PRAGMA table_info('{r[0]}')")}
+                      for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table' "
+                                            "AND name NOT LIKE 'sqlite_%'").fetchall()}
+        finally:
+            conn.close()
+    except sqlite3.DatabaseError as exc:
+        raise StoreError(f"{path}: cannot open store ({exc})") from None
+    if tables != _COLUMNS:
+        raise StoreError(f"{path}: not a cosim validation store (its tables "
+                         f"{sorted(tables) or 'none'} are not scenario, point, replication "
+                         "with cosim's columns)")
+
+
 class Store:
-    """An open validation store (one SQLite connection; use as a context manager)."""
+    """An open validation store (one SQLite connection; use as a context manager).
+
+    An existing file must be a cosim store (:func:`check_store_file`), checked
+    before anything is written to it. A new store (``create``) is only made on
+    the first write: until then reads see an empty store in memory; then the
+    tables are written under a temporary name beside ``path`` (WAL mode set)
+    and linked to ``path`` (:mod:`cosim.atomic`), so that a file under the
+    final name is always a whole cosim store, and a failure before the first
+    write leaves no file at all.
+    """
 
     def __init__(self, path: str | Path, *, create: bool = True) -> None:
         self.path = Path(path)
-        if not create and not self.path.is_file():
+        self._pending = False
+        if self.path.exists():
+            check_store_file(self.path)
+            self.conn = self._open(self.path)
+        elif not create:
             raise StoreError(f"{path}: no such store")
-        if create:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
+        else:
+            self.conn = sqlite3.connect(":memory:")
+            self.conn.executescript(_SCHEMA)
+            self._pending = True
+
+    @staticmethod
+    def _open(path: Path) -> sqlite3.Connection:
         try:
-            self.conn = sqlite3.connect(str(self.path), timeout=30.0)
-            self.conn.execute("PRAGMA journal_mode=WAL")
-            self.conn.execute("PRAGMA synchronous=NORMAL")
-            if create:
-                with self.conn:
-                    self.conn.executescript(_SCHEMA)
-            else:
-                names = {r[0] for r in self.conn.execute(
-                    "SELECT name FROM sqlite_master WHERE type='table'")}
-                if not {"scenario", "point", "replication"} <= names:
-                    raise StoreError(f"{path}: not a cosim validation store")
+            conn = sqlite3.connect(str(path), timeout=30.0)
+            conn.execute("PRAGMA journal_mode=WAL")
+            conn.execute("PRAGMA synchronous=NORMAL")
         except sqlite3.DatabaseError as exc:
             raise StoreError(f"{path}: cannot open store ({exc})") from None
+        return conn
+
+    def _materialise(self) -> None:
+        """Create the store file (first write): tables under a temporary name, then linked."""
+        if not self._pending:
+            return
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = temp_name(self.path)
+        try:
+            conn = sqlite3.connect(str(tmp))
+            try:
+                conn.executescript(_SCHEMA)
+                conn.execute("PRAGMA journal_mode=WAL")  # kept in the file's header
+            finally:
+                conn.close()
+            try:
+                os.link(tmp, self.path)  # never over a store another run just created
+            except FileExistsError:
+                check_store_file(self.path)
+        finally:
+            tmp.unlink(missing_ok=True)
+        self.conn.close()
+        self.conn = self._open(self.path)
+        self._pending = False
 
     def close(self) -> None:
         """Close the connection."""
@@ -92,6 +172,7 @@ class Store:
 
         Points already stored keep their first model.
         """
+        self._materialise()
         with self.conn:
             self.conn.execute(
                 "INSERT OR IGNORE INTO scenario VALUES (?, ?, ?, ?, ?)",
@@ -140,6 +221,7 @@ class Store:
                          "ok" if o["ok"] else "failed", int(o["attempt"]), rec,
                          o.get("arrays"), o.get("error"), __version__,
                          float(o.get("wall_seconds") or 0.0)))
+        self._materialise()
         with self.conn:
             self.conn.executemany(
                 "INSERT INTO replication VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) "

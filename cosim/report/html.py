@@ -25,11 +25,11 @@ from __future__ import annotations
 import base64
 import html
 import json
-import os
 import time
 from pathlib import Path
 from typing import Any
 
+from cosim.atomic import write_atomic
 from cosim.fmt import num
 from cosim.montecarlo.analysis import analyse_point
 from cosim.montecarlo.store import Store
@@ -178,12 +178,7 @@ def _label(ov: dict[str, Any]) -> str:
 
 
 def _write(path: Path, data: bytes | str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    if isinstance(data, str):
-        tmp.write_text(data, encoding="utf-8")
-    else:
-        tmp.write_bytes(data)
-    os.replace(tmp, path)
+    write_atomic(path, data, fsync=False)  # whole or not at all (cosim.atomic)
 
 
 def _sections(st: Store, scenario: str | None, reps: int | None) -> list[dict[str, Any]]:
