@@ -21,15 +21,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from cosim.control.p1 import (
-    _BASE_OPTIONS,
-    _STATUS,
-    ControlResult,
-    ControlStage,
-    control_terms,
-    holding_signals,
-    raise_if_interrupted,
-)
+from cosim.control.interrupts import holding_signals, raise_if_interrupted
+from cosim.control.p1 import _BASE_OPTIONS, _STATUS, ControlResult, ControlStage, control_terms
 from cosim.theory import Allocation, NetworkModel
 
 

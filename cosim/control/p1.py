@@ -28,19 +28,15 @@ shifted-and-padded sequence (status ``"solver_fallback"``).
 
 from __future__ import annotations
 
-import functools
 import math
-import signal
-import threading
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Any
 
 import casadi as ca
 import numpy as np
 
+from cosim.control.interrupts import holding_signals, raise_if_interrupted
 from cosim.control.terms import control_terms
 from cosim.theory.stability import dare_lyapunov, lqr_gain
 
@@ -48,76 +44,6 @@ __all__ = ["ControlResult", "ControlStage", "control_terms"]
 
 #: IPOPT return statuses that count as a solution.
 _STATUS = {"Solve_Succeeded": "optimal", "Solved_To_Acceptable_Level": "acceptable"}
-#: IPOPT's status when CasADi's interrupt check saw a Python signal handler run (or raise)
-#: during the solve: CasADi swallows the handler's exception and returns this status, or
-#: outputs that are None; :meth:`ControlStage.solve` raises KeyboardInterrupt instead, so
-#: that an interrupted run is stopped (and its log finished) like any other.
-_INTERRUPTED = "NonIpopt_Exception_Thrown"
-_OUTPUTS = ("x", "f", "g", "lam_x", "lam_g")
-
-
-F = TypeVar("F", bound=Callable[..., Any])
-#: the signals held while CasADi runs (:func:`signals_held`)
-_HELD = (signal.SIGINT, signal.SIGTERM)
-
-
-@contextmanager
-def signals_held() -> Iterator[None]:
-    """Hold SIGINT/SIGTERM while CasADi runs; their handlers run when the block ends.
-
-    CasADi runs Python's signal handlers inside its own calls and swallows what
-    they raise (a solve then ends as ``NonIpopt_Exception_Thrown``, with
-    outputs that may be None, or raises a RuntimeError). So while the block
-    runs, a handler that only records the signal stands in; at the end the
-    original handlers are put back and called with what arrived (the runner's
-    :class:`~cosim.runner.Interrupted`, or KeyboardInterrupt), in Python, after
-    the solve. Only in the main thread (where Python runs handlers; a no-op
-    elsewhere).
-    """
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    got: list[int] = []
-
-    def record(signum: int, frame: Any) -> None:  # noqa: ARG001
-        got.append(signum)
-
-    old = {s: signal.signal(s, record) for s in _HELD}
-    try:
-        yield
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-        if got:
-            _deliver(got[0], old[got[0]])
-
-
-def holding_signals(solve: F) -> F:
-    """Decorate a solve: it runs in :func:`signals_held` (SIGINT/SIGTERM act after it)."""
-    @functools.wraps(solve)
-    def held(*args: Any, **kwargs: Any) -> Any:
-        with signals_held():
-            return solve(*args, **kwargs)
-
-    return held  # type: ignore[return-value]
-
-
-def _deliver(signum: int, handler: Any) -> None:
-    """Act on ``signum`` as ``handler`` (the one in force before :func:`signals_held`) would."""
-    if callable(handler):
-        handler(signum, None)
-    elif handler == signal.SIG_DFL:
-        signal.raise_signal(signum)
-    elif handler is None:  # not installed from Python
-        raise KeyboardInterrupt
-
-
-def raise_if_interrupted(ret: str, sol: dict[str, Any] | None) -> None:
-    """KeyboardInterrupt if the solve that returned ``ret`` and ``sol`` was interrupted
-    all the same (a signal handler that ran inside CasADi outside :func:`signals_held`)."""
-    if ret == _INTERRUPTED or sol is None or any(sol.get(k) is None for k in _OUTPUTS):
-        raise KeyboardInterrupt
-
 #: IPOPT options of every solve (silent); the warm solver adds _WARM_OPTIONS.
 _BASE_OPTIONS: dict[str, Any] = {
     "print_level": 0,
