@@ -469,6 +469,24 @@ def test_log_on_a_full_disk_is_one_line(tmp_path):
     assert not out.exists()
 
 
+def test_store_on_a_full_disk_is_one_line_and_stays_a_store(tmp_path):
+    s = tmp_path / "s.sqlite"
+    r = subprocess.run([sys.executable, "-m", "cosim", "validate", FIG3A, "--reps", "3",
+                        "--workers", "1", "--engine", "vector", *SWEEP, "--store", str(s)],
+                       capture_output=True, text=True, cwd=ROOT, timeout=120,
+                       preexec_fn=_small_disk(60_000))
+    assert r.returncode == 1, r.stderr
+    assert_one_line(r.stderr, "--store")
+    assert not [f for f in listing(tmp_path) if ".tmp" in f]
+    if s.exists():  # what it holds is whole transactions of a cosim store
+        from cosim.montecarlo.store import check_store_file
+
+        check_store_file(s)
+        con = sqlite3.connect(s)
+        assert con.execute("PRAGMA integrity_check").fetchone() == ("ok",)
+        con.close()
+
+
 def test_a_failed_sweep_leaves_no_store(tmp_path, capsys):
     s = tmp_path / "s.sqlite"
     assert main(["validate", FIG3A, "--reps", "1", "--engine", "vector", *SWEEP, "--set",

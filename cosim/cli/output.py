@@ -6,18 +6,25 @@ Numbers in text are formatted by :mod:`cosim.fmt`.
 from __future__ import annotations
 
 import json
+import sys
 from collections.abc import Callable
 from typing import Any
 
+from cosim.cli.boundary import one_line
 from cosim.fmt import num
 from cosim.jsonsafe import clean
 
-__all__ = ["loops_header", "per_loop", "print_json"]
+__all__ = ["loops_header", "note", "per_loop", "print_json"]
 
 
 def print_json(obj: Any) -> None:
     """Print ``obj`` as indented JSON, NaN/inf as null (:func:`cosim.jsonsafe.clean`)."""
     print(json.dumps(clean(obj), indent=2, allow_nan=False))
+
+
+def note(text: str, flush: bool = False) -> None:
+    """One line on stderr (``cosim: ...``), control characters escaped."""
+    print(one_line(text), file=sys.stderr, flush=flush)
 
 
 def loops_header(s: dict[str, Any]) -> str:

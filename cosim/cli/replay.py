@@ -14,7 +14,7 @@ import sys
 from typing import Any
 
 from cosim.atomic import atomic_path
-from cosim.cli.output import loops_header, per_loop, print_json
+from cosim.cli.output import loops_header, note, per_loop, print_json
 from cosim.cli.paths import check_file_target, writing
 from cosim.errors import UsageError
 from cosim.fmt import num, si
@@ -168,12 +168,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
         _check_plot_path(args.plot)
     path, fallback = resolve_path(args.log)
     if fallback:
-        print(f"cosim: {args.log} does not exist; reading the partial log {path}",
-              file=sys.stderr)
+        note(f"cosim: {args.log} does not exist; reading the partial log {path}")
     if args.verify and not args.json and args.plot is None:  # the re-run is all that is asked
         if LogReader(path).truncated:
-            print(f"cosim: warning: {path} is truncated (no summary/footer: the run did not "
-                  "finish); only its intact part is compared", file=sys.stderr)
+            note(f"cosim: warning: {path} is truncated (no summary/footer: the run did not "
+                 "finish); only its intact part is compared")
         status, line = verify_log(path)
         print(line)
         return status
@@ -182,8 +181,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         raise UsageError(f"--loop: no loop {args.loop!r} in {path} (loops: "
                          f"{', '.join(n for n in rps if n) or 'none: a single loop'})")
     if summary["truncated"]:
-        print(f"cosim: warning: {path} is truncated (no summary/footer: the run did not finish); "
-              f"read up to t = {summary['t_last']:.6g} s", file=sys.stderr)
+        note(f"cosim: warning: {path} is truncated (no summary/footer: the run did not finish); "
+             f"read up to t = {summary['t_last']:.6g} s")
     if args.plot is not None:
         if "loops" in summary and args.loop is None:
             raise UsageError(f"--loop: required with --plot for a log of several loops "
@@ -207,6 +206,6 @@ def cmd_replay(args: argparse.Namespace) -> int:
         else:
             print(format_summary(summary))
     if args.plot is not None:
-        print(f"cosim: figure written to {args.plot}", file=sys.stderr)
+        note(f"cosim: figure written to {args.plot}")
     return status
 

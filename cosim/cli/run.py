@@ -8,7 +8,7 @@ import math
 import sys
 from typing import Any
 
-from cosim.cli.output import loops_header, print_json
+from cosim.cli.output import loops_header, note, print_json
 from cosim.cli.paths import check_file_target, writing
 from cosim.errors import EngineError, LogPathError, UsageError
 from cosim.fmt import si
@@ -101,7 +101,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     except Interrupted as exc:
         progress.close()
         where = f"; log finished at {out}" if out else ""
-        print(f"cosim: interrupted{where}", file=sys.stderr)
+        note(f"cosim: interrupted{where}")
         return exc.status
     progress.close()
     if args.json:
@@ -119,7 +119,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if out is not None and not args.json:
         print(f"log written to {out}")
     elif out is not None:
-        print(f"cosim: log written to {out}", file=sys.stderr)
+        note(f"cosim: log written to {out}")
     return 0
 
 

@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from cosim.cli.output import print_json
+from cosim.cli.output import note, print_json
 from cosim.cli.paths import check_dir_target, check_file_target, writing
 from cosim.errors import EngineError, StoreError, UsageError
 from cosim.fmt import num
@@ -117,8 +117,8 @@ def cmd_validate(args: argparse.Namespace) -> int:
                        engine=engine)
     except (KeyboardInterrupt, _Terminated) as exc:
         status = 143 if isinstance(exc, _Terminated) else 130
-        print(f"cosim: interrupted; finished replications are kept in {args.store}: run the "
-              "same command again to resume", file=sys.stderr)
+        note(f"cosim: interrupted; finished replications are kept in {args.store}: run the "
+             "same command again to resume")
         return status
     except StoreError as exc:
         raise UsageError(f"--store: {exc}") from None
