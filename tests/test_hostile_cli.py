@@ -609,7 +609,7 @@ def test_probe_refuses_what_is_not_a_scheduler(banner, close, why):
     try:
         t0 = time.monotonic()
         with pytest.raises(NotAScheduler, match=why):
-            probe(f"tcp://127.0.0.1:{lst.port}", timeout=1.0)
+            probe(f"tcp://127.0.0.1:{lst.port}", timeout=0.3)
         assert time.monotonic() - t0 < 3.0
     finally:
         lst.stop()
@@ -618,7 +618,7 @@ def test_probe_refuses_what_is_not_a_scheduler(banner, close, why):
 def test_probe_refuses_an_http_server(http_server):
     t0 = time.monotonic()
     with pytest.raises(NotAScheduler, match="no Dask handshake"):
-        probe(f"127.0.0.1:{http_server}", timeout=1.0)
+        probe(f"127.0.0.1:{http_server}", timeout=0.3)
     assert time.monotonic() - t0 < 3.0
 
 
@@ -647,19 +647,39 @@ def test_scheduler_with_a_banner_fails_at_once(tmp_path, capsys):
     assert listing(tmp_path) == {}
 
 
-def test_silent_scheduler_fails_within_about_10_s(tmp_path):
+@pytest.fixture(scope="module", autouse=True)
+def silent_scheduler_run(tmp_path_factory):
+    """``cosim validate --scheduler`` at a listener that never speaks, started with the
+    module so that its 10 s wait overlaps the other tests: (result, seconds, folder)."""
+    folder = tmp_path_factory.mktemp("silent")
     lst = _Listener(None)
-    try:
+    done: dict[str, object] = {}
+
+    def go() -> None:
         t0 = time.monotonic()
-        r = cosim("validate", TABLE1, "--reps", "1", "--store", str(tmp_path / "s.sqlite"),
-                  "--scheduler", f"127.0.0.1:{lst.port}")
-        took = time.monotonic() - t0
-    finally:
-        lst.stop()
+        done["r"] = cosim("validate", TABLE1, "--reps", "1", "--store", str(folder / "s.sqlite"),
+                          "--scheduler", f"127.0.0.1:{lst.port}")
+        done["took"] = time.monotonic() - t0
+
+    th = threading.Thread(target=go)
+    th.start()
+
+    def result():
+        th.join(timeout=120)
+        return done["r"], done["took"], folder
+
+    yield result
+    th.join(timeout=120)
+    lst.stop()
+
+
+def test_silent_scheduler_fails_within_about_10_s(silent_scheduler_run):
+    r, took, folder = silent_scheduler_run()
     assert r.returncode == 2
     assert_one_line(r.stderr, "--scheduler")
-    assert 9.0 < took < 20.0, took
-    assert listing(tmp_path) == {}
+    assert "no Dask handshake within 10 s" in r.stderr
+    assert 9.0 < took < 25.0, took
+    assert listing(folder) == {}
 
 
 def test_refused_connection_is_one_line(tmp_path, capsys):
