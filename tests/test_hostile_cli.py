@@ -17,6 +17,7 @@ import http.server
 import json
 import os
 import resource
+import shutil
 import signal
 import socket
 import sqlite3
@@ -632,6 +633,41 @@ def test_probe_reads_a_real_scheduler_handshake():
                                   silence_logs=logging.ERROR) as cluster:
         msg = probe(cluster.scheduler_address, timeout=5.0)
     assert isinstance(msg, dict) and tuple(msg["python"])[:2] == sys.version_info[:2]
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl command")
+def test_tls_address_with_dask_tls_configuration_is_probed(tmp_path):
+    """tls:// works when Dask's TLS configuration is set: a real TLS scheduler's handshake."""
+    import logging
+
+    import dask
+    import distributed
+    from distributed.security import Security
+
+    from cosim.montecarlo.address import check_address
+
+    cert, key = str(tmp_path / "cert.pem"), str(tmp_path / "key.pem")
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", key,
+                    "-out", cert, "-days", "1", "-subj", "/CN=127.0.0.1", "-addext",
+                    "basicConstraints=critical,CA:TRUE"], check=True, capture_output=True)
+    sec = Security(tls_ca_file=cert, tls_scheduler_cert=cert, tls_scheduler_key=key,
+                   tls_client_cert=cert, tls_client_key=key, require_encryption=True)
+    with distributed.LocalCluster(n_workers=0, processes=False, protocol="tls://",
+                                  host="127.0.0.1", security=sec, dashboard_address=None,
+                                  silence_logs=logging.ERROR) as cluster:
+        addr = cluster.scheduler_address
+        assert addr.startswith("tls://")
+        with dask.config.set({"distributed.comm.tls.ca-file": cert,
+                              "distributed.comm.tls.client.cert": cert,
+                              "distributed.comm.tls.client.key": key}):
+            check_address(addr)
+            assert "compression" in probe(addr, timeout=5.0)
+            lst = _Listener(None)  # TLS to a silent plain listener: bounded too
+            try:
+                with pytest.raises(NotAScheduler):
+                    probe(f"tls://127.0.0.1:{lst.port}", timeout=0.3)
+            finally:
+                lst.stop()
 
 
 def test_scheduler_with_a_banner_fails_at_once(tmp_path, capsys):

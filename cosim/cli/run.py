@@ -6,6 +6,7 @@ import argparse
 import json
 import math
 import sys
+from contextlib import nullcontext
 from typing import Any
 
 from cosim.cli.output import loops_header, note, print_json
@@ -92,7 +93,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         check_file_target("--out", out)
     progress = Progress(float(sc["run"]["duration"]))
     try:
-        with writing("--out", out or ""):  # a full disk while logging: one line, exit 1
+        # a full disk while logging: one line naming --out, exit 1
+        with writing("--out", out) if out is not None else nullcontext():
             summary = run_scenario(sc, seed=seed, out=out, progress=progress,
                                    handle_signals=True, engine=args.engine, live_port=port,
                                    realtime=args.realtime, on_live=_announce_live)
