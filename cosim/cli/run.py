@@ -6,9 +6,11 @@ import argparse
 import json
 import math
 import sys
+from contextlib import nullcontext
 from typing import Any
 
-from cosim.cli.output import loops_header, print_json
+from cosim.cli.output import loops_header, note, print_json
+from cosim.cli.paths import check_file_target, writing
 from cosim.errors import EngineError, LogPathError, UsageError
 from cosim.fmt import si
 from cosim.names import ENGINES
@@ -87,17 +89,21 @@ def cmd_run(args: argparse.Namespace) -> int:
     out = None if args.no_log else (args.out or str(default_log_path(sc, seed)))
     if out is not None and not out.endswith(".mcap"):
         raise UsageError(f"--out: the log file must end in .mcap, got {out!r}")
+    if out is not None:
+        check_file_target("--out", out)
     progress = Progress(float(sc["run"]["duration"]))
     try:
-        summary = run_scenario(sc, seed=seed, out=out, progress=progress, handle_signals=True,
-                               engine=args.engine, live_port=port, realtime=args.realtime,
-                               on_live=_announce_live)
+        # a full disk while logging: one line naming --out, exit 1
+        with writing("--out", out) if out is not None else nullcontext():
+            summary = run_scenario(sc, seed=seed, out=out, progress=progress,
+                                   handle_signals=True, engine=args.engine, live_port=port,
+                                   realtime=args.realtime, on_live=_announce_live)
     except (LogPathError, EngineError) as exc:
         raise UsageError(str(exc)) from None
     except Interrupted as exc:
         progress.close()
         where = f"; log finished at {out}" if out else ""
-        print(f"cosim: interrupted{where}", file=sys.stderr)
+        note(f"cosim: interrupted{where}")
         return exc.status
     progress.close()
     if args.json:
@@ -115,7 +121,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if out is not None and not args.json:
         print(f"log written to {out}")
     elif out is not None:
-        print(f"cosim: log written to {out}", file=sys.stderr)
+        note(f"cosim: log written to {out}")
     return 0
 
 

@@ -36,6 +36,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from cosim.control.interrupts import holding_signals, raise_if_interrupted
 from cosim.control.terms import control_terms
 from cosim.theory.stability import dare_lyapunov, lqr_gain
 
@@ -43,7 +44,6 @@ __all__ = ["ControlResult", "ControlStage", "control_terms"]
 
 #: IPOPT return statuses that count as a solution.
 _STATUS = {"Solve_Succeeded": "optimal", "Solved_To_Acceptable_Level": "acceptable"}
-
 #: IPOPT options of every solve (silent); the warm solver adds _WARM_OPTIONS.
 _BASE_OPTIONS: dict[str, Any] = {
     "print_level": 0,
@@ -310,6 +310,7 @@ class ControlStage:
             uf[:k] = src[:k]
         return xh, float(eps_c), float(noise_var), d, uf
 
+    @holding_signals
     def solve(
         self,
         xhat: Any,
@@ -385,8 +386,11 @@ class ControlStage:
                 st = solver.stats()
                 ret = str(st.get("return_status", "unknown"))
                 iterations = int(st.get("iter_count", 0))
+                raise_if_interrupted(ret, sol)  # a signal handler ran inside IPOPT
                 w = sol["x"].full().ravel()
             except RuntimeError as exc:  # pragma: no cover - CasADi-level failure
+                if "KeyboardInterrupt" in str(exc):
+                    raise KeyboardInterrupt from None
                 ret, w = f"exception: {exc}", np.full(self._nw, np.nan)
             status = _STATUS.get(ret, "solver_fallback")
             if status != "solver_fallback" and not np.all(np.isfinite(w)):
