@@ -5,7 +5,7 @@ SIGINT or SIGTERM (``handle_signals=True``) still finishes its log (summary
 and footer written): the signal is never acted on in the middle of a log
 write, and a second signal while the log is being finished is ignored;
 :class:`Interrupted` carries the exit status (130 or 143). A SIGKILL-ed run
-leaves ``RUN.mcap.part``, readable up to its last flush (the loop flushes
+leaves ``RUN.mcap.<pid>.<random>.part``, readable up to its last flush (the loop flushes
 every second of wall time).
 
 :func:`verify_log` re-runs a logged scenario and seed and compares the two
@@ -188,7 +188,7 @@ def simulate_scenario(
             if on_live is not None:
                 on_live(live.url)
         if out is not None:
-            from cosim.log import LogWriter
+            from cosim.log import LogBusy, LogWriter
 
             try:
                 Path(out).parent.mkdir(parents=True, exist_ok=True)
@@ -201,6 +201,8 @@ def simulate_scenario(
             try:
                 writer = LogWriter(str(out), scenario=resolved, seed=seed,
                                    cosim_version=__version__)
+            except LogBusy as exc:  # another process is writing the same path
+                raise LogPathError(f"--out: {exc}") from None
             except OSError as exc:
                 raise LogPathError(f"--out: cannot write {out} ({exc.strerror or exc})") \
                     from None

@@ -195,7 +195,8 @@ def test_official_reader_summary_encodings_and_messages(tmp_path: Path) -> None:
         reader = make_reader(f)
         header = reader.get_header()
         assert header.profile == ""
-        assert header.library == "cosim 0.1.0"
+        assert header.library  # foxglove-sdk's writer; cosim's version is in the metadata
+        assert next(reader.iter_metadata()).metadata["cosim_version"] == "0.1.0"
         summary = reader.get_summary()
         assert summary is not None and summary.statistics is not None
         assert summary.statistics.message_count == len(written)
@@ -224,7 +225,8 @@ def test_metadata_record(log_path: Path) -> None:
     assert raw["seed"] == "7" and raw["cosim_version"] == "0.1.0"
     versions = json.loads(raw["versions"])
     assert {"python", "numpy", "mcap"} <= set(versions)
-    assert set(versions) <= {"python", "numpy", "scipy", "simpy", "casadi", "mcap"}
+    assert set(versions) <= {"python", "numpy", "scipy", "simpy", "casadi", "mcap",
+                             "foxglove-sdk"}
 
     meta = read_metadata(log_path)
     assert meta["seed"] == 7 and meta["cosim_version"] == "0.1.0"
@@ -238,7 +240,7 @@ def test_reader_round_trip_nan_becomes_null(tmp_path: Path) -> None:
     path = tmp_path / "run.mcap"
     written = write_log(path, rounds=3)
     reader = LogReader(path)
-    assert not reader.truncated and reader.library == "cosim 0.1.0"
+    assert not reader.truncated and reader.metadata["cosim_version"] == "0.1.0"
     got = list(reader.messages())
     assert [(t, ns) for t, ns, _ in got] == [(t, ns) for t, ns, _ in written]
     for topic, ns, msg in got:
@@ -299,12 +301,15 @@ def test_uncompressed_log(tmp_path: Path) -> None:
 
 def test_nothing_under_final_name_before_close(tmp_path: Path) -> None:
     path = tmp_path / "run.mcap"
-    part = tmp_path / "run.mcap.part"
     with LogWriter(path, scenario={}, seed=1, cosim_version="0.1.0") as log:
+        part = Path(log.part_path)  # RUN.mcap.<pid>.<random>.part, beside the log
+        assert part.parent == tmp_path and part.name.startswith("run.mcap.")
+        assert part.name.endswith(".part")
         log.write("/loop/cycle", 0.0, sample_messages(0.0, 0)["/loop/cycle"])
         log.flush()
         assert part.exists() and not path.exists()
     assert path.exists() and not part.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.mcap"]  # no lock file left
     assert log.closed
 
 
@@ -431,7 +436,7 @@ def test_not_mcap_raises_log_error(tmp_path: Path) -> None:
 def test_missing_file_hints_at_part(tmp_path: Path) -> None:
     path = tmp_path / "run.mcap"
     log = LogWriter(path, scenario={}, seed=1, cosim_version="0.1.0")
-    with pytest.raises(LogError, match=r"partial log exists: .*run\.mcap\.part"):
+    with pytest.raises(LogError, match=r"partial log exists: .*run\.mcap\.\d+\.[0-9a-f]+\.part"):
         LogReader(path)
     # Before any flush the .part file already holds header and metadata.
     part = LogReader(log.part_path)

@@ -317,15 +317,20 @@ def test_plot_bad_extension_is_a_usage_error(capsys, lossy, tmp_path):
 # --- crash safety ----------------------------------------------------------------------------
 
 
+def parts(out: Path) -> list[Path]:
+    """The ``.part`` files of writers of ``out`` (``RUN.mcap.<pid>.<random>.part``)."""
+    return sorted(out.parent.glob(out.name + ".*.part"))
+
+
 def start_long_run(out: Path) -> subprocess.Popen:
     """A long open-loop run, returned once its first chunk is on disk (the loop is running)."""
     p = subprocess.Popen([sys.executable, "-m", "cosim", "run", TABLE1, *LONG, "--out",
                           str(out)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                          text=True)
-    part = Path(str(out) + ".part")
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
-        if part.exists() and part.stat().st_size > 100_000:
+        found = parts(out)
+        if found and found[0].stat().st_size > 100_000:
             return p
         if p.poll() is not None:
             raise AssertionError(f"run ended early: {p.communicate()}")
@@ -348,7 +353,7 @@ def test_signal_finishes_the_log(capsys, tmp_path, sig, times, status):
     # killing the process by that signal: a shell reports that as 128 + N too.
     assert p.returncode == status or (times > 1 and p.returncode == -sig), err
     assert "Traceback" not in err
-    assert out.exists() and not Path(str(out) + ".part").exists()
+    assert out.exists() and not parts(out)
     with open(out, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
@@ -376,8 +381,9 @@ def test_sigkill_leaves_a_part_log_that_replay_reads(capsys, tmp_path):
     time.sleep(0.5)
     p.kill()
     p.communicate(timeout=30)
-    part = Path(str(out) + ".part")
-    assert not out.exists() and part.exists()
+    assert not out.exists() and len(parts(out)) == 1
+    part = parts(out)[0]
+    assert part.name.startswith(f"run.mcap.{p.pid}.")  # the killed writer's own .part
     rep = replay_json(capsys, part)
     assert rep["truncated"] is True and rep["t_last"] > 0 and rep["rounds"] > 0
     assert sum(rep["messages"].values()) == count_intact_messages(part)

@@ -69,6 +69,7 @@ def add_keys_parser(sub: Any) -> argparse.ArgumentParser:
 def cmd_run(args: argparse.Namespace) -> int:
     """``cosim run``: one packet-level simulation."""
     from cosim import scenario
+    from cosim.log.outfile import LogWriteError
     from cosim.runner import Interrupted, Progress, default_log_path, run_scenario
 
     sc = scenario.load(args.scenario, args.overrides)
@@ -94,6 +95,10 @@ def cmd_run(args: argparse.Namespace) -> int:
                                on_live=_announce_live)
     except (LogPathError, EngineError) as exc:
         raise UsageError(str(exc)) from None
+    except LogWriteError as exc:  # the disk filled up: a failed run, nothing left behind
+        progress.close()
+        print(f"cosim: error: --out: {exc}", file=sys.stderr)
+        return 1
     except Interrupted as exc:
         progress.close()
         where = f"; log finished at {out}" if out else ""

@@ -28,6 +28,7 @@ from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
 from mcap.stream_reader import breakup_chunk
 
 from cosim.errors import LogError
+from cosim.log.outfile import find_part
 
 __all__ = ["LogError", "LogReader", "iter_messages", "read_metadata"]
 
@@ -138,8 +139,8 @@ class LogReader:
         try:
             return open(self.path, "rb")
         except FileNotFoundError:
-            part = self.path + ".part"
-            hint = f" (a partial log exists: {part})" if os.path.exists(part) else ""
+            part = find_part(self.path)
+            hint = f" (a partial log exists: {part})" if part else ""
             raise _one_line(self.path, f"no such file{hint}") from None
         except OSError as exc:
             raise _one_line(self.path, f"cannot open ({exc.strerror})") from None

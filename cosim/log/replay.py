@@ -17,6 +17,7 @@ from typing import Any
 
 from cosim.errors import LogError
 from cosim.log.accumulator import REQUIRED_TOPICS, Replay
+from cosim.log.outfile import find_part
 from cosim.log.reader import LogReader
 from cosim.log.schemas import split_topic
 from cosim.names import LINKS
@@ -30,12 +31,12 @@ __all__ = ["replay_log", "resolve_path"]
 def resolve_path(path: str) -> tuple[str, bool]:
     """The file to read for ``path`` and whether it is the ``.part`` fallback.
 
-    ``RUN.mcap`` that does not exist while ``RUN.mcap.part`` does -> the
-    ``.part`` file. A ``.part`` path given directly is read as is.
+    ``RUN.mcap`` that does not exist while a ``.part`` file of it does
+    (``RUN.mcap.<pid>.<random>.part``, the newest) -> that file. A ``.part``
+    path given directly is read as is.
     """
-    if not os.path.exists(path) and os.path.exists(path + ".part"):
-        return path + ".part", True
-    return path, False
+    part = None if os.path.exists(path) else find_part(path)
+    return (part, True) if part else (path, False)
 
 
 def _messages(reader: LogReader) -> Iterator[tuple[str, float, dict[str, Any]]]:

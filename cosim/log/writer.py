@@ -1,6 +1,10 @@
 """MCAP log writer: JSON messages with ``jsonschema`` schemas, one per topic.
 
-The log is written to ``<path>.part`` and renamed to ``path`` by
+docs/model.md section 4.6. Messages are encoded with orjson and written by
+foxglove-sdk's MCAP writer (Rust, about 1 µs per message), which buffers the
+chunk in progress in memory and writes only whole chunks. The log is written
+to a unique ``RUN.mcap.<pid>.<random>.part`` under a lock
+(:class:`cosim.log.outfile.OutFile`) and renamed to ``RUN.mcap`` by
 :meth:`LogWriter.close`, so a file under the final name is always complete.
 :meth:`LogWriter.flush` closes the chunk in progress and fsyncs, so a crashed
 run leaves a ``.part`` file that :class:`cosim.log.reader.LogReader` reads up
@@ -9,11 +13,10 @@ to the last flushed (or full) chunk.
 
 from __future__ import annotations
 
-import itertools
 import json
 import os
 import platform
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Mapping
 from importlib.metadata import PackageNotFoundError
 from importlib.metadata import version as _dist_version
 from types import TracebackType
@@ -21,25 +24,17 @@ from typing import IO, Any
 
 import numpy as np
 import orjson
-from mcap.writer import CompressionType, Writer
 
 from cosim.jsonsafe import clean
 
+from .outfile import PART_SUFFIX, LogWriteError, OutFile
 from .schemas import schema_bytes, schema_name
 
 __all__ = ["LogWriter", "PART_SUFFIX", "encode_message", "package_versions"]
 
-#: Suffix of the file being written; renamed away on close.
-PART_SUFFIX = ".part"
+_PACKAGES = ("numpy", "scipy", "simpy", "casadi", "mcap", "foxglove-sdk")
 
-_PACKAGES = ("numpy", "scipy", "simpy", "casadi", "mcap")
-
-_COMPRESSION = {
-    "zstd": CompressionType.ZSTD,
-    "lz4": CompressionType.LZ4,
-    "none": CompressionType.NONE,
-    "": CompressionType.NONE,
-}
+_COMPRESSION = {"zstd": "Zstd", "lz4": "Lz4", "none": None, "": None}
 
 
 def package_versions() -> dict[str, str]:
@@ -103,19 +98,73 @@ def encode_message(msg: Mapping[str, Any]) -> bytes:
 # --- writer ---------------------------------------------------------------------
 
 
+class _Sink:
+    """The ``.part`` file as foxglove-sdk's writer sees it (``write``/``seek``/``flush``).
+
+    The first ``OSError`` (disk full, file too large) is kept in ``error`` and
+    not raised into the Rust writer (which would print it and refuse every
+    later call); from then on bytes are dropped, and :class:`LogWriter` raises
+    the error at its next flush or close.
+    """
+
+    __slots__ = ("_pos", "error", "file")
+
+    def __init__(self, file: IO[bytes]) -> None:
+        self.file = file
+        self.error: OSError | None = None
+        self._pos = 0
+
+    def write(self, data: bytes) -> int:
+        n = len(data)
+        if self.error is None:
+            try:
+                self.file.write(data)
+            except OSError as exc:
+                self.error = exc
+        self._pos += n
+        return n
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        if whence == 0:
+            self._pos = offset
+        elif whence == 1:
+            self._pos += offset
+        if self.error is None and not (whence == 1 and offset == 0):
+            try:
+                self._pos = self.file.seek(offset, whence)
+            except OSError as exc:
+                self.error = exc
+        return self._pos
+
+    def tell(self) -> int:
+        return self._pos
+
+    def flush(self) -> None:
+        if self.error is None:
+            try:
+                self.file.flush()
+            except OSError as exc:
+                self.error = exc
+
+
 class LogWriter:
     """Write one simulation run as an MCAP file (context manager).
 
-    :param path: final file name (e.g. ``RUN.mcap``); data go to ``path + ".part"``
-        until :meth:`close`.
+    :param path: final file name (e.g. ``RUN.mcap``); data go to a unique
+        ``RUN.mcap.<pid>.<random>.part`` beside it until :meth:`close`.
     :param scenario: the resolved scenario (JSON-serialisable; numpy allowed).
     :param seed: the run's seed.
-    :param cosim_version: version of cosim that produced the run.
+    :param cosim_version: version of cosim that produced the run (metadata
+        ``cosim_version``; the header's library string is foxglove-sdk's).
     :param chunk_size: uncompressed chunk size [byte] at which a chunk is closed.
     :param compression: ``"zstd"`` (default), ``"lz4"`` or ``"none"``.
+    :raises IsADirectoryError: ``path`` is a directory; :raises LogBusy:
+        another process is writing ``path``; :raises OSError: it cannot be created.
 
     Leaving the ``with`` block normally calls :meth:`close`; leaving it with an
-    exception calls :meth:`abort` (no file is left behind).
+    exception calls :meth:`abort` (no file is left behind). A failed write
+    surfaces as :class:`~cosim.log.outfile.LogWriteError` from :meth:`flush`
+    or :meth:`close`, with the partial file removed.
     """
 
     def __init__(
@@ -128,6 +177,9 @@ class LogWriter:
         chunk_size: int = 1 << 20,
         compression: str = "zstd",
     ) -> None:
+        import foxglove
+        from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+
         try:
             ctype = _COMPRESSION[compression.lower() if compression else ""]
         except KeyError:
@@ -135,30 +187,34 @@ class LogWriter:
                 f"compression must be 'zstd', 'lz4' or 'none', not {compression!r}"
             ) from None
         self.path: str = os.fspath(path)
-        self.part_path: str = self.path + PART_SUFFIX
-        #: topic -> (MCAP channel id, its sequence counter); emptied when closed.
-        self._channels: dict[str, tuple[int, Iterator[int]]] = {}
-        self._schema_ids: dict[str, int] = {}  # schema name -> MCAP schema id
+        metadata = {
+            # Python JSON (inf as Infinity) so that the scenario round-trips.
+            "scenario": _LENIENT.encode(dict(scenario)),
+            "seed": str(int(seed)),
+            "cosim_version": str(cosim_version),
+            "versions": json.dumps(package_versions()),
+        }
+        self._fg = foxglove
+        #: topic -> the foxglove channel's ``log(data, log_time)``; emptied when closed.
+        self._logs: dict[str, Callable[[bytes, int], None]] = {}
+        self._channels: list[Any] = []
         self._closed = False
-        self._file: IO[bytes] = open(self.part_path, "wb")
+        self._out = OutFile(self.path)
+        self.part_path: str = self._out.part_path
+        self._sink = _Sink(self._out.file)
         try:
-            self._writer = Writer(self._file, chunk_size=chunk_size, compression=ctype)
-            self._add = self._writer.add_message
-            self._writer.start(profile="", library=f"cosim {cosim_version}")
-            self._writer.add_metadata(
-                "scenario",
-                {
-                    # Python JSON (inf as Infinity) so that the scenario round-trips.
-                    "scenario": _LENIENT.encode(dict(scenario)),
-                    "seed": str(int(seed)),
-                    "cosim_version": str(cosim_version),
-                    "versions": json.dumps(package_versions()),
-                },
-            )
-            self._file.flush()  # a .part file always starts with header and metadata
+            self._ctx = foxglove.Context()
+            options = MCAPWriteOptions(
+                compression=None if ctype is None else getattr(MCAPCompression, ctype),
+                profile="", chunk_size=int(chunk_size), compression_threads=0,
+                disable_seeking=True)  # whole chunks only: a .part never ends in a stub
+            self._mcap = foxglove.open_mcap(self._sink, context=self._ctx,
+                                            writer_options=options)
+            self._mcap.write_metadata("scenario", metadata)
+            self._mcap.flush()  # a .part file always starts with header and metadata
+            self._check()
         except BaseException:
-            self._file.close()
-            _remove(self.part_path)
+            self._abandon()
             raise
 
     # -- context manager -------------------------------------------------------
@@ -184,28 +240,29 @@ class LogWriter:
         """True after :meth:`close` or :meth:`abort`."""
         return self._closed
 
-    def _channel(self, topic: str) -> tuple[int, Iterator[int]]:
+    def _channel(self, topic: str) -> Callable[[bytes, int], None]:
         if self._closed:
             raise ValueError(f"log {self.path} is closed")
-        name = schema_name(topic)  # KeyError naming the topic if it has no schema
-        sid = self._schema_ids.get(name)
-        if sid is None:  # one schema record per schema, however many loops use it
-            sid = self._schema_ids[name] = self._writer.register_schema(
-                name=name, encoding="jsonschema", data=schema_bytes(topic))
-        cid = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
-        entry = self._channels[topic] = (cid, itertools.count())
-        return entry
+        schema = self._fg.Schema(name=schema_name(topic), encoding="jsonschema",
+                                 data=schema_bytes(topic))  # KeyError: a topic without schema
+        # identical schemas are written once, however many loops use them
+        channel = self._fg.Channel(topic, schema=schema, message_encoding="json",
+                                   context=self._ctx)
+        self._channels.append(channel)
+        log = self._logs[topic] = channel.base.log
+        return log
 
     def write(self, topic: str, t: float, msg: Mapping[str, Any]) -> None:
         """Log ``msg`` on ``topic`` at simulated time ``t`` [s].
 
         Log time and publish time are ``round(t * 1e9)`` [ns]; ``msg`` should
         contain ``t`` itself (the schema requires it). NaN and +-inf become
-        null; numpy arrays/scalars are converted to plain JSON.
+        null; numpy arrays/scalars are converted to plain JSON. Sequence
+        numbers count each channel's messages from 1.
         """
-        entry = self._channels.get(topic)
-        if entry is None:
-            entry = self._channel(topic)
+        log = self._logs.get(topic)
+        if log is None:
+            log = self._channel(topic)
         try:
             data = _dumps(msg, default=_default, option=_ORJSON_OPTIONS)
         except TypeError:  # orjson refused a value: the cleaner and json
@@ -213,75 +270,70 @@ class LogWriter:
         ns = round(t * 1e9)
         if ns < 0:
             raise ValueError(f"log time must be >= 0 s, got t = {t!r} on {topic}")
-        # sequence: per channel from 0, modulo 2**32 (the record's field is 32-bit)
-        self._add(entry[0], ns, data, ns, next(entry[1]) & 0xFFFFFFFF)
+        log(data, ns)
 
     def flush(self) -> None:
         """Close the chunk in progress, write it and fsync the ``.part`` file.
 
         After this returns, every message written so far survives a crash
         (it can be read back from the ``.part`` file). Each call ends a
-        chunk, so flushing very often lowers compression.
+        chunk, so flushing very often lowers compression. :raises
+        LogWriteError: a write failed (the partial file is removed).
         """
         if self._closed:
             return
-        end_chunk = getattr(self._writer, "flush", None)
-        if end_chunk is not None:
-            end_chunk()  # mcap >= 1.6: finalises the chunk, writes it, flushes the stream
-        # (older mcap has no public way to end a chunk: only full chunks reach the file)
-        self._file.flush()
-        os.fsync(self._file.fileno())
+        self._mcap.flush()
+        self._check()
+        try:
+            self._out.sync()
+        except OSError as exc:
+            self._sink.error = exc
+            self._check()
+
+    def _check(self) -> None:
+        """Raise the sink's first write error as :class:`LogWriteError`, after aborting."""
+        exc = self._sink.error
+        if exc is not None:
+            self.abort()
+            raise LogWriteError(exc.errno, exc.strerror or str(exc), self.path) from None
 
     def _end(self) -> bool:
         """Mark the log finished; False if it already was (close and abort run once)."""
         if self._closed:
             return False
         self._closed = True
-        self._channels = {}  # a later write() goes through _channel(), which refuses
+        self._logs = {}  # a later write() goes through _channel(), which refuses
         return True
 
     def close(self) -> None:
-        """Write the summary and footer, fsync, and rename to the final path."""
-        if not self._end():
+        """Write the summary and footer, fsync, and rename to the final path.
+
+        :raises LogWriteError: a write failed (nothing is left under either name).
+        """
+        if self._closed:
             return
         try:
-            self._writer.finish()
-            self._file.flush()
-            os.fsync(self._file.fileno())
+            self._mcap.close()
         except BaseException:
-            self._file.close()
-            _remove(self.part_path)
+            self._abandon()
             raise
-        self._file.close()
-        os.replace(self.part_path, self.path)
-        _fsync_dir(os.path.dirname(os.path.abspath(self.path)))
+        self._check()
+        self._end()
+        self._out.commit()
 
     def abort(self) -> None:
         """Stop writing and delete the partial file; nothing is left behind."""
-        if not self._end():
-            return
-        try:
-            self._file.close()
-        finally:
-            _remove(self.part_path)
+        if self._end():
+            self._abandon()
 
-
-def _remove(path: str) -> None:
-    try:
-        os.remove(path)
-    except FileNotFoundError:
-        pass
-
-
-def _fsync_dir(directory: str) -> None:
-    """Make a rename durable (POSIX); silently skipped where unsupported."""
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+    def _abandon(self) -> None:
+        self._closed = True
+        self._logs = {}
+        self._sink.error = self._sink.error or OSError("aborted")  # drop what follows
+        mcap = getattr(self, "_mcap", None)
+        if mcap is not None:
+            try:
+                mcap.close()  # writes nothing more (the sink drops it)
+            except Exception:
+                pass
+        self._out.discard()
