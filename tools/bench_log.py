@@ -3,15 +3,16 @@
 200 000 packet-shaped messages (``/net/uplink/packet``, one NaN-free dict of
 ten fields, as the loop logs them) are written, zstd chunks of 1 MiB, by:
 
-1. ``json+mcap (today)``: the previous writer: the ``json`` C encoder (strict,
-   cleaner on NaN/inf) and the ``mcap`` writer, with a per-message channel
-   lookup, sequence dict and dirty/clean bookkeeping;
-2. ``orjson+mcap``: the same bookkeeping, orjson as the encoder;
-3. ``orjson+LogWriter``: :class:`cosim.log.LogWriter` (orjson, the ``mcap``
-   writer, per-topic work hoisted) -- the chosen writer;
-4. ``orjson+foxglove`` (if ``foxglove-sdk`` is installed): its Rust
-   ``MCAPWriter``, measured for comparison (it cannot write the header's
-   library string ``cosim <version>``, see docs/model.md section 4.6).
+1. ``json+mcap (0.1)``: the ``json`` C encoder (strict, cleaner on NaN/inf)
+   and the ``mcap`` Python writer, with a per-message channel lookup, sequence
+   dict and dirty/clean bookkeeping;
+2. ``orjson+mcap (0.2.0 writer)``: the 0.2.0 ``LogWriter``: orjson and the
+   ``mcap`` Python writer, per-topic work hoisted;
+3. ``orjson+lean chunks (bound)``: a lower bound of a lean writer on top of
+   the ``mcap`` record layout in Python (records packed into a bytearray,
+   zstd per chunk, no CRCs or index records: not a valid file);
+4. ``orjson+LogWriter (chosen)``: :class:`cosim.log.LogWriter`: orjson and
+   foxglove-sdk's Rust ``MCAPWriter`` (docs/model.md section 4.6).
 
 Message generation is not timed. The machine is shared: compare the ratios.
 
@@ -21,9 +22,11 @@ Message generation is not timed. The machine is shared: compare the ratios.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import os
+import struct
 import sys
 import tempfile
 import time
@@ -34,6 +37,7 @@ from typing import Any
 
 import numpy as np
 import orjson
+import zstandard
 from mcap.writer import CompressionType, Writer
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's cosim
@@ -43,7 +47,7 @@ from cosim.log import LogReader, LogWriter  # noqa: E402
 from cosim.log.schemas import schema_bytes, schema_name  # noqa: E402
 
 TOPIC = "/net/uplink/packet"
-FOX = "orjson+foxglove MCAPWriter"
+CHOSEN = "orjson+LogWriter (chosen)"
 BATCH = 10_000
 Batch = list[tuple[float, dict[str, Any]]]
 
@@ -129,38 +133,79 @@ class _PreviousWriter:
         self.file.close()
 
 
-class _FoxgloveWriter:
-    """foxglove-sdk's ``MCAPWriter`` (Rust) fed orjson bytes, one channel per topic."""
+class _Writer020:
+    """The 0.2.0 ``LogWriter`` hot path: orjson and the ``mcap`` Python writer, per-topic
+    channel and sequence counter hoisted into one dict lookup."""
 
     def __init__(self, path: Path) -> None:
-        import foxglove
-        from foxglove.mcap import MCAPCompression, MCAPWriteOptions
-
-        self.fg = foxglove
-        self.ctx = foxglove.Context()
-        opts = MCAPWriteOptions(compression=MCAPCompression.Zstd, profile="",
-                                chunk_size=1 << 20, compression_threads=0)
-        self.path = path
-        self.w = foxglove.open_mcap(path, allow_overwrite=True, context=self.ctx,
-                                    writer_options=opts)
-        self.logs: dict[str, Callable[..., None]] = {}
+        self.file = open(path, "wb")
+        self.w = Writer(self.file, chunk_size=1 << 20, compression=CompressionType.ZSTD)
+        self.w.start(profile="", library="bench")
+        self.add = self.w.add_message
+        self.channels: dict[str, tuple[int, Iterator[int]]] = {}
 
     def write(self, topic: str, t: float, msg: dict[str, Any]) -> None:
-        log = self.logs.get(topic)
-        if log is None:
-            schema = self.fg.Schema(name=schema_name(topic), encoding="jsonschema",
-                                    data=schema_bytes(topic))
-            log = self.logs[topic] = self.fg.Channel(
-                topic, schema=schema, message_encoding="json", context=self.ctx).base.log
-        log(orjson_encode(msg), round(t * 1e9))
+        entry = self.channels.get(topic)
+        if entry is None:
+            sid = self.w.register_schema(schema_name(topic), "jsonschema", schema_bytes(topic))
+            cid = self.w.register_channel(topic, "json", sid)
+            entry = self.channels[topic] = (cid, itertools.count())
+        data = orjson.dumps(msg, option=orjson.OPT_SERIALIZE_NUMPY)
+        ns = round(t * 1e9)
+        if ns < 0:
+            raise ValueError(t)
+        self.add(entry[0], ns, data, ns, next(entry[1]) & 0xFFFFFFFF)
+
+    close = _PreviousWriter.close
+
+
+_RECORD = struct.Struct("<BQHIQQ")  # opcode, length, channel, sequence, log, publish time
+
+
+class _LeanChunks:
+    """A lower bound of a lean Python writer: message records packed into a bytearray and
+    zstd-compressed per 1 MiB, with a per-channel (log time, offset) index kept but no
+    CRCs, no chunk/index/summary records written (not a valid MCAP file)."""
+
+    def __init__(self, path: Path) -> None:
+        self.file = open(path, "wb")
+        self.zstd = zstandard.ZstdCompressor()
+        self.buf = bytearray()
+        self.index: dict[int, list[tuple[int, int]]] = {}
+        self.channels: dict[str, tuple[int, Iterator[int]]] = {}
+        self.end = 0
+
+    def write(self, topic: str, t: float, msg: dict[str, Any]) -> None:
+        entry = self.channels.get(topic)
+        if entry is None:
+            entry = self.channels[topic] = (len(self.channels) + 1, itertools.count())
+        data = orjson.dumps(msg, option=orjson.OPT_SERIALIZE_NUMPY)
+        ns = round(t * 1e9)
+        if ns < 0:
+            raise ValueError(t)
+        cid = entry[0]
+        buf = self.buf
+        ix = self.index.get(cid)
+        if ix is None:
+            ix = self.index[cid] = []
+        ix.append((ns, len(buf)))
+        buf += _RECORD.pack(5, 22 + len(data), cid, next(entry[1]) & 0xFFFFFFFF, ns, ns)
+        buf += data
+        if ns > self.end:
+            self.end = ns
+        if len(buf) >= 1 << 20:
+            self._chunk()
+
+    def _chunk(self) -> None:
+        self.file.write(self.zstd.compress(bytes(self.buf)))
+        self.buf = bytearray()
+        self.index = {}
 
     def close(self) -> None:
-        self.w.close()
-        fd = os.open(self.path, os.O_RDONLY)  # as LogWriter.close
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
+        self._chunk()
+        self.file.flush()
+        os.fsync(self.file.fileno())
+        self.file.close()
 
 
 def _log_writer(path: Path) -> LogWriter:
@@ -189,39 +234,29 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     tmp = Path(tempfile.mkdtemp(prefix="cosim-bench-log-"))
     cases: dict[str, Callable[[Path], Any]] = {
-        "json+mcap (today)": lambda p: _PreviousWriter(p, json_encode),
-        "orjson+mcap": lambda p: _PreviousWriter(p, orjson_encode),
-        "orjson+LogWriter (chosen)": _log_writer,
+        "json+mcap (0.1)": lambda p: _PreviousWriter(p, json_encode),
+        "orjson+mcap (0.2.0 writer)": _Writer020,
+        "orjson+lean chunks (bound)": _LeanChunks,
+        CHOSEN: _log_writer,
     }
     best = dict.fromkeys(cases, math.inf)
     close = dict.fromkeys(cases, math.inf)
-
-    def measure(names: list[str]) -> None:
-        for _ in range(args.repeat):
-            for name in names:
-                w, c = timed(cases[name], tmp / f"{list(cases).index(name)}.mcap", args.messages)
-                best[name], close[name] = min(best[name], w), min(close[name], c)
-
-    measure(list(cases))
-    try:  # last, in case its runtime's threads slow down what runs next
-        import foxglove  # noqa: F401
-
-        cases[FOX] = _FoxgloveWriter
-        best[FOX] = close[FOX] = math.inf
-        measure([FOX])
-    except ImportError:
-        print("(foxglove-sdk not installed: its MCAPWriter is not measured)")
-    ref = best["json+mcap (today)"]
+    for _ in range(args.repeat):  # interleaved: the machine's load hits every case alike
+        for i, (name, make) in enumerate(cases.items()):
+            w, c = timed(make, tmp / f"{i}.mcap", args.messages)
+            best[name], close[name] = min(best[name], w), min(close[name], c)
+    ref = best["orjson+mcap (0.2.0 writer)"]
     print(f"{args.messages} packet messages, zstd, best of {args.repeat} "
           "(write; the close with its fsync is timed apart):")
     for i, (name, wall) in enumerate(best.items()):
         size = os.path.getsize(tmp / f"{i}.mcap")
-        print(f"  {name:28s} {1e6 * wall / args.messages:6.2f} us per message  "
-              f"{ref / wall:5.2f}x today  (close {1e3 * close[name]:.0f} ms, "
+        print(f"  {name:27s} {1e6 * wall / args.messages:6.2f} us per message  "
+              f"{ref / wall:5.2f}x 0.2.0  (close {1e3 * close[name]:.0f} ms, "
               f"{size / 1e6:.1f} MB)")
     # the chosen writer's output is a valid cosim log with every message
-    n_read = sum(1 for _ in LogReader(str(tmp / "2.mcap")).messages())
-    first = next(LogReader(str(tmp / "2.mcap")).messages())[2]
+    chosen = str(tmp / f"{list(cases).index(CHOSEN)}.mcap")
+    n_read = sum(1 for _ in LogReader(chosen).messages())
+    first = next(LogReader(chosen).messages())[2]
     assert n_read == args.messages, n_read
     assert first == json.loads(json_encode(next(packet_batches(args.messages))[0][1])), first
 

@@ -9,15 +9,20 @@ Three measurements in one process (the machine is shared; compare ratios):
 2. the same NLPs (the logged X_hat and sigma^2/n of the first ``--opti``
    cycles) rebuilt with ``casadi.Opti`` every cycle and solved, against the
    built-once ``nlpsol`` (goal >= 5x);
-3. an open-loop heavy run (110 kHz, k_s = 16) with and without logging: the
-   cost of logging per message and per packet.
+3. what logging costs, as ``cosim run`` pays it (:func:`cosim.runner.simulate_scenario`
+   with the signal guard, from the scenario to the closed, renamed log, against
+   the same run without a log, best of ``--repeat`` interleaved, ``--log-duration``
+   simulated seconds), divided by the messages logged: the closed loop at Table I
+   (issue bar <= 4 us per message, goal <= 2) and an open-loop heavy run
+   (110 kHz, k_s = 16), also per packet.
 
-    python tools/bench_loop.py [--duration 20] [--opti 50]
+    python tools/bench_loop.py [--duration 20] [--opti 50] [--repeat 3] [--log-only]
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import importlib.util
 import tempfile
 import time
@@ -29,6 +34,7 @@ from cosim import scenario
 from cosim.engine.cell import Cell
 from cosim.engine.loop import Loop
 from cosim.log import LogReader, LogWriter
+from cosim.runner import simulate_scenario
 from cosim.spec import loop_spec, loop_specs
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -58,16 +64,62 @@ def timed_run(sc, out: Path | None, seed: int = 1) -> tuple[Loop, float, int]:
     return loop, wall, n
 
 
+def user_run(sc, out: Path | None) -> tuple[float, float, int, int]:
+    """(wall and CPU seconds of ``cosim run``'s path, messages logged, packets) for one run."""
+    gc.collect()
+    t0, c0 = time.perf_counter(), time.process_time()
+    res = simulate_scenario(sc, out=out, handle_signals=True)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    n = 0 if out is None else sum(1 for _ in LogReader(str(out)).messages())
+    return wall, cpu, n, sum(res.summary()["packets"].values())
+
+
+def log_cost(label: str, sc, tmp: Path, repeat: int) -> None:
+    """Print the wall with and without the log and the cost per message (and packet).
+
+    The CPU time (this process, all its threads) is printed beside the wall time:
+    on a loaded machine it is the steadier figure; the wall includes the fsyncs.
+    """
+    off = np.full(2, np.inf)
+    on = np.full(2, np.inf)
+    n_msg = pk = 0
+    for _ in range(repeat):
+        w, c, _, pk = user_run(sc, None)
+        off = np.minimum(off, (w, c))
+        w, c, n_msg, _ = user_run(sc, tmp / "user.mcap")
+        on = np.minimum(on, (w, c))
+    us = 1e6 * (on - off) / n_msg
+    per_pk = f", {1e6 * (on[0] - off[0]) / pk:.1f} us per packet" if pk else ""
+    print(f"{label}: wall no log {off[0]:.3f} s, log {on[0]:.3f} s ({n_msg} messages): "
+          f"logging costs {us[0]:.2f} us per message{per_pk} "
+          f"({(on[0] / off[0] - 1) * 100:.0f} % of the run); CPU {us[1]:.2f} us per message "
+          "(bar <= 4, goal <= 2)")
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=20.0, help="simulated s per run")
     ap.add_argument("--opti", type=int, default=50, help="cycles rebuilt with casadi.Opti")
     ap.add_argument("--loops", type=int, nargs="+", default=[1, 4, 16],
                     help="numbers of identical AGVs sharing W_0 to time (FDMA)")
+    ap.add_argument("--repeat", type=int, default=5, help="best of this many (log cost)")
+    ap.add_argument("--log-duration", type=float, default=100.0,
+                    help="simulated s of the runs timing the cost of logging")
+    ap.add_argument("--log-only", action="store_true", help="only the cost of logging")
     args = ap.parse_args(argv)
     tmp = Path(tempfile.mkdtemp(prefix="cosim-bench-"))
-
     sc = scenario.load(TABLE1, [f"run.duration={args.duration}"])
+    heavy = scenario.load(TABLE1, [f"run.duration={args.duration}", "run.mode=open-loop",
+                                   "network.bandwidth_total=110e3", "sensing.ks=16"])
+    ld = [f"run.duration={args.log_duration}"]
+    log_cost(f"closed loop, Table I, {args.log_duration:g} s (as cosim run)",
+             scenario.load(TABLE1, ld), tmp, args.repeat)
+    log_cost(f"open loop 110 kHz, k_s = 16, {args.log_duration:g} s (as cosim run)",
+             scenario.load(TABLE1, [*ld, "run.mode=open-loop", "network.bandwidth_total=110e3",
+                                    "sensing.ks=16"]), tmp, args.repeat)
+    if args.log_only:
+        return
+
     loop, wall, n_msg = timed_run(sc, tmp / "closed.mcap")
     solves = np.array([s[4] for s in loop.controller.solves])
     per_sim_s = wall / args.duration
@@ -101,8 +153,6 @@ def main(argv: list[str] | None = None) -> None:
           f"casadi.Opti rebuilt every cycle median {np.median(opti_ms):.2f} ms: "
           f"{ratio:.1f}x faster (goal >= 5)")
 
-    heavy = scenario.load(TABLE1, [f"run.duration={args.duration}", "run.mode=open-loop",
-                                   "network.bandwidth_total=110e3", "sensing.ks=16"])
     best_off = best_on = np.inf
     for _ in range(3):
         lp, w_off, _ = timed_run(heavy, None)

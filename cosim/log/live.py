@@ -8,8 +8,8 @@ and the message encoded exactly as in the MCAP log
 (:func:`cosim.log.writer.encode_message`); the message time is the simulated
 time [ns], as the MCAP log time. A message is encoded only while a client is
 subscribed to its channel. :class:`TeeLog` writes to two logs (the MCAP log and
-the live view). foxglove-sdk is the optional extra ``live``
-(``pip install cosim[live]``); see docs/model.md section 4 for the topics.
+the live view). foxglove-sdk is a core dependency (it also writes the MCAP
+log); see docs/model.md section 4 for the topics.
 """
 
 from __future__ import annotations
