@@ -176,30 +176,30 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print(f"cosim: {args.log} does not exist; reading the partial log {path}",
               file=sys.stderr)
     if args.verify and not args.json and args.plot is None:  # the re-run is all that is asked
-        if LogReader(path).truncated:
+        truncated = LogReader(path).truncated
+        status, line = verify_log(path)  # a bad log: one error line, no warning before it
+        if truncated:
             print(f"cosim: warning: {path} is truncated (no summary/footer: the run did not "
                   "finish); only its intact part is compared", file=sys.stderr)
-        status, line = verify_log(path)
         print(line)
         return status
     summary, rps = replay_log(path, series=args.plot is not None)
     if args.loop is not None and args.loop not in rps:
         raise UsageError(f"--loop: no loop {args.loop!r} in {path} (loops: "
                          f"{', '.join(n for n in rps if n) or 'none: a single loop'})")
-    if summary["truncated"]:
-        print(f"cosim: warning: {path} is truncated (no summary/footer: the run did not finish); "
-              f"read up to t = {summary['t_last']:.6g} s", file=sys.stderr)
+    if args.plot is not None and "loops" in summary and args.loop is None:
+        raise UsageError(f"--loop: required with --plot for a log of several loops "
+                         f"(loops: {', '.join(rps)})")
+    status, line = verify_log(path) if args.verify else (0, "")  # may refuse: before writing
     if args.plot is not None:
-        if "loops" in summary and args.loop is None:
-            raise UsageError(f"--loop: required with --plot for a log of several loops "
-                             f"(loops: {', '.join(rps)})")
         name = args.loop or ""
         rp, ls = rps[name], summary["loops"][name] if name else summary
         title = _title(path, ls, rp.meta["scenario"]) + (f", loop {name}" if name else "")
         _write_plot(args.plot, rp, ls, title)
-    status = 0
+    if summary["truncated"]:  # after everything that may fail: an error is the only line
+        print(f"cosim: warning: {path} is truncated (no summary/footer: the run did not finish); "
+              f"read up to t = {summary['t_last']:.6g} s", file=sys.stderr)
     if args.verify:
-        status, line = verify_log(path)
         summary["verify"] = {"identical": status == 0, "message": line}
         print(line, file=sys.stderr if args.json else sys.stdout)
     if args.json:

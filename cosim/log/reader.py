@@ -113,12 +113,17 @@ class LogReader:
         """
         raw = self.raw_metadata
         try:
-            return {
+            meta = {
                 "scenario": json.loads(raw["scenario"]),
                 "seed": int(raw["seed"]),
                 "cosim_version": raw["cosim_version"],
                 "versions": json.loads(raw["versions"]),
             }
+            if meta["seed"] < 0:
+                raise ValueError(f"seed {meta['seed']} < 0")
+            if not isinstance(meta["versions"], dict):
+                raise ValueError("versions is not a JSON object")
+            return meta
         except (KeyError, ValueError) as exc:
             raise _one_line(self.path, "malformed 'scenario' metadata record", exc) from None
 

@@ -17,6 +17,7 @@ from typing import Any
 
 from cosim.errors import LogError
 from cosim.log.accumulator import REQUIRED_TOPICS, Replay
+from cosim.log.logged import check_logged_scenario
 from cosim.log.outfile import find_part
 from cosim.log.reader import LogReader
 from cosim.log.schemas import split_topic
@@ -94,6 +95,7 @@ def replay_log(path: str, *, series: bool = False) -> tuple[dict[str, Any], dict
     """
     reader = LogReader(path)
     meta = reader.metadata
+    check_logged_scenario(path, meta["scenario"])
     loops = _logged_loops(meta, reader.raw_metadata["scenario"])
     if len(loops) > 1:
         return _replay_loops(path, reader, loops, series)
