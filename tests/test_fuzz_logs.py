@@ -342,6 +342,9 @@ FINDINGS = [
     ({"meta:seed": "-1"}, {}, ("--verify",), "malformed 'scenario' metadata record"),
     # 6: versions that are not an object were iterated by the re-run's report
     ({"meta:versions": "[1, 2]"}, {}, ("--json",), "versions is not a JSON object"),
+    # 6b: a version with a control character (U+001E ends a line) made the verdict two lines
+    ({"meta:cosim_version": "\x1e"}, {}, ("--verify",), "cosim_version '\\x1e' is not text"),
+    ({"meta:versions": '{"numpy": "1\\n2"}'}, {}, (), "versions is not a JSON object"),
     # 7: a truncated log without metadata: the truncation warning and the error (two lines)
     ({}, {"cut_summary": True, "drop_metadata": True}, ("--verify",),
      "no 'scenario' metadata record"),

@@ -121,8 +121,13 @@ class LogReader:
             }
             if meta["seed"] < 0:
                 raise ValueError(f"seed {meta['seed']} < 0")
-            if not isinstance(meta["versions"], dict):
-                raise ValueError("versions is not a JSON object")
+            if not meta["cosim_version"].isprintable():  # it is echoed in one-line messages
+                raise ValueError(f"cosim_version {ascii(meta['cosim_version'])} is not text")
+            versions = meta["versions"]
+            if not isinstance(versions, dict) or not all(
+                    isinstance(v, str) and v.isprintable() and k.isprintable()
+                    for k, v in versions.items()):
+                raise ValueError("versions is not a JSON object of package -> version text")
             return meta
         except (KeyError, ValueError) as exc:
             raise _one_line(self.path, "malformed 'scenario' metadata record", exc) from None
