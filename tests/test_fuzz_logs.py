@@ -298,6 +298,11 @@ def test_plot_of_a_damaged_log_keeps_the_contract(capsys, tmp_path, data):
 def test_the_base_log_replays_and_verifies(capsys, tmp_path):
     """The fuzzers' starting point is a good log: the mutants start from a valid case."""
     assert run_all(capsys, tmp_path, base_log(), ("--verify",)) == 0
+    # the same messages written by the ``mcap`` Python writer, as cosim 0.2.0 wrote logs
+    # (sequences from 0, its own header): still verified against a re-run by this writer
+    old_style = rewrite(base_log(), base_metadata())
+    assert make_reader(io.BytesIO(old_style)).get_header().library == "fuzz"
+    assert run_all(capsys, tmp_path, old_style, ("--verify",)) == 0
     assert run_all(capsys, tmp_path, base_log(), ("--plot",)) == 0
     cut = base_log()[: len(base_log()) * 3 // 4]  # a killed run: its prefix is plotted
     assert run_all(capsys, tmp_path, cut, ("--plot",)) == 0

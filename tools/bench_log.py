@@ -212,19 +212,21 @@ def _log_writer(path: Path) -> LogWriter:
     return LogWriter(str(path), scenario={}, seed=0, cosim_version="bench")
 
 
-def timed(make: Callable[[Path], Any], path: Path, n: int) -> tuple[float, float]:
-    """Wall seconds to write ``n`` messages, and to close (generation excluded)."""
+def timed(make: Callable[[Path], Any], path: Path, n: int) -> tuple[float, float, float]:
+    """Wall and CPU seconds (this process, all threads) to write ``n`` messages, and wall
+    seconds to close (generation excluded)."""
     w = make(path)
-    wall = 0.0
+    wall = cpu = 0.0
     write = w.write
     for batch in packet_batches(n):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for t, msg in batch:
             write(TOPIC, t, msg)
         wall += time.perf_counter() - t0
+        cpu += time.process_time() - c0
     t0 = time.perf_counter()
     w.close()  # summary, footer, fsync
-    return wall, time.perf_counter() - t0
+    return wall, cpu, time.perf_counter() - t0
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -241,18 +243,20 @@ def main(argv: list[str] | None = None) -> None:
     }
     best = dict.fromkeys(cases, math.inf)
     close = dict.fromkeys(cases, math.inf)
+    cpu = dict.fromkeys(cases, math.inf)
     for _ in range(args.repeat):  # interleaved: the machine's load hits every case alike
         for i, (name, make) in enumerate(cases.items()):
-            w, c = timed(make, tmp / f"{i}.mcap", args.messages)
-            best[name], close[name] = min(best[name], w), min(close[name], c)
+            w, c, shut = timed(make, tmp / f"{i}.mcap", args.messages)
+            best[name], close[name] = min(best[name], w), min(close[name], shut)
+            cpu[name] = min(cpu[name], c)
     ref = best["orjson+mcap (0.2.0 writer)"]
     print(f"{args.messages} packet messages, zstd, best of {args.repeat} "
-          "(write; the close with its fsync is timed apart):")
+          "(write, wall and CPU; the close with its fsync is timed apart):")
     for i, (name, wall) in enumerate(best.items()):
         size = os.path.getsize(tmp / f"{i}.mcap")
         print(f"  {name:27s} {1e6 * wall / args.messages:6.2f} us per message  "
-              f"{ref / wall:5.2f}x 0.2.0  (close {1e3 * close[name]:.0f} ms, "
-              f"{size / 1e6:.1f} MB)")
+              f"{ref / wall:5.2f}x 0.2.0  (CPU {1e6 * cpu[name] / args.messages:.2f} us; "
+              f"close {1e3 * close[name]:.0f} ms, {size / 1e6:.1f} MB)")
     # the chosen writer's output is a valid cosim log with every message
     chosen = str(tmp / f"{list(cases).index(CHOSEN)}.mcap")
     n_read = sum(1 for _ in LogReader(chosen).messages())
