@@ -92,11 +92,16 @@ def test_out_onto_a_directory_is_refused_before_the_run(capsys, tmp_path):
 
 
 def wait_for_part(out: Path, p: subprocess.Popen) -> Path:
+    """The run's ``.part`` file, once a first chunk of messages is in it."""
     deadline = time.monotonic() + 60
+    head = None
     while time.monotonic() < deadline:
         parts = list(out.parent.glob(out.name + ".*.part"))
         if parts:
-            return parts[0]
+            size = parts[0].stat().st_size
+            head = size if head is None else head  # header and metadata
+            if size > head:
+                return parts[0]
         assert p.poll() is None, p.communicate()
         time.sleep(0.02)
     p.kill()
