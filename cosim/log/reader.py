@@ -28,6 +28,7 @@ from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
 from mcap.stream_reader import breakup_chunk
 
 from cosim.errors import LogError
+from cosim.log.outfile import find_part
 
 __all__ = ["LogError", "LogReader", "iter_messages", "read_metadata"]
 
@@ -112,12 +113,22 @@ class LogReader:
         """
         raw = self.raw_metadata
         try:
-            return {
+            meta = {
                 "scenario": json.loads(raw["scenario"]),
                 "seed": int(raw["seed"]),
                 "cosim_version": raw["cosim_version"],
                 "versions": json.loads(raw["versions"]),
             }
+            if meta["seed"] < 0:
+                raise ValueError(f"seed {meta['seed']} < 0")
+            if not meta["cosim_version"].isprintable():  # it is echoed in one-line messages
+                raise ValueError(f"cosim_version {ascii(meta['cosim_version'])} is not text")
+            versions = meta["versions"]
+            if not isinstance(versions, dict) or not all(
+                    isinstance(v, str) and v.isprintable() and k.isprintable()
+                    for k, v in versions.items()):
+                raise ValueError("versions is not a JSON object of package -> version text")
+            return meta
         except (KeyError, ValueError) as exc:
             raise _one_line(self.path, "malformed 'scenario' metadata record", exc) from None
 
@@ -138,8 +149,8 @@ class LogReader:
         try:
             return open(self.path, "rb")
         except FileNotFoundError:
-            part = self.path + ".part"
-            hint = f" (a partial log exists: {part})" if os.path.exists(part) else ""
+            part = find_part(self.path)
+            hint = f" (a partial log exists: {part})" if part else ""
             raise _one_line(self.path, f"no such file{hint}") from None
         except OSError as exc:
             raise _one_line(self.path, f"cannot open ({exc.strerror})") from None
