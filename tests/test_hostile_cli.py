@@ -424,9 +424,12 @@ def test_sigint_during_a_closed_loop_run_finishes_the_log(tmp_path):
     p = subprocess.Popen([sys.executable, "-m", "cosim", "run", TABLE1, "--set",
                           "run.duration=600", "--out", str(out)], cwd=ROOT,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    part = Path(str(out) + ".part")
     deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and not (part.exists() and part.stat().st_size > 0):
+
+    def parts() -> list[Path]:  # the writer's unique RUN.mcap.<pid>.<random>.part
+        return list(tmp_path.glob("run.mcap.*.part"))
+
+    while time.monotonic() < deadline and not any(q.stat().st_size > 0 for q in parts()):
         time.sleep(0.02)
     time.sleep(0.3)  # in the P1 loop: most of its wall time is in IPOPT
     p.send_signal(signal.SIGINT)
@@ -434,7 +437,7 @@ def test_sigint_during_a_closed_loop_run_finishes_the_log(tmp_path):
     assert p.returncode == 130, err
     assert "Traceback" not in err and err.strip().splitlines()[-1].startswith(
         "cosim: interrupted")
-    assert out.exists() and not part.exists()
+    assert out.exists() and not parts()
     assert main(["replay", str(out), "--json"]) == 0  # complete: summary and footer
 
 

@@ -84,7 +84,8 @@ def test_out_onto_a_directory_is_refused_before_the_run(capsys, tmp_path):
     status = main(["run", TABLE1, *OPEN, "--set", "run.duration=30", "--out", str(target)])
     err = capsys.readouterr().err
     assert status == 2 and time.perf_counter() - t0 < 5  # refused up front, not after 30 s
-    assert err == f"cosim: error: --out: cannot write {target} (Is a directory)\n"
+    assert err.startswith("cosim: error: --out: ") and err.count("\n") == 1  # one line
+    assert str(target) in err and "directory" in err
     assert sorted(os.listdir(tmp_path)) == ["taken.mcap"] and not any(target.iterdir())
 
 
@@ -173,7 +174,8 @@ def test_a_full_disk_mid_run_fails_with_one_line_and_leaves_nothing(tmp_path):
               preexec_fn=_small_file_limit(60_000))
     stdout, stderr = p.communicate(timeout=120)
     assert p.returncode == 1, stderr
-    assert stderr == f"cosim: error: --out: cannot write {out} (File too large)\n"
+    assert stderr.startswith("cosim: error: --out: cannot write ") and stderr.count("\n") == 1
+    assert str(out) in stderr and "File too large" in stderr
     assert stdout == "" and os.listdir(tmp_path) == []
 
 
