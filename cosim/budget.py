@@ -11,6 +11,7 @@ import math
 from dataclasses import replace
 from typing import Any
 
+from cosim.bounds_pair import side_by_side
 from cosim.scenario import Scenario
 from cosim.theory import (
     Allocation,
@@ -23,6 +24,7 @@ from cosim.theory import (
     max_loops,
     network_stage,
 )
+from cosim.theory.snc_design import SncBound
 
 
 def link_model(sc: Scenario, link: str) -> LinkModel:
@@ -32,6 +34,17 @@ def link_model(sc: Scenario, link: str) -> LinkModel:
                      error_prob=float(ln["decoding_error"]), theta=float(ln["theta"]),
                      fading=net["fading"], nakagami_m=float(net["nakagami_m"]),
                      rate_model=net["rate_model"])
+
+
+def snc_bound(sc: Scenario) -> SncBound:
+    """The SNC bound of the scenario's arrivals (``sensing.phase``, ``sensing.arrivals``)."""
+    return SncBound(phase=sc["sensing"]["phase"], arrivals=sc["sensing"]["arrivals"])
+
+
+def design_bound(sc: Scenario) -> SncBound | None:
+    """The bound of ``network.bound``: None for the paper's exp(-theta C d)
+    ("effective-capacity"), :func:`snc_bound` for "snc"."""
+    return snc_bound(sc) if sc["network"]["bound"] == "snc" else None
 
 
 def network_model(sc: Scenario, ks: int | None = None) -> NetworkModel:
@@ -50,6 +63,7 @@ def network_model(sc: Scenario, ks: int | None = None) -> NetworkModel:
         eps_max=float(n["eps_max"]),
         departure_model=n["departure_model"],
         frame_aware=bool(n["frame_aware"]),
+        bound=design_bound(sc),
     )
 
 
@@ -83,6 +97,9 @@ def _fixed_allocation(sc: Scenario, net: NetworkModel, best: Allocation) -> Allo
     ):
         cap = model.design_capacity(w)
         a = model.theta * cap
+        if net.bound is not None:
+            out[name] = (cap, *_fixed_by_bound(sc, net, name, spec, w, d_best))
+            continue
         if spec["eps"] is not None:
             l = -math.log(spec["eps"])
             d = l / a
@@ -99,6 +116,19 @@ def _fixed_allocation(sc: Scenario, net: NetworkModel, best: Allocation) -> Allo
     return Allocation(ok, "" if ok else "capacity", w_u, w_d, math.exp(-l_u), math.exp(-l_d),
                       math.exp(lg), lg / math.log(10), d_u, d_d, d_u + d_d, c_u, c_d,
                       net.lambda_u, lam_d, l_u, l_d)
+
+
+def _fixed_by_bound(sc: Scenario, net: NetworkModel, short: str, spec: dict[str, Any],
+                    w: float, d_best: float) -> tuple[float, float]:
+    """(l_i, D_i [s]) of a fixed open-loop link under ``net.bound`` (the SNC loss bound)."""
+    link = "uplink" if short == "u" else "downlink"
+    if spec["eps"] is not None:
+        return -math.log(spec["eps"]), net.bound.deadline_for(net, link, w, spec["eps"])
+    if spec["deadline"] is not None:
+        d = spec["deadline"]
+    else:
+        d = d_best if math.isfinite(d_best) else sc["network"]["cycle_deadline"] / 2
+    return -net.log_eps(link, w, d), d
 
 
 def bounds_report(sc: Scenario) -> dict[str, Any]:
@@ -148,6 +178,8 @@ def bounds_report(sc: Scenario) -> dict[str, Any]:
         "uplink_deadline_below_batch": bool(alloc.D_u_max < batch),
         "downlink_deadline_below_frame": bool(alloc.D_d_max < t_fd),
         "max_loops": max_loops(net),
+        "bound": sc["network"]["bound"],
+        "snc": side_by_side(net, alloc, snc_bound(sc)),
     }
     return rep
 
@@ -251,7 +283,7 @@ def _report_head(sc: Scenario, w0: float, n: int) -> dict[str, Any]:
     """The keys every ``cosim bounds --json`` of several loops starts with."""
     return {"mode": sc["run"]["mode"], "rate_model": sc["network"]["rate_model"], "W_0": w0,
             "D_0": float(sc["network"]["cycle_deadline"]), "sharing": sc["network"]["sharing"],
-            "n_loops": n}
+            "n_loops": n, "bound": sc["network"]["bound"]}
 
 
 def _loop_row(name: str, status: str, m: NetworkModel, a: Allocation) -> dict[str, Any]:

@@ -142,6 +142,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "departure_model": Key("choice", "chang", "", "downlink arrival model of Theorem 2",
                                choices=("chang", "paper")),
         "frame_aware": Key("bool", False, "", "add frame and batch limits to the network stage"),
+        "bound": Key("choice", "effective-capacity", "", "the delay and loss bound the network "
+                     "stage designs with: the paper's exp(-theta C d) (effective-capacity) or "
+                     "the stochastic network calculus bound (snc)",
+                     choices=("effective-capacity", "snc")),
         "ideal": Key("bool", False, "", "lossless zero-delay network (control oracle)"),
         "sharing": Key("choice", "fdma", "", "several loops: own links each (FDMA), or one "
                        "uplink and one downlink for all (shared)", choices=("fdma", "shared")),
@@ -295,7 +299,8 @@ class Scenario:
 _OMITTED_AT_DEFAULT: dict[str, Any] = {
     "plant.model": "agv", "plant.A": None, "plant.B": None, "plant.Ad": None, "plant.Bd": None,
     "control.u_min": -math.inf, "control.u_max": math.inf, "control.solver": "exact",
-    "network.sharing": "fdma", "network.scheduler": "fifo", "edge.cores": None}
+    "network.sharing": "fdma", "network.scheduler": "fifo", "network.bound": "effective-capacity",
+    "edge.cores": None}
 
 
 def _jsonable(x: Any) -> Any:
@@ -401,6 +406,9 @@ def _cross_checks(v: dict[str, Any], given: dict[str, Any], dims: tuple[int, int
     if v["network.sharing"] == "shared" and v["control.p1"] == "joint":
         raise ScenarioError("control.p1: 'joint' changes a loop's own bandwidths and needs "
                             "network.sharing = 'fdma' (the shared links are split once)")
+    if v["network.bound"] == "snc" and v["control.p1"] == "joint":
+        raise ScenarioError("network.bound: 'snc' designs in the network stage of "
+                            "control.p1 = 'two-stage'; the joint P1 uses exp(-theta C d)")
     if v["run.duration"] < v["plant.dt"]:
         raise ScenarioError("run.duration: must be at least one plant step plant.dt")
     param = v["sweep.parameter"]

@@ -208,10 +208,47 @@ def cmd_bounds(args: argparse.Namespace) -> int:
     ]
     width = max(len(r[0]) for r in rows)
     print(f"cosim bounds: {sc.source}  (k_s = {rep['ks']}, W_0 = {si(rep['W_0'], 'Hz')}, "
-          f"rate model {rep['rate_model']})")
+          f"rate model {rep['rate_model']}, designed with the {rep['bound']} bound)")
     for name, val in rows:
         print(f"  {name:<{width}}  {val}")
+    _print_pair(rep["snc"])
     return 0
+
+
+def _prob(p: float, log10: float) -> str:
+    """A probability, as 10^x once it underflows."""
+    return f"{p:.3g}" if p > 1e-300 or not math.isfinite(log10) else f"10^{log10:.1f}"
+
+
+def _print_pair(pair: dict[str, Any]) -> None:
+    """The two bounds side by side (``cosim.bounds_pair.side_by_side``)."""
+    rows: list[tuple[str, str, str]] = []
+    for name, r in pair["links"].items():
+        ec, sn = r.get("effective_capacity"), r.get("snc")
+        if ec is None or sn is None:
+            rows.append((f"{name}: no allocation", "n/a", "n/a"))
+            continue
+        rows += [
+            (f"{name} Pr{{D > D_max = {si(r['D_max'])}}}",
+             _prob(ec["at_D_max"], ec["log10_at_D_max"]),
+             f"{_prob(sn['delay_at_D_max'], sn['log10_delay_at_D_max'])} (loss "
+             f"{_prob(sn['loss_at_D_max'], sn['log10_loss_at_D_max'])})"),
+            (f"  delay at the design eps = {r['eps']:.3g}", si(ec["delay_at_eps"]),
+             si(sn["delay_at_eps"])),
+            ("  delay at 1e-3", si(ec["delay_at_1e-3"]), si(sn["delay_at_1e-3"])),
+            ("  delay at 1e-6", si(ec["delay_at_1e-6"]), si(sn["delay_at_1e-6"])),
+        ]
+    lp = pair["loop"]
+    if "snc" in lp:
+        ec, sn = lp["effective_capacity"], lp["snc"]
+        rows += [("loop eps_c at D_u,max, D_d,max", _prob(ec["eps_c"], ec["log10_eps_c"]),
+                  _prob(sn["eps_c"], sn["log10_eps_c"])),
+                 (f"  Pr{{cycle > D_c,max = {si(lp['D_c_max'])}}}", "",
+                  _prob(sn["cycle_at_D_c_max"], sn["log10_cycle_at_D_c_max"]))]
+    width = max(len(r[0]) for r in rows)
+    print(f"  {'both bounds at this allocation':<{width}}  {'exp(-theta C d)':>16}  SNC")
+    for name, ec_s, sn_s in rows:
+        print(f"  {name:<{width}}  {ec_s:>16}  {sn_s}")
 
 
 def _print_loops_bounds(sc: Any, rep: dict[str, Any], as_json: bool) -> int:

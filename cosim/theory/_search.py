@@ -26,3 +26,23 @@ def boundary(below: Callable[[float], bool], lo: float, hi: float, rel: float = 
         else:
             hi = mid
     return hi
+
+
+def largest_true_near(ok: Callable[[int], bool], guess: int, hi: int) -> int:
+    """The largest n in [0, hi) with ok(n), for ok monotone (true, then false) and taken as
+    true at 0 (0: none), galloping out from ``guess`` (few calls when guess is close)."""
+
+    def ok0(n: int) -> bool:
+        return n == 0 or ok(n)
+
+    g = min(max(int(guess), 0), hi - 1)
+    step = 1
+    if ok0(g):
+        lo = g
+        while g + step < hi and ok0(g + step):
+            lo, step = g + step, 2 * step
+        return largest_true(ok0, lo, min(g + step, hi))
+    top = g
+    while g - step > 0 and not ok0(g - step):
+        top, step = g - step, 2 * step
+    return largest_true(ok0, max(g - step, 0), top)

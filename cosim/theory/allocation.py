@@ -12,6 +12,12 @@ split, ln(1 - eps_c) = ln(1 - e^-l_u) + ln(1 - e^-l_d) is concave in D_u, so
 the deadline split is the root of a monotone function. The outer search over
 W_u is a grid scan refined by bounded Brent. Infeasibility is decided
 analytically (bandwidth) before any search.
+
+``NetworkModel.bound`` (None: the paper's exp(-theta C d) above) may name
+another :class:`DesignBound`, e.g. the stochastic network calculus bound of
+:mod:`cosim.theory.snc_design` (docs/model.md section 2.11): eps_i is then that
+bound's loss at D_i for the link's arrivals and W_i, the deadline split is its
+own, and the constraints and the outer search are the same.
 """
 
 from __future__ import annotations
@@ -20,11 +26,12 @@ import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, replace
 from functools import lru_cache
+from typing import Any, Protocol
 
 import numpy as np
 from scipy.optimize import brentq, minimize_scalar
 
-from cosim.theory._search import largest_true
+from cosim.theory._search import largest_true, largest_true_near
 from cosim.theory.bounds import decay_rate, downlink_arrival_rate, log_loop_loss
 from cosim.theory.capacity import effective_capacity
 from cosim.theory.fbl import qinv
@@ -86,13 +93,36 @@ def _per_hz(link: LinkModel, theta: float) -> float:
     return float(link._c(theta, 1.0))
 
 
+class DesignBound(Protocol):
+    """A loss bound the network stage designs with instead of exp(-theta C d).
+
+    It must be hashable and picklable (a frozen dataclass): it is part of the
+    :class:`NetworkModel`, which is a dictionary key and goes to worker processes.
+    ``grid`` and ``xatol`` set the outer search over W_u (:func:`network_stage`).
+    """
+
+    grid: int
+    xatol: float
+
+    def log_eps(self, net: NetworkModel, link: str, bandwidth: float, deadline: float) -> float:
+        """ln eps_i of ``link`` ("uplink" or "downlink") at W_i [Hz] and D_i [s]."""
+        ...
+
+    def split(self, net: NetworkModel, w_u: float, w_d: float, lo_u: float,
+              lo_d: float) -> tuple[float, float, float]:
+        """(D_u [s], l_u, l_d): the uplink deadline in [lo_u, D_0 - lo_d] minimising eps_c
+        at W_u, W_d [Hz] (D_d = D_0 - D_u) and l_i = -ln eps_i there."""
+        ...
+
+
 @dataclass(frozen=True)
 class NetworkModel:
     """The two links, the traffic and the limits of the network stage.
 
     ks: sensors; beta: sensing packet [bit]; gamma: one command [bit];
     horizon: commands per packet N; period: T_s [s]; bandwidth_total: W_0
-    [Hz]; cycle_deadline: D_0 [s]; eps_max: cap on eps_c.
+    [Hz]; cycle_deadline: D_0 [s]; eps_max: cap on eps_c; bound: the design
+    bound (None: the paper's exp(-theta C d); else a :class:`DesignBound`).
     """
 
     uplink: LinkModel
@@ -107,6 +137,14 @@ class NetworkModel:
     eps_max: float = 0.1
     departure_model: str = "chang"
     frame_aware: bool = False
+    bound: Any = None  # DesignBound | None
+
+    def log_eps(self, link: str, bandwidth: float, deadline: float) -> float:
+        """ln eps_i of ``link`` at W_i [Hz] and D_i [s] under the design bound."""
+        if self.bound is not None:
+            return float(self.bound.log_eps(self, link, bandwidth, deadline))
+        lm = self.uplink if link == "uplink" else self.downlink
+        return -lm.theta * lm.design_capacity(bandwidth) * deadline
 
     @property
     def lambda_u(self) -> float:
@@ -219,16 +257,24 @@ class _Stage:
         d0 = net.cycle_deadline
         if lo_u + lo_d > d0:
             return replace(bad, reason="frames")
-        du = _split_deadline(a_u, a_d, d0, lo_u, lo_d)
-        dd = d0 - du
-        l_u, l_d = a_u * du, a_d * dd
+        if net.bound is None:
+            du = _split_deadline(a_u, a_d, d0, lo_u, lo_d)
+            dd = d0 - du
+            l_u, l_d = a_u * du, a_d * dd
+        else:
+            du, l_u, l_d = net.bound.split(net, w_u, w_d, lo_u, lo_d)
+            dd = d0 - du
         lg = float(log_loop_loss(l_u, l_d))
         return Allocation(True, "", w_u, w_d, math.exp(-l_u), math.exp(-l_d), math.exp(lg),
                           lg / math.log(10), du, dd, du + dd, c_u, c_d, lam_u, lam_d, l_u, l_d)
 
 
-def network_stage(net: NetworkModel, grid: int = 33) -> Allocation:
+def network_stage(net: NetworkModel, grid: int | None = None) -> Allocation:
     """The allocation minimising eps_c under the network constraints of P1.
+
+    ``grid``: the W_u points scanned before the Brent refinement (default 33,
+    or the design bound's own ``grid``; the refinement stops at ``xatol`` W_0,
+    1e-9 or the bound's).
 
     Returns ``feasible = False`` with ``reason`` "bandwidth" (lambda_u/c_u +
     lambda_d/c_d > W_0), "frames" (frame-aware deadlines do not fit in D_0)
@@ -237,6 +283,9 @@ def network_stage(net: NetworkModel, grid: int = 33) -> Allocation:
     """
     up, dn = net.uplink, net.downlink
     w0 = net.bandwidth_total
+    if grid is None:
+        grid = 33 if net.bound is None else net.bound.grid
+    xatol = 1e-9 if net.bound is None else net.bound.xatol
     w_u_min = up.min_bandwidth(net.lambda_u)
     stage = _Stage(net)
     if not w_u_min < w0:
@@ -262,7 +311,7 @@ def network_stage(net: NetworkModel, grid: int = 33) -> Allocation:
 
     if a_hi > a_lo:
         res = minimize_scalar(objective, bounds=(a_lo, a_hi), method="bounded",
-                              options={"xatol": 1e-9 * w0})
+                              options={"xatol": xatol * w0})
         cand = stage.evaluate(float(res.x))
         if cand.feasible and cand.log10_eps_c <= best.log10_eps_c:
             best = cand
@@ -272,11 +321,17 @@ def network_stage(net: NetworkModel, grid: int = 33) -> Allocation:
 
 
 def knee(net: NetworkModel, ks_max: int = 1_000_000) -> int:
-    """k_s*: the largest number of sensors for which the network stage is feasible (0: none)."""
+    """k_s*: the largest number of sensors for which the network stage is feasible (0: none).
+
+    Under a design bound the search starts from the knee of exp(-theta C d)
+    (cheap) and gallops out from it: the same k_s*, fewer network stages.
+    """
 
     def ok(ks: int) -> bool:
         return network_stage(net.with_ks(ks)).feasible
 
+    if net.bound is not None:
+        return largest_true_near(ok, knee(replace(net, bound=None), ks_max), ks_max + 1)
     if not ok(1):
         return 0
     lo, hi = 1, 2
@@ -315,7 +370,10 @@ def _proportional_fallback(net: NetworkModel) -> Allocation:
     w_d = net.bandwidth_total - w_u
     d = net.cycle_deadline / 2
     c_u, c_d = up.design_capacity(w_u), dn.design_capacity(w_d)
-    l_u, l_d = up.theta * c_u * d, dn.theta * c_d * d
+    if net.bound is None:
+        l_u, l_d = up.theta * c_u * d, dn.theta * c_d * d
+    else:
+        l_u, l_d = -net.log_eps("uplink", w_u, d), -net.log_eps("downlink", w_d, d)
     lg = float(log_loop_loss(l_u, l_d))
     return Allocation(False, "infeasible_fallback", w_u, w_d, math.exp(-l_u), math.exp(-l_d),
                       math.exp(lg), lg / math.log(10), d, d, 2 * d, c_u, c_d, net.lambda_u,

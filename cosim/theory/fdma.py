@@ -28,7 +28,7 @@ from functools import cached_property
 
 from scipy.optimize import brentq
 
-from cosim.theory._search import boundary, largest_true
+from cosim.theory._search import boundary, largest_true, largest_true_near
 from cosim.theory.allocation import Allocation, NetworkModel, fallback_allocation, network_stage
 
 #: relative margin above a bandwidth threshold at which a loop is taken to be feasible
@@ -123,8 +123,8 @@ def _least_bandwidth(net: NetworkModel) -> tuple[float, float, str]:
     hi = w_u_min + dn.min_bandwidth(net.lambda_d(w_u_min))  # lambda_d falls as W_u grows
     lo = w_u_min + dn.min_bandwidth(net.lambda_d(hi))
 
-    def reason_at(w: float) -> str:
-        a = network_stage(replace(net, bandwidth_total=w, eps_max=1.0))
+    def reason_at(w: float) -> str:  # the design bound cannot matter with eps_max = 1
+        a = network_stage(replace(net, bandwidth_total=w, eps_max=1.0, bound=None))
         return "" if a.feasible else (a.reason or "bandwidth")
 
     if hi - lo > 1e-12 * hi:  # lambda_d varies with W_u here: bisect the bandwidth test
@@ -246,14 +246,18 @@ def max_loops(model: NetworkModel, bandwidth_total: float | None = None,
 
     W_0 is ``bandwidth_total`` or the model's own. M copies are feasible iff the
     single-loop stage at W_0 / M is (eps_c <= eps_max included), which only
-    gets harder as M grows: a doubling search and a bisection on M. 0 if not
-    even one loop fits; at most ``limit``.
+    gets harder as M grows: a doubling search and a bisection on M (under a
+    design bound: galloping out from the count under exp(-theta C d)). 0 if
+    not even one loop fits; at most ``limit``.
     """
     w0 = float(model.bandwidth_total if bandwidth_total is None else bandwidth_total)
 
     def ok(m: int) -> bool:
         return network_stage(replace(model, bandwidth_total=w0 / m)).feasible
 
+    if model.bound is not None:  # gallop out from the count under exp(-theta C d) (cheap)
+        guess = max_loops(replace(model, bound=None), w0, limit)
+        return largest_true_near(ok, guess, limit + 1)
     if not ok(1):
         return 0
     # start from the bandwidth threshold: more copies than W_0 / W_bw cannot fit
