@@ -26,11 +26,11 @@ LEVELS = (("1e-3", 1e-3), ("1e-6", 1e-6))
 _LN10 = math.log(10)
 
 
-def _ec_link(theta: float, cap: float, d_max: float, eps: float) -> dict[str, Any]:
+def _ec_link(theta: float, cap: float, d_max: float, l_eps: float) -> dict[str, Any]:
     a = theta * cap
     out: dict[str, Any] = {"log10_at_D_max": -a * d_max / _LN10,
                            "at_D_max": math.exp(-a * d_max),
-                           "delay_at_eps": -math.log(eps) / a if 0 < eps < 1 else math.nan}
+                           "delay_at_eps": l_eps / a if l_eps > 0 else math.nan}
     for tag, p in LEVELS:
         out[f"delay_at_{tag}"] = -math.log(p) / a
     return out
@@ -66,16 +66,20 @@ def side_by_side(net: NetworkModel, alloc: Allocation, design: SncBound) -> dict
     links: dict[str, Any] = {}
     losses: dict[str, tuple[float, float]] = {}
     pairs: dict[str, tuple[Any, Any]] = {}
-    for name, lm, w, d_max, eps, cap in (
-        ("uplink", net.uplink, alloc.W_u, alloc.D_u_max, alloc.eps_u, alloc.C_u),
-        ("downlink", net.downlink, alloc.W_d, alloc.D_d_max, alloc.eps_d, alloc.C_d),
+    for name, lm, w, d_max, eps, l_eps, cap in (
+        ("uplink", net.uplink, alloc.W_u, alloc.D_u_max, alloc.eps_u, alloc.l_u, alloc.C_u),
+        ("downlink", net.downlink, alloc.W_d, alloc.D_d_max, alloc.eps_d, alloc.l_d, alloc.C_d),
     ):
-        row: dict[str, Any] = {"W": w, "D_max": d_max, "eps": eps}
+        if not math.isfinite(l_eps):
+            l_eps = -math.log(eps) if eps > 0 else math.inf
+        row: dict[str, Any] = {"W": w, "D_max": d_max, "eps": eps,
+                               "log10_eps": -l_eps / _LN10}
         links[name] = row
         if not (w > 0 and cap > 0 and math.isfinite(d_max)):
             continue
-        arr, svc = pairs[name] = design.link(net, name, w, alloc.D_u_max)
-        row["effective_capacity"] = _ec_link(lm.theta, cap, d_max, eps)
+        resolve_u = max(alloc.D_u_max, net.uplink.frame_time(alloc.W_u))
+        arr, svc = pairs[name] = design.link(net, name, w, resolve_u)
+        row["effective_capacity"] = _ec_link(lm.theta, cap, d_max, l_eps)
         row["snc"] = _snc_link(arr, svc, d_max, eps)
         losses[name] = (lm.theta * cap * d_max, -log_round_loss(arr, svc, d_max))
     loop: dict[str, Any] = {"D_c_max": alloc.D_c_max}

@@ -37,8 +37,13 @@ def link_model(sc: Scenario, link: str) -> LinkModel:
 
 
 def snc_bound(sc: Scenario) -> SncBound:
-    """The SNC bound of the scenario's arrivals (``sensing.phase``, ``sensing.arrivals``)."""
-    return SncBound(phase=sc["sensing"]["phase"], arrivals=sc["sensing"]["arrivals"])
+    """The SNC bound of the scenario's arrivals (``sensing.phase``, ``sensing.arrivals``) and
+    the compute delay [s] before a command is sent (closed loop; "measured" counts as 0,
+    which ``network.bound = "snc"`` refuses)."""
+    c = sc["control"]["compute_delay"]
+    closed = sc["run"]["mode"] == "closed-loop"
+    return SncBound(phase=sc["sensing"]["phase"], arrivals=sc["sensing"]["arrivals"],
+                    compute=float(c) if closed and c != "measured" else 0.0)
 
 
 def design_bound(sc: Scenario) -> SncBound | None:
@@ -97,8 +102,9 @@ def _fixed_allocation(sc: Scenario, net: NetworkModel, best: Allocation) -> Allo
     ):
         cap = model.design_capacity(w)
         a = model.theta * cap
-        if net.bound is not None:
-            out[name] = (cap, *_fixed_by_bound(sc, net, name, spec, w, d_best))
+        if net.bound is not None:  # the downlink's arrivals follow the uplink's deadline
+            resolve_u = max(out["u"][2], net.uplink.frame_time(w_u)) if name == "d" else 0.0
+            out[name] = (cap, *_fixed_by_bound(sc, net, name, spec, w, d_best, resolve_u))
             continue
         if spec["eps"] is not None:
             l = -math.log(spec["eps"])
@@ -119,16 +125,18 @@ def _fixed_allocation(sc: Scenario, net: NetworkModel, best: Allocation) -> Allo
 
 
 def _fixed_by_bound(sc: Scenario, net: NetworkModel, short: str, spec: dict[str, Any],
-                    w: float, d_best: float) -> tuple[float, float]:
-    """(l_i, D_i [s]) of a fixed open-loop link under ``net.bound`` (the SNC loss bound)."""
+                    w: float, d_best: float, resolve_u: float) -> tuple[float, float]:
+    """(l_i, D_i [s]) of a fixed open-loop link under ``net.bound`` (the SNC loss bound;
+    ``resolve_u`` [s]: the uplink's max(D_u, T_f,u), which the downlink's arrivals follow)."""
     link = "uplink" if short == "u" else "downlink"
     if spec["eps"] is not None:
-        return -math.log(spec["eps"]), net.bound.deadline_for(net, link, w, spec["eps"])
+        return -math.log(spec["eps"]), net.bound.deadline_for(net, link, w, spec["eps"],
+                                                              resolve_u)
     if spec["deadline"] is not None:
         d = spec["deadline"]
     else:
         d = d_best if math.isfinite(d_best) else sc["network"]["cycle_deadline"] / 2
-    return -net.log_eps(link, w, d), d
+    return -net.bound.log_eps(net, link, w, d, resolve_u), d
 
 
 def bounds_report(sc: Scenario) -> dict[str, Any]:

@@ -233,7 +233,8 @@ def _print_pair(pair: dict[str, Any]) -> None:
              _prob(ec["at_D_max"], ec["log10_at_D_max"]),
              f"{_prob(sn['delay_at_D_max'], sn['log10_delay_at_D_max'])} (loss "
              f"{_prob(sn['loss_at_D_max'], sn['log10_loss_at_D_max'])})"),
-            (f"  delay at the design eps = {r['eps']:.3g}", si(ec["delay_at_eps"]),
+            (f"  delay at the design eps = {_prob(r['eps'], r['log10_eps'])}",
+             si(ec["delay_at_eps"]),
              si(sn["delay_at_eps"])),
             ("  delay at 1e-3", si(ec["delay_at_1e-3"]), si(sn["delay_at_1e-3"])),
             ("  delay at 1e-6", si(ec["delay_at_1e-6"]), si(sn["delay_at_1e-6"])),

@@ -73,30 +73,39 @@ class SncBound:
             raise ValueError(f"arrivals must be one of {ARRIVALS}, got {self.arrivals!r}")
 
     def link(self, net: NetworkModel, link: str, bandwidth: float,
-             d_u: float) -> tuple[snc.Arrivals, snc.Service]:
+             resolve_u: float = 0.0) -> tuple[snc.Arrivals, snc.Service]:
         """(Arrivals, Service) of ``link`` ("uplink" or "downlink") at W_i [Hz]; the
-        downlink's arrivals are those at uplink deadline d_u [s]."""
+        downlink's arrivals are those when an uplink packet is resolved (delivered or
+        dropped) at most ``resolve_u`` s after its arrival (max(D_u, T_f,u))."""
         lm = net.uplink if link == "uplink" else net.downlink
-        return link_arrivals(self, _traffic(net), link, d_u), _service(lm, float(bandwidth))
+        arr = (uplink_arrivals(self, _traffic(net)) if link == "uplink"
+               else downlink_arrivals(self, _traffic(net), resolve_u))
+        return arr, _service(lm, float(bandwidth))
 
     def log_eps(self, net: NetworkModel, link: str, bandwidth: float, deadline: float,
-                d_u: float | None = None) -> float:
+                resolve_u: float | None = None) -> float:
         """ln eps_i: the SNC bound on the loss of a round's packets on ``link`` at W_i
-        [Hz] and deadline D_i [s] (:func:`log_round_loss`); the downlink's arrivals
-        are those at uplink deadline d_u [s] (default D_0 - D_i)."""
-        if d_u is None:
-            d_u = net.cycle_deadline - deadline if link == "downlink" else deadline
+        [Hz] and deadline D_i [s] (:func:`log_round_loss`). The downlink's arrivals are
+        those of ``resolve_u`` [s] (see :meth:`link`; default: the network stage's,
+        max(D_0 - D_d, T_f,u) with W_u = W_0 - W_d)."""
         lm = net.uplink if link == "uplink" else net.downlink
+        if link == "uplink":
+            resolve_u = 0.0
+        elif resolve_u is None:
+            w_u = net.bandwidth_total - bandwidth
+            frame_u = net.uplink.frame_time(w_u) if w_u > 0 else math.inf
+            resolve_u = max(net.cycle_deadline - deadline, frame_u)
         return _log_eps(self, _traffic(net), link, lm, float(bandwidth), float(deadline),
-                        float(d_u) if link == "downlink" else 0.0)
+                        float(resolve_u))
 
-    def deadline_for(self, net: NetworkModel, link: str, bandwidth: float,
-                     eps: float) -> float:
-        """The least deadline D_i [s] whose loss bound is at most ``eps`` at W_i [Hz]."""
+    def deadline_for(self, net: NetworkModel, link: str, bandwidth: float, eps: float,
+                     resolve_u: float = 0.0) -> float:
+        """The least deadline D_i [s] whose loss bound is at most ``eps`` at W_i [Hz]
+        (the downlink's arrivals those of ``resolve_u`` [s], see :meth:`link`)."""
         target = math.log(eps)
 
         def f(d: float) -> float:
-            return self.log_eps(net, link, bandwidth, d) - target
+            return self.log_eps(net, link, bandwidth, d, resolve_u) - target
 
         hi = max(net.cycle_deadline, 1e-6)
         while f(hi) > 0:
@@ -140,7 +149,8 @@ def _split(bound: SncBound, net: NetworkModel, w_u: float, w_d: float, lo_u: flo
     for _ in range(SPLIT_LEVELS):
         xs = np.linspace(a, b, SPLIT_GRID)
         lu = log_round_losses(arr_u, svc_u, xs)
-        ld = log_round_losses(downlink_arrivals(bound, tr, b), svc_d, d0 - xs)
+        ld = log_round_losses(downlink_arrivals(bound, tr, max(b, svc_u.frame_time)), svc_d,
+                              d0 - xs)
         g = log_loop_loss(-lu, -ld)
         k = int(np.argmin(g))
         if best is None or g[k] < best[0]:
@@ -169,32 +179,27 @@ def _traffic(net: NetworkModel) -> _Traffic:
 def uplink_arrivals(bound: SncBound, tr: _Traffic) -> snc.Arrivals:
     """The uplink's :class:`~cosim.theory.snc.Arrivals`: the sensors' packets."""
     if bound.arrivals == "poisson":
-        return snc.Arrivals("poisson", tr.beta, tr.ks, tr.period)
+        return snc.Arrivals("poisson", tr.beta, 1.0, tr.period)
     kind = "batch" if bound.phase == "synchronous" else "staggered"
-    return snc.Arrivals(kind, tr.beta, tr.ks, tr.period)
+    return snc.Arrivals(kind, tr.beta, float(tr.ks), tr.period)
 
 
-def round_spread(bound: SncBound, tr: _Traffic, d_u: float) -> float:
-    """Latest release of a round's command after the round's start [s], for uplink deadline
-    d_u [s]: the last sensor's offset (staggered: (k_s - 1) T_s / k_s), its sojourn of at most
-    d_u (delivered or dropped by then) and the compute delay; rounded up to JITTER_STEP T_s."""
+def round_spread(bound: SncBound, tr: _Traffic, resolve_u: float) -> float:
+    """Latest release of a round's command after the round's start [s]: the last sensor's
+    offset (staggered: (k_s - 1) T_s / k_s), its resolution at most ``resolve_u`` s after
+    its arrival (max(D_u, T_f,u)) and the compute delay; rounded up to JITTER_STEP T_s."""
     off = (tr.ks - 1) * tr.period / tr.ks if bound.phase == "staggered" else 0.0
+    x = off + resolve_u + bound.compute
     q = JITTER_STEP * tr.period
-    return math.ceil((off + d_u + bound.compute) / q * (1 - 1e-12)) * q
+    return max(x, math.ceil(x / q) * q)
 
 
-def downlink_arrivals(bound: SncBound, tr: _Traffic, d_u: float) -> snc.Arrivals:
+def downlink_arrivals(bound: SncBound, tr: _Traffic, resolve_u: float) -> snc.Arrivals:
     """The downlink's :class:`~cosim.theory.snc.Arrivals`: one N gamma-bit command per round,
     released at most :func:`round_spread` after the round's start."""
-    jit = round_spread(bound, tr, d_u)
+    jit = round_spread(bound, tr, resolve_u)
     kind = "poisson" if bound.arrivals == "poisson" else "periodic-jitter"
-    return snc.Arrivals(kind, tr.command, 1, tr.period, jit)
-
-
-def link_arrivals(bound: SncBound, tr: _Traffic, link: str, d_u: float) -> snc.Arrivals:
-    """The :class:`~cosim.theory.snc.Arrivals` of ``link`` (the downlink's at uplink
-    deadline d_u [s])."""
-    return uplink_arrivals(bound, tr) if link == "uplink" else downlink_arrivals(bound, tr, d_u)
+    return snc.Arrivals(kind, tr.command, 1.0, tr.period, jit)
 
 
 @lru_cache(maxsize=4096)
@@ -236,9 +241,10 @@ def log_round_loss(arr: snc.Arrivals, svc: snc.Service, deadline: float) -> floa
 
 @lru_cache(maxsize=65536)
 def _log_eps(bound: SncBound, tr: _Traffic, link: str, lm: LinkModel, bandwidth: float,
-             deadline: float, d_u: float) -> float:
-    return log_round_loss(link_arrivals(bound, tr, link, d_u), _service(lm, bandwidth),
-                          deadline)
+             deadline: float, resolve_u: float) -> float:
+    arr = (uplink_arrivals(bound, tr) if link == "uplink"
+           else downlink_arrivals(bound, tr, resolve_u))
+    return log_round_loss(arr, _service(lm, bandwidth), deadline)
 
 
 def cache_clear() -> None:
