@@ -114,6 +114,10 @@ class DesignBound(Protocol):
         at W_u, W_d [Hz] (D_d = D_0 - D_u) and l_i = -ln eps_i there."""
         ...
 
+    def candidates(self, net: NetworkModel, lo: float, hi: float) -> Sequence[float]:
+        """Uplink bandwidths [Hz] in [lo, hi] the outer search scans besides its grid."""
+        ...
+
 
 @dataclass(frozen=True)
 class NetworkModel:
@@ -295,6 +299,8 @@ def network_stage(net: NetworkModel, grid: int | None = None) -> Allocation:
         return replace(stage.evaluate(w_u_min), feasible=False, reason="bandwidth")
     lo, hi = w_u_min, w_hi
     xs = np.linspace(lo, hi, grid)
+    if net.bound is not None:  # where the bound jumps (frames per period), scanned too
+        xs = np.union1d(xs, net.bound.candidates(net, lo, hi))
     best_x, best = None, None
     for x in xs:
         a = stage.evaluate(float(x))

@@ -42,6 +42,8 @@ from cosim.theory.bounds import log_loop_loss
 #: deadlines per level of the deadline split's zooming grid, and at most this many levels
 SPLIT_GRID = 17
 SPLIT_LEVELS = 4
+#: bandwidth candidates per link at most (frame-count steps; more: the grid alone)
+MAX_CANDIDATES = 24
 #: the downlink's release jitter is rounded up to a multiple of this many T_s (cached arrivals)
 JITTER_STEP = 1 / 64
 #: sensing phases and arrival kinds the uplink arrivals are built for
@@ -118,6 +120,20 @@ class SncBound:
             lo, hi = (mid, hi) if f(mid) > 0 else (lo, mid)
         return hi
 
+    def candidates(self, net: NetworkModel, lo: float, hi: float) -> list[float]:
+        """W_u [Hz] in [lo, hi] just past where a link gains a whole frame per period T_s
+        (W_i = k n / T_s; the bounds jump there), when at most MAX_CANDIDATES per link."""
+        out: list[float] = []
+        w0 = net.bandwidth_total
+        for lm, up in ((net.uplink, True), (net.downlink, False)):
+            step = lm.blocklength / net.period  # Hz per frame per period
+            w_lo, w_hi = (lo, hi) if up else (w0 - hi, w0 - lo)
+            ks = np.arange(math.ceil(w_lo / step), math.floor(w_hi / step) + 1)
+            if 0 < ks.size <= MAX_CANDIDATES:
+                w = (ks + 1e-5) * step  # past the frame counts' slack (snc_arrivals.ETA)
+                out += [float(x) for x in (w if up else w0 - w)]
+        return [x for x in out if lo <= x <= hi]
+
     def split(self, net: NetworkModel, w_u: float, w_d: float, lo_u: float,
               lo_d: float) -> tuple[float, float, float]:
         """(D_u [s], l_u, l_d): the uplink deadline in [lo_u, D_0 - lo_d] minimising
@@ -133,9 +149,8 @@ def _split(bound: SncBound, net: NetworkModel, w_u: float, w_d: float, lo_u: flo
     Each level evaluates both links' bounds on SPLIT_GRID deadlines at once and
     narrows to the two cells around the best, until a cell is below a quarter of
     the shorter frame (the bounds step only at frame boundaries) or SPLIT_LEVELS
-    levels. The downlink's arrivals of a level are those at the level's largest
-    D_u (its jitter is then at least the true one for every D_u of the level), so
-    every returned l_d is a valid bound at the returned D_u.
+    levels. The downlink's arrivals at each D_u are those of its own release
+    jitter (rounded up to JITTER_STEP T_s, so neighbouring D_u share them).
     """
     d0 = net.cycle_deadline
     tr = _traffic(net)
@@ -149,8 +164,7 @@ def _split(bound: SncBound, net: NetworkModel, w_u: float, w_d: float, lo_u: flo
     for _ in range(SPLIT_LEVELS):
         xs = np.linspace(a, b, SPLIT_GRID)
         lu = log_round_losses(arr_u, svc_u, xs)
-        ld = log_round_losses(downlink_arrivals(bound, tr, max(b, svc_u.frame_time)), svc_d,
-                              d0 - xs)
+        ld = _downlink_losses(bound, tr, svc_u.frame_time, svc_d, xs, d0)
         g = log_loop_loss(-lu, -ld)
         k = int(np.argmin(g))
         if best is None or g[k] < best[0]:
@@ -160,6 +174,18 @@ def _split(bound: SncBound, net: NetworkModel, w_u: float, w_d: float, lo_u: flo
         a, b = float(xs[max(k - 1, 0)]), float(xs[min(k + 1, SPLIT_GRID - 1)])
     assert best is not None
     return best[1], best[2], best[3]
+
+
+def _downlink_losses(bound: SncBound, tr: _Traffic, frame_u: float, svc_d: snc.Service,
+                     d_u: np.ndarray, d0: float) -> np.ndarray:
+    """ln of the downlink's round-loss bound at D_d = D_0 - D_u for each D_u [s] of ``d_u``,
+    its arrivals released by max(D_u, T_f,u) (one bound evaluation per distinct jitter)."""
+    arrs = [downlink_arrivals(bound, tr, max(float(x), frame_u)) for x in d_u]
+    out = np.empty(d_u.size)
+    for arr in set(arrs):
+        idx = np.array([i for i, a in enumerate(arrs) if a == arr])
+        out[idx] = log_round_losses(arr, svc_d, d0 - d_u[idx])
+    return out
 
 
 @dataclass(frozen=True)
