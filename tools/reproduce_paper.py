@@ -16,11 +16,13 @@ per-seed figures come from the stored records (:mod:`cosim.montecarlo.runs`,
 :func:`cosim.summary.trajectory_metrics`).
 
     python tools/reproduce_paper.py [--out runs/fig3] [--store FILE] [--seeds 3]
-                                    [--duration 20] [--panels a,a-cal,b,c] [--jobs 1]
+                                    [--duration 20] [--panels a,a-cal,a-snc,b,c] [--jobs 1]
                                     [--executor local|dask] [--scheduler ADDR] [--quick]
 
 Panels: ``a`` (k_s at the literal W_0 = 1.5 MHz), ``a-cal`` (k_s at the
-calibrated W_0 = 110 kHz), ``b`` (W_0) and ``c`` (D_0). ``--quick`` is a
+calibrated W_0 = 110 kHz), ``a-snc`` (the same sweep designed with
+``network.bound = "snc"``; with ``a-cal`` also ``fig3a-designs.png`` and a
+section comparing the two designs k_s by k_s), ``b`` (W_0) and ``c`` (D_0). ``--quick`` is a
 smoke run: 2 s, 1 seed, at most three values per panel.
 """
 
@@ -61,6 +63,7 @@ class Panel:
     png: str
     title: str
     claim: str
+    overrides: tuple[tuple[str, Any], ...] = ()
 
 
 PANELS: dict[str, Panel] = {
@@ -72,6 +75,12 @@ PANELS: dict[str, Panel] = {
                    "Fig. 3(a), calibrated",
                    "Same claim as (a); this scenario moves W_0 so that the network-stage knee "
                    "falls at the paper's k_s = 17."),
+    "a-snc": Panel("a-snc", "paper-fig3a-ks-calibrated.toml", "fig3a-calibrated-snc.png",
+                   "Fig. 3(a), calibrated, designed with the SNC bound",
+                   "Same claim as (a); here the network stage designs with the SNC bound "
+                   "(network.bound = \"snc\"), so eps_u, eps_d, eps_c are bounds that hold "
+                   "and the knee is the SNC design's.",
+                   (("network.bound", "snc"),)),
     "b": Panel("b", "paper-fig3b-w0.toml", "fig3b.png", "Fig. 3(b)",
                "Ample bandwidth (1.5 MHz, 1 MHz) gives basically the same trajectory; too "
                "little bandwidth raises delay and drops, with large fluctuations and slow "
@@ -121,6 +130,7 @@ class PanelResult:
     seeds: int
     x0: float  # initial position [m]
     sweep: dict[str, Any]  # the cosim validate result (without its points)
+    verdicts: list[list[dict[str, Any]]]  # per value, the cosim validate verdicts
 
     @property
     def settle_band(self) -> float:
@@ -136,7 +146,7 @@ class PanelResult:
 def panel_scenario(key: str, duration: float, quick: bool) -> scenario.Scenario:
     """The panel's scenario at ``duration`` s (three of its values with ``quick``)."""
     sc = scenario.load(SCENARIOS / PANELS[key].scenario)
-    over: dict[str, Any] = {"run.duration": duration}
+    over: dict[str, Any] = {"run.duration": duration, **dict(PANELS[key].overrides)}
     values = sc.data["sweep"]["values"]
     if quick and len(values) > 3:
         over["sweep.values"] = [values[0], values[len(values) // 2], values[-1]]
@@ -167,7 +177,8 @@ def run_panel(key: str, args: argparse.Namespace, store: Path,
              "D_0": sc["network"]["cycle_deadline"], "T_d": sc["plant"]["dt"]}
     return PanelResult(PANELS[key], param, sw.get("label") or param, fixed, vals,
                        args.duration, args.seeds, float(sc["plant"]["x0"][0]),
-                       {k: v for k, v in res.items() if k != "points"})
+                       {k: v for k, v in res.items() if k != "points"},
+                       [p["verdicts"] for p in res["points"]])
 
 
 # -- figures -------------------------------------------------------------------------------
@@ -419,6 +430,103 @@ def verdict(pr: PanelResult) -> list[str]:
     return out
 
 
+# -- the paper's design beside the SNC design (panels a-cal and a-snc) ---------------------
+#: the verdicts that say whether a design meets its own targets
+TARGETS = ("eps_u", "eps_d", "eps_c")
+
+
+def design_rows(pr: PanelResult) -> list[dict[str, Any]]:
+    """Per k_s of a panel: designed eps_u, eps_d, eps_c, the measured sample drop rate,
+    the share of rounds with a drop (pooled, what eps_c is checked against), the round
+    loss rate and the verdicts of eps_u, eps_d, eps_c."""
+    out = []
+    for v, vs in zip(pr.values, pr.verdicts, strict=True):
+        ver = {x["bound"]: x for x in vs if x["bound"] in TARGETS and not x.get("loop")}
+        out.append({"ks": int(v.value), "feasible": bool(v.pred["feasible"]),
+                    "eps_u": v.pred["eps_u"], "eps_c": v.pred["eps_c"],
+                    "eps_d": ver["eps_d"]["predicted"] if "eps_d" in ver else math.nan,
+                    "drop_rate": v.mean("sample_drop_rate"),
+                    "rounds_with_drop": ver["eps_c"]["measured"] if "eps_c" in ver else math.nan,
+                    "loss_rate": v.mean("loss_rate"),
+                    "verdicts": {k: ver[k]["verdict"] for k in TARGETS if k in ver},
+                    "knee": int(v.pred["knee"])})
+    return out
+
+
+def design_comparison(paper: PanelResult, snc: PanelResult) -> list[str]:
+    """fig3.md's section: the calibrated sweep designed both ways, k_s by k_s."""
+    rp, rs = design_rows(paper), design_rows(snc)
+    kp, kn = rp[0]["knee"], rs[0]["knee"]
+    head = ("| k_s | paper: eps_u | sample drops | eps_c | rounds with a drop | verdicts "
+            "eps_u/eps_d/eps_c | SNC: eps_u | sample drops | eps_c | rounds with a drop | "
+            "verdicts eps_u/eps_d/eps_c |")
+    lines = ["## The calibrated Fig. 3(a) designed with the SNC bound (" + snc.panel.png + ", "
+             "fig3a-designs.png)", "",
+             "The same sweep (W_0 = 110 kHz), once designed with the paper's exp(-theta C d) "
+             "and once with `network.bound = \"snc\"`. Predicted eps are the design's; the "
+             "measured rates are pooled over the seeds; verdicts as `cosim validate`'s "
+             f"(violated: the whole 95 % interval above the prediction). Knees: paper {kp}, "
+             f"SNC {kn}.", "", head, "|" + "---|" * head.count(" | ") + "---|"]
+
+    def cells(r: dict[str, Any]) -> str:
+        if not r["feasible"]:
+            tag = " (past the knee: fallback)"
+        else:
+            tag = ""
+        ver = "/".join(r["verdicts"].get(k, "-") for k in TARGETS)
+        return (f"{num(r['eps_u'], 2)}{tag} | {pct(r['drop_rate'])} | {num(r['eps_c'], 2)} | "
+                f"{pct(r['rounds_with_drop'])} | {ver}")
+
+    for a, b in zip(rp, rs, strict=True):
+        lines.append(f"| {a['ks']} | {cells(a)} | {cells(b)} |")
+    bad = [r["ks"] for r in rs if r["feasible"] and "violated" in r["verdicts"].values()]
+    bad_p = [r["ks"] for r in rp if r["feasible"] and "violated" in r["verdicts"].values()]
+    lines += ["", "- SNC design: " + ("no eps_u, eps_d or eps_c verdict is violated at any "
+                                       "k_s it accepts." if not bad else
+                                       "violated at k_s = " + ", ".join(map(str, bad)) + "."),
+              "- Paper's design: " + ("no target violated where it accepts k_s." if not bad_p
+                                      else "its targets are violated at k_s = "
+                                      + ", ".join(map(str, bad_p))
+                                      + f", which it accepts (its knee is {kp})."), ""]
+    return lines
+
+
+def draw_designs(paper: PanelResult, snc: PanelResult, path: Path) -> None:
+    """fig3a-designs.png: designed eps_u, eps_c against the measured rates, both designs."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.8), layout="constrained")
+    floor = 1e-7
+    for ax, pred, meas, what in ((axes[0], "eps_u", "drop_rate", "uplink: eps_u vs sample drops"),
+                                 (axes[1], "eps_c", "rounds_with_drop",
+                                  "loop: eps_c vs rounds with a drop")):
+        for pr, colour, name in ((paper, "#d62728", "paper (exp(-theta C d))"),
+                                 (snc, "#1f77b4", "SNC")):
+            rows = design_rows(pr)
+            x = [r["ks"] for r in rows]
+            ax.plot(x, [max(r[pred], floor) for r in rows], "--", marker="_", ms=14,
+                    color=colour, label=f"{name}: designed {pred}")
+            ax.plot(x, [max(r[meas], floor) if r[meas] == r[meas] else np.nan for r in rows],
+                    "-o", color=colour, label=f"{name}: measured")
+            ax.axvline(rows[0]["knee"] + 0.5, color=colour, ls=":", lw=1.2)
+            ax.text(rows[0]["knee"] + 0.5, 2.0, f" knee {rows[0]['knee']}", color=colour,
+                    fontsize=8, va="bottom", rotation=90)
+        ax.set_yscale("log")
+        ax.set_ylim(floor / 2, 5.0)
+        ax.set_xlabel("k_s (number of sensors)")
+        ax.set_ylabel(f"probability (values below {floor:g} drawn at it)")
+        ax.set_title(what, fontsize=10)
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7.5)
+    fig.suptitle("Fig. 3(a) calibrated (W_0 = 110 kHz): the paper's design against the SNC "
+                 f"design, {paper.seeds} seed(s) of {paper.duration:g} s per k_s", fontsize=11)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def report(results: Sequence[PanelResult], wall: float) -> str:
     """The text of fig3.md."""
     lines = ["# Fig. 3 reproduced with the packet-level closed-loop simulation", ""]
@@ -447,6 +555,9 @@ def report(results: Sequence[PanelResult], wall: float) -> str:
         lines += ["", f"**The paper says**: {pr.panel.claim}", "", "**Verdict**", ""]
         lines += [f"- {o}" for o in verdict(pr)]
         lines += [""]
+    by = {pr.panel.key: pr for pr in results}
+    if "a-cal" in by and "a-snc" in by:
+        lines += design_comparison(by["a-cal"], by["a-snc"])
     return "\n".join(lines)
 
 
@@ -466,7 +577,14 @@ def dump(results: Sequence[PanelResult]) -> dict[str, Any]:
                 "overshoot": v.overshoot,
                 "jitter_rms": v.jitter, "p1_status": v.p1_status,
                 "predicted": {k: clean(x) for k, x in v.pred.items()},
-            } for v in pr.values]}
+                "verdicts": {x["bound"]: x["verdict"] for x in vs if x["bound"] in TARGETS},
+            } for v, vs in zip(pr.values, pr.verdicts, strict=True)]}
+    if "a-cal" in out and "a-snc" in out:
+        by = {pr.panel.key: pr for pr in results}
+        out["designs"] = {"knee_paper": design_rows(by["a-cal"])[0]["knee"],
+                          "knee_snc": design_rows(by["a-snc"])[0]["knee"],
+                          "paper": clean(design_rows(by["a-cal"])),
+                          "snc": clean(design_rows(by["a-snc"]))}
     return out
 
 
@@ -482,8 +600,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                     help="replications per swept value (default 3; 1 with --quick)")
     ap.add_argument("--duration", type=float, default=None,
                     help="simulated seconds per run (default 20; 2 with --quick)")
-    ap.add_argument("--panels", default="a,a-cal,b,c",
-                    help="comma-separated subset of a, a-cal, b, c")
+    ap.add_argument("--panels", default="a,a-cal,a-snc,b,c",
+                    help="comma-separated subset of a, a-cal, a-snc, b, c")
     ap.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
     ap.add_argument("--executor", choices=("local", "dask"), default="local",
                     help="local process pool (default) or Dask")
@@ -533,6 +651,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         png = out / pr.panel.png
         draw(pr, png)
         files.append(png)
+    by = {pr.panel.key: pr for pr in results}
+    if "a-cal" in by and "a-snc" in by:
+        draw_designs(by["a-cal"], by["a-snc"], out / "fig3a-designs.png")
+        files.append(out / "fig3a-designs.png")
     wall = time.perf_counter() - t0
     md = out / "fig3.md"
     md.write_text(report(results, wall), encoding="utf-8")

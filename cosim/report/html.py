@@ -34,6 +34,7 @@ from cosim.fmt import num
 from cosim.montecarlo.analysis import analyse_point
 from cosim.montecarlo.store import Store
 from cosim.report import loop_figures, loops, mc_figures
+from cosim.report.snc_curves import snc_curves
 
 _CSS = """
 body{font-family:system-ui,-apple-system,Segoe UI,Helvetica,Arial,sans-serif;margin:2em;
@@ -208,6 +209,7 @@ def _sections(st: Store, scenario: str | None, reps: int | None) -> list[dict[st
                 a["loops"] = loops.per_loop(s["scenario"], p["overrides"], p["model"], a)
             analysed.append(a)
         out.append({"hash": s["hash"], "source": s["source"] or "(scenario)", "data": data,
+                    "scenario": s["scenario"],
                     "points": analysed, "models": models, "multi": multi})
     return out
 
@@ -237,7 +239,8 @@ class _Doc:
 
 
 def _view(doc: _Doc, view: list[tuple[int, dict[str, Any], dict[str, Any]]], tag: str,
-          param: str | None, label: str | None, level: int, loop: str = "") -> None:
+          param: str | None, label: str | None, level: int, loop: str = "",
+          scenario_json: str | None = None) -> None:
     """The sweep figure, the trajectories and every point of one loop (or of the one loop).
 
     ``view``: (point index, one-loop analysis, model) per point; ``loop``: the loop's
@@ -258,9 +261,11 @@ def _view(doc: _Doc, view: list[tuple[int, dict[str, Any], dict[str, Any]]], tag
         doc.h.append(_kv_html(_point_pairs(p)))
         doc.md += [f"- {k}: {v}" for k, v in _point_pairs(p)] + [""]
         if p["replications"] > 0:
+            snc = (snc_curves(scenario_json, p["overrides"], model, loop)
+                   if scenario_json else None)
             doc.fig(f"{tag}-point{i}-ccdf.png", mc_figures.point_figure(
                 model, p, f"{f'loop {loop}, ' if loop else ''}point {i}: {lab}  "
-                f"({p['replications']} replications)"),
+                f"({p['replications']} replications)", snc),
                 f"point {i} delay and cycle-time CCDFs")
         doc.h.append(_html_table(p["verdicts"]))
         doc.md += [_md_table(p["verdicts"]), ""]
@@ -295,7 +300,7 @@ def _loops_part(doc: _Doc, sec: dict[str, Any], tag: str, param: str | None,
         label=label), "every loop against its own prediction")
     for name, view in loops.loop_views(pts).items():
         doc.heading(3, f"Loop {name}")
-        _view(doc, view, f"{tag}-{name}", param, label, 4, name)
+        _view(doc, view, f"{tag}-{name}", param, label, 4, name, sec["scenario"])
 
 
 def write_report(store: str | Path, out: str | Path, *, scenario: str | None = None,
@@ -353,7 +358,7 @@ def write_report(store: str | Path, out: str | Path, *, scenario: str | None = N
             _loops_part(doc, sec, tag, param, label)
         else:
             _view(doc, [(i, p, sec["models"][i]) for i, p in enumerate(pts)], tag, param,
-                  label, 3)
+                  label, 3, scenario_json=sec["scenario"])
     if not sections:
         h.append("<p>The store holds no scenario.</p>")
         md.append("The store holds no scenario.")

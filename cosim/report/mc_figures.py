@@ -3,7 +3,8 @@
 * :func:`point_figure`: one sweep point: the delay CCDF of each link (pooled
   over replications, with its 95 % Clopper-Pearson band) against the
   Theorem 1 bounds exp(-theta C d) (design exponent) and exp(-theta* lambda
-  d) (true decay rate), and the cycle-time CCDF against D_c,max and eps_c.
+  d) (true decay rate) and the SNC bound, and the cycle-time CCDF against
+  D_c,max, eps_c and the SNC cycle bound.
   Log-y; log-x, so that both the frame-scale body and D_max are visible.
   The checked delays carry a marker coloured by their verdict.
 * :func:`sweep_figure`: per point, the measured drop and loss rates against
@@ -38,6 +39,7 @@ from cosim.montecarlo.stats import clopper_pearson  # noqa: E402
 
 VERDICT_COLOURS = {"holds": "#2a9d3f", "violated": "#d62728", "inconclusive": "#8c8c8c"}
 LINK_COLOURS = {"uplink": "#1f77b4", "downlink": "#ff7f0e"}
+SNC_COLOUR = "#2a9d8f"
 DPI = 100
 
 
@@ -92,8 +94,17 @@ def _verdict_marker(ax: Any, x: float, v: dict[str, Any]) -> None:
             mew=0.6, zorder=5)
 
 
+def _snc_line(ax: Any, snc_curve: Any, bottom: float) -> None:
+    """The SNC bound (d [s], probability) as a curve, where it is on the axis."""
+    if snc_curve is None:
+        return
+    d, p = (np.asarray(x, dtype=float) for x in snc_curve)
+    ax.plot(d * 1e3, np.where(p >= bottom, p, np.nan), color=SNC_COLOUR, lw=1.4,
+            label="SNC bound")
+
+
 def _link_panel(ax: Any, name: str, lm: dict[str, Any], curve: dict[str, Any],
-                verdicts: list[dict[str, Any]]) -> None:
+                verdicts: list[dict[str, Any]], snc_curve: Any = None) -> None:
     grid = np.asarray(curve["grid"], dtype=float)
     n = int(curve["n"])
     pos = grid > 0
@@ -115,6 +126,7 @@ def _link_panel(ax: Any, name: str, lm: dict[str, Any], curve: dict[str, Any],
     if ts and lam:
         ax.plot(d * 1e3, np.exp(-ts * lam * d), color="k", lw=1.2, ls="--",
                 label=r"$e^{-\theta^* \lambda d}$, $\theta^*$ = " + f"{ts:.3g}")
+    _snc_line(ax, snc_curve, bottom)
     if lm["D_max"]:
         ax.axvline(lm["D_max"] * 1e3, color="#555", ls=":", lw=1.2)
         ax.text(lm["D_max"] * 1e3, 1.2, r" $D_{max}$", fontsize=8, color="#555", va="bottom")
@@ -135,7 +147,7 @@ def _link_panel(ax: Any, name: str, lm: dict[str, Any], curve: dict[str, Any],
 
 
 def _cycle_panel(ax: Any, model: dict[str, Any], curves: dict[str, Any],
-                 verdicts: list[dict[str, Any]]) -> None:
+                 verdicts: list[dict[str, Any]], snc_curve: Any = None) -> None:
     ct = np.asarray(curves["cycle_times"], dtype=float)
     rounds = int(curves["rounds"])
     lost = rounds - ct.size
@@ -154,6 +166,10 @@ def _cycle_panel(ax: Any, model: dict[str, Any], curves: dict[str, Any],
                     alpha=0.22, lw=0, label="95 % CI (Clopper-Pearson)")
     ax.step(grid * 1e3, np.where(p > 0, p, np.nan), where="post", color="#6a3d9a", lw=1.8,
             label=f"simulated ({rounds} rounds, {lost} lost)")
+    if snc_curve is not None:
+        d, pc = (np.asarray(x, dtype=float) for x in snc_curve)
+        keep = (d >= grid[0]) & (d <= grid[-1])
+        _snc_line(ax, (d[keep], pc[keep]), bottom)
     if dc:
         ax.axvline(dc * 1e3, color="#555", ls=":", lw=1.2)
         ax.text(dc * 1e3, 1.2, r" $D_{c,max}$", fontsize=8, color="#555", va="bottom")
@@ -181,13 +197,18 @@ def _cycle_panel(ax: Any, model: dict[str, Any], curves: dict[str, Any],
     _legend_below(ax)
 
 
-def point_figure(model: dict[str, Any], analysis: dict[str, Any], title: str) -> bytes:
-    """Delay CCDFs of both links and the cycle-time CCDF of one point (PNG)."""
+def point_figure(model: dict[str, Any], analysis: dict[str, Any], title: str,
+                 snc: dict[str, Any] | None = None) -> bytes:
+    """Delay CCDFs of both links and the cycle-time CCDF of one point (PNG); ``snc``:
+    the SNC bounds as curves, {"uplink" | "downlink" | "cycle": (d [s], probability)}
+    (:func:`cosim.report.snc_curves.snc_curves`), drawn beside exp(-theta C d)."""
     curves = analysis["curves"]
+    snc = snc or {}
     fig, axes = plt.subplots(1, 3, figsize=(15, 5.0), layout="constrained")
     for ax, name in zip(axes[:2], ("uplink", "downlink"), strict=True):
-        _link_panel(ax, name, model["links"][name], curves["links"][name], analysis["verdicts"])
-    _cycle_panel(axes[2], model, curves, analysis["verdicts"])
+        _link_panel(ax, name, model["links"][name], curves["links"][name], analysis["verdicts"],
+                    snc.get(name))
+    _cycle_panel(axes[2], model, curves, analysis["verdicts"], snc.get("cycle"))
     handles = [plt.Line2D([], [], ls="", marker="o", mfc=c, mec="k", label=v)
                for v, c in VERDICT_COLOURS.items()]
     handles.append(plt.Line2D([], [], ls="", marker="v", mfc="w", mec="k",

@@ -33,6 +33,9 @@ from cosim.theory.allocation import Allocation, NetworkModel, fallback_allocatio
 
 #: relative margin above a bandwidth threshold at which a loop is taken to be feasible
 _EDGE = 1e-10
+#: relative tolerance of the roots on W and t under a design bound (its t(W) steps with the
+#: frame counts, so a finer root buys nothing and costs network stages)
+DESIGN_REL = 1e-3
 
 
 @dataclass
@@ -107,7 +110,8 @@ class _Loop:
             return lo
         if self.t(w_max) < t:
             return math.inf
-        return brentq(lambda w: self.t(w) - t, lo, w_max, xtol=1e-13 * w_max, rtol=1e-14)
+        rel = 1e-13 if self.net.bound is None else DESIGN_REL
+        return brentq(lambda w: self.t(w) - t, lo, w_max, xtol=rel * w_max, rtol=max(rel, 1e-14))
 
 
 def _least_bandwidth(net: NetworkModel) -> tuple[float, float, str]:
@@ -220,7 +224,8 @@ def _equalise(loops: list[_Loop], w0: float) -> list[float]:
     t_hi = min(lp.t(w0 / lp.count) for lp in loops)
     t_star = t_lo
     if t_hi > t_lo and excess(t_lo) < 0:
-        t_star = brentq(excess, t_lo, t_hi, xtol=1e-13 * abs(t_hi), rtol=1e-14)
+        rel = 1e-13 if all(lp.net.bound is None for lp in loops) else DESIGN_REL
+        t_star = brentq(excess, t_lo, t_hi, xtol=rel * abs(t_hi), rtol=max(rel, 1e-14))
     w = [lp.bandwidth_for(t_star, w0 / lp.count) for lp in loops]
     scale = w0 / sum(lp.count * wj for lp, wj in zip(loops, w, strict=True))
     return [wj * scale for wj in w]  # the root's residual (~1e-13) spread over all loops

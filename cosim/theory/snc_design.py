@@ -43,7 +43,7 @@ from cosim.theory.bounds import log_loop_loss
 SPLIT_GRID = 17
 SPLIT_LEVELS = 4
 #: bandwidth candidates per link at most (frame-count steps; more: the grid alone)
-MAX_CANDIDATES = 24
+MAX_CANDIDATES = 12
 #: the downlink's release jitter is rounded up to a multiple of this many T_s (cached arrivals)
 JITTER_STEP = 1 / 64
 #: sensing phases and arrival kinds the uplink arrivals are built for
