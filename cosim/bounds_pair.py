@@ -1,7 +1,7 @@
 """Both bounds side by side at one allocation: the paper's exp(-theta C d) and the SNC bound.
 
 What ``cosim bounds`` prints beside the allocation (docs/model.md section
-2.11, the ``snc`` block of section 4.3). Per link, at the allocation's W_i and
+2.12, the ``snc`` block of section 4.3). Per link, at the allocation's W_i and
 D_i,max [s]: the effective-capacity violation exp(-theta_i C_i D_i,max) and
 the SNC delay-violation and loss bounds at D_i,max; the delay [s] at which
 each reaches the design eps_i, 1e-3 and 1e-6. For the loop: eps_c of both

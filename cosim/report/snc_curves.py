@@ -1,4 +1,4 @@
-"""The SNC bound as curves for the report's CCDF figures (docs/model.md section 2.11).
+"""The SNC bound as curves for the report's CCDF figures (docs/model.md section 2.12).
 
 The stored point model carries the SNC bound at a few delays only, so the
 curves are computed here from the point's scenario: its loop spec

@@ -15,7 +15,7 @@ analytically (bandwidth) before any search.
 
 ``NetworkModel.bound`` (None: the paper's exp(-theta C d) above) may name
 another :class:`DesignBound`, e.g. the stochastic network calculus bound of
-:mod:`cosim.theory.snc_design` (docs/model.md section 2.11): eps_i is then that
+:mod:`cosim.theory.snc_design` (docs/model.md section 2.12): eps_i is then that
 bound's loss at D_i for the link's arrivals and W_i, the deadline split is its
 own, and the constraints and the outer search are the same.
 """

@@ -17,6 +17,10 @@ decided before the outer search: the loops' least feasible bandwidths
 ("bandwidth", "frames") or their bandwidths at eps_max ("eps_max") do not fit
 in W_0. Past the capacity each loop gets a share of W_0 in proportion to its
 minimum bandwidth and today's ``fallback_allocation`` at that share.
+
+Under a design bound (``NetworkModel.bound``, docs/model.md section 2.12) distinct
+loops get the shares of the joint stage under exp(-theta C d), each designed with
+its bound at its share, when that is feasible; otherwise the search above decides.
 """
 
 from __future__ import annotations
@@ -174,17 +178,38 @@ def fdma_stage(models: Sequence[NetworkModel], bandwidth_total: float) -> FdmaRe
     loops, which = _group(models)
     if len(loops) == 1:
         return _identical(loops[0], len(models), w0)
-    reason = _infeasible(loops, w0)
-    if reason:
-        return _fallback(loops, which, w0, reason)
-    w = _equalise(loops, w0)
-    allocs = [loops[j].stage(w[j]) for j in range(len(loops))]
+    allocs = _design_shares(loops, w0)
+    if allocs is None:
+        reason = _infeasible(loops, w0)
+        if reason:
+            return _fallback(loops, which, w0, reason)
+        w = _equalise(loops, w0)
+        allocs = [loops[j].stage(w[j]) for j in range(len(loops))]
     bad = [a.reason for a in allocs if not a.feasible]
     if bad:  # only at the very edge of feasibility, from round-off
         return _fallback(loops, which, w0, bad[0])
     t = min(-a.log10_eps_c * math.log(10) for a in allocs)
     return FdmaResult(True, "", t, [_copy(allocs[j]) for j in which],
                       ["optimal"] * len(which), w0)
+
+
+def _design_shares(loops: list[_Loop], w0: float) -> list[Allocation] | None:
+    """Under a design bound: each loop's stage at the shares of W_0 [Hz] that the joint
+    stage under exp(-theta C d) gives (a few network stages instead of hundreds: the
+    design bound's t(W) steps with the frame counts, so its own max-min roots are slow);
+    None when there is no design bound, or the shares are not feasible with it (then the
+    exact search decides)."""
+    if all(lp.net.bound is None for lp in loops):
+        return None
+    plain = [replace(lp.net, bound=None) for lp in loops]
+    models = [m for m, lp in zip(plain, loops, strict=True) for _ in range(lp.count)]
+    res = fdma_stage(models, w0)
+    if not res.feasible:
+        return None
+    first = [sum(lp.count for lp in loops[:j]) for j in range(len(loops))]
+    allocs = [lp.stage(res.allocations[i].W_u + res.allocations[i].W_d)
+              for lp, i in zip(loops, first, strict=True)]
+    return allocs if all(a.feasible for a in allocs) else None
 
 
 def _identical(loop: _Loop, m: int, w0: float) -> FdmaResult:

@@ -1,4 +1,4 @@
-"""The network stage designed with the SNC bound (docs/model.md section 2.11).
+"""The network stage designed with the SNC bound (docs/model.md section 2.12).
 
 :class:`SncBound` is a :class:`~cosim.theory.allocation.DesignBound`: put in
 ``NetworkModel.bound``, it makes :func:`~cosim.theory.allocation.network_stage`
