@@ -139,9 +139,8 @@ def _plan(arr: Arrivals, svc: Service, position: int | None):
     if arr.kind == "poisson":
         return th, kap, None
     t = frame_terms(arr, svc.frame_time, position)
-    pos = np.asarray(t.pos)
-    uniq, inv = np.unique(pos, return_inverse=True)
-    logw = np.log(np.array([t.weight[int(np.flatnonzero(pos == u)[0])] for u in uniq]))
+    uniq, first, inv = np.unique(np.asarray(t.pos), return_index=True, return_inverse=True)
+    logw = np.log(np.asarray(t.weight)[first])
     return th, kap, (np.asarray(t.h), np.asarray(t.f), inv, uniq.size, logw)
 
 
@@ -167,13 +166,15 @@ def _log_frames(arr: Arrivals, svc: Service, d: np.ndarray, position: int | None
     if terms is None:
         return _log_poisson_frames(arr, svc, d, th, kap)
     h, f, inv, npos, logw = terms
-    k = _frames_in(svc, d)
-    # exponent[d, term, theta] = theta h + (K + f) kappa, minimised over the grid
+    # the bound depends on d only through K(d): evaluate each K once
+    k, back = np.unique(_frames_in(svc, d), return_inverse=True)
+    # exponent[K, term, theta] = theta h + (K + f) kappa, minimised over the grid
     e = (h[None, :, None] * th[None, None, :]
          + (k[:, None, None] + f[None, :, None]) * kap[None, None, :]).min(axis=2)
     # per position: union over its terms (log-sum-exp through an indicator), capped at 1
     out = np.minimum(0.0, _lse_rows(e, inv, npos))
-    return np.minimum(0.0, _lse_rows(out + logw[None, :], np.zeros(npos, dtype=int), 1)[:, 0])
+    out = np.minimum(0.0, _lse_rows(out + logw[None, :], np.zeros(npos, dtype=int), 1)[:, 0])
+    return out[back.ravel()]
 
 
 def _log_poisson_frames(arr: Arrivals, svc: Service, d: np.ndarray, th: np.ndarray,
@@ -189,30 +190,30 @@ def _log_poisson_frames(arr: Arrivals, svc: Service, d: np.ndarray, th: np.ndarr
     with np.errstate(over="ignore"):
         x = np.expm1(th * beta)  # e^{theta beta} - 1 >= 0
     delta = d / tf
-    out = np.empty(d.size)
     if arr.jitter > 0:
         c = lam * (arr.jitter + tf)
-        k = _frames_in(svc, d)
+        k, back = np.unique(_frames_in(svc, d), return_inverse=True)
         e = th[None, :] * beta + c * x[None, :] + k[:, None] * kap[None, :]
-        return np.minimum(0.0, e.min(axis=1))
+        return np.minimum(0.0, e.min(axis=1))[back.ravel()]
     c = lam * tf
     cx = np.maximum(c * x, 1e-300)
-    for i, dl in enumerate(delta):
-        kf = math.floor(dl)
-        split = min(1.0, max(0.0, dl - kf - ETA))
-        parts = []
-        for w0, w1, kk in ((0.0, split, kf), (split, 1.0, kf - 1)):
-            if w1 <= w0:
-                continue
-            kk = max(0, kk)
+    small = (c * x < 1e-12)[None, :]
+    kf = np.floor(delta)
+    split = np.clip(delta - kf - ETA, 0.0, 1.0)
+    parts = []
+    for w0, w1, kk in ((np.zeros_like(split), split, kf),
+                       (split, np.ones_like(split), np.maximum(0.0, kf - 1.0))):
+        span = w1 - w0
+        with np.errstate(divide="ignore", invalid="ignore"):
             # int_{w0}^{w1} e^{c x (1 - w)} dw = e^{c x (1 - w0)} (1 - e^{-c x (w1 - w0)}) / (c x)
-            integ = cx * (1.0 - w0) + np.log(-np.expm1(-cx * (w1 - w0))) - np.log(cx)
-            small = c * x < 1e-12
-            integ = np.where(small, math.log(w1 - w0), integ)
-            e = th * beta + kk * kap + integ
-            parts.append(min(math.log(w1 - w0), float(e.min())))
-        out[i] = min(0.0, float(np.logaddexp.reduce(parts)))
-    return out
+            integ = (cx[None, :] * (1.0 - w0[:, None])
+                     + np.log(-np.expm1(-cx[None, :] * span[:, None])) - np.log(cx)[None, :])
+            lspan = np.log(span)
+        integ = np.where(small, lspan[:, None], integ)
+        e = (th * beta)[None, :] + kk[:, None] * kap[None, :] + integ
+        e = np.where(span[:, None] > 0, e, -np.inf)
+        parts.append(np.minimum(lspan, e.min(axis=1)))
+    return np.minimum(0.0, np.logaddexp(parts[0], parts[1]))
 
 
 # -- per-packet server ----------------------------------------------------------------------
@@ -363,7 +364,7 @@ def log_cycle_bound(arr_u: Arrivals, svc_u: Service, arr_d: Arrivals, svc_d: Ser
 
     Composition: a union bound over the split of d. The round is ready when its
     last uplink packet is resolved (x after the round's start: the last
-    packet's offset plus its sojourn); the command then waits ``compute`` s
+    packet's offset plus its sojourn); the command is put at most ``compute`` s later
     and its downlink sojourn. For every x, {cycle > d} is contained in {last
     uplink packet's sojourn > min(x - offset, D_u)} or {downlink sojourn >
     min(d - x - compute, D_d)} (a lost round, by drops, is in the first or the
