@@ -38,12 +38,13 @@ def link_model(sc: Scenario, link: str) -> LinkModel:
 
 def snc_bound(sc: Scenario) -> SncBound:
     """The SNC bound of the scenario's arrivals (``sensing.phase``, ``sensing.arrivals``) and
-    the compute delay [s] before a command is sent (closed loop; "measured" counts as 0,
-    which ``network.bound = "snc"`` refuses)."""
+    the longest time [s] from a round's readiness to its command's put, 2 c in closed loop
+    (the wait for the solver and the solve, as :mod:`cosim.snc_model` has it; a "measured"
+    c counts as 0, which ``network.bound = "snc"`` refuses)."""
     c = sc["control"]["compute_delay"]
     closed = sc["run"]["mode"] == "closed-loop"
     return SncBound(phase=sc["sensing"]["phase"], arrivals=sc["sensing"]["arrivals"],
-                    compute=float(c) if closed and c != "measured" else 0.0)
+                    compute=2.0 * float(c) if closed and c != "measured" else 0.0)
 
 
 def design_bound(sc: Scenario) -> SncBound | None:

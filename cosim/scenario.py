@@ -409,9 +409,12 @@ def _cross_checks(v: dict[str, Any], given: dict[str, Any], dims: tuple[int, int
     if v["network.bound"] == "snc" and closed and v["control.p1"] == "joint":
         raise ScenarioError("network.bound: 'snc' designs in the network stage of "
                             "control.p1 = 'two-stage'; the joint P1 uses exp(-theta C d)")
-    if v["network.bound"] == "snc" and closed and v["control.compute_delay"] == "measured":
-        raise ScenarioError("network.bound: 'snc' needs a constant control.compute_delay "
-                            "(a measured one has no bound)")
+    if v["network.bound"] == "snc" and closed and (
+            v["control.compute_delay"] == "measured"
+            or (v["edge.cores"] is not None and v["control.compute_delay"] > 0)):
+        raise ScenarioError("network.bound: 'snc' needs a constant control.compute_delay, "
+                            "0 with edge.cores (a measured delay or a shared edge server's "
+                            "queue has no bound)")
     if v["run.duration"] < v["plant.dt"]:
         raise ScenarioError("run.duration: must be at least one plant step plant.dt")
     param = v["sweep.parameter"]

@@ -147,6 +147,8 @@ def test_scenario_key_and_its_contract():
     for over, key in ((["network.bound=paper"], "network.bound"),
                       (["network.bound=snc", "control.p1=joint"], "network.bound"),
                       (["network.bound=snc", "control.compute_delay=measured"],
+                       "network.bound"),
+                      (["network.bound=snc", "control.compute_delay=0.001", "edge.cores=1"],
                        "network.bound")):
         with pytest.raises(ScenarioError, match=f"^{key}: "):
             scenario.load(str(TABLE1), over)

@@ -59,7 +59,7 @@ def snc_curves(scenario_json: str, overrides: dict[str, Any], model: dict[str, A
     dc = model.get("D_c_max") or model.get("D_0") or 0.15
     d = np.geomspace(1e-5, 3.0 * max(dc, model.get("D_0") or dc), POINTS // 2)
     lc = snc.log_cycle_bound(lp.arr_u, lp.svc_u, lp.arr_d, lp.svc_d, d,
-                             deadline_u=lp.deadline_u, deadline_d=lp.deadline_d,
+                             deadline_u=lp.cycle_cap_u, deadline_d=lp.deadline_d,
                              compute=lp.compute, splits=64)
     out["cycle"] = (d, np.exp(np.asarray(lc)))
     return out
