@@ -1,5 +1,6 @@
 """Trajectory metrics against hand-computed trajectories, and tools/reproduce_paper.py:
-a --quick run draws every Fig. 3 panel, writes the tables, and a second run reuses its store."""
+a --quick run draws every Fig. 3 panel (and the SNC design beside the paper's), writes the
+tables, and a second run reuses its store."""
 
 from __future__ import annotations
 
@@ -31,7 +32,8 @@ from cosim.summary import (
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "tools" / "reproduce_paper.py"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-PNGS = ("fig3a.png", "fig3a-calibrated.png", "fig3b.png", "fig3c.png")
+PNGS = ("fig3a.png", "fig3a-calibrated.png", "fig3a-calibrated-snc.png", "fig3a-designs.png",
+        "fig3b.png", "fig3c.png")
 
 
 # -- the metrics, on trajectories whose answers are known in closed form ----------------------
@@ -129,39 +131,43 @@ def test_quick_run_writes_pngs_and_tables(quick) -> None:
         assert w > 800 and h > 300, (name, w, h)
         assert p.stat().st_size < 300_000, name
     md = (out / "fig3.md").read_text(encoding="utf-8")
-    for title in ("Fig. 3(a), literal", "Fig. 3(a), calibrated", "Fig. 3(b)", "Fig. 3(c)"):
+    for title in ("Fig. 3(a), literal", "Fig. 3(a), calibrated", "Fig. 3(b)", "Fig. 3(c)",
+                  "Fig. 3(a), calibrated, designed with the SNC bound",
+                  "The calibrated Fig. 3(a) designed with the SNC bound"):
         assert f"## {title}" in md
     heads = [ln for ln in md.splitlines() if ln.startswith("| ") and "sample drop rate" in ln]
-    assert len(heads) == 4
+    assert len(heads) == 5
     for col in ("round loss rate", "cycle time p50", "settling time", "overshoot",
                 "RMS position", "P1 status", "predicted eps_c", "knee"):
         assert all(col in h for h in heads), col
-    # three values per panel in --quick: 4 x (header + rule + 3 rows)
+    # three values per panel in --quick: 5 panels and the two designs' table, each
+    # header + rule + 3 rows
     rows = [ln for ln in md.splitlines() if ln.startswith("|")]
-    assert len(rows) == 4 * 5
-    assert md.count("**What the simulation shows**") == 4
-    assert md.count("**Verdict**") == 4
+    assert len(rows) == 6 * 5
+    assert md.count("**What the simulation shows**") == 5
+    assert md.count("**Verdict**") == 5
+    assert "- SNC design: no eps_u, eps_d or eps_c verdict is violated" in md
     assert (out / "fig3.json").is_file()
 
 
 def test_second_run_reuses_the_store(quick) -> None:
     out, first, second, pngs, md = quick
     assert (out / "fig3.sqlite").is_file()
-    assert first.count("(0 reused, 3 run, 0 failed)") == 4, first
-    assert second.count("(3 reused, 0 run, 0 failed)") == 4, second
+    assert first.count("(0 reused, 3 run, 0 failed)") == 5, first
+    assert second.count("(3 reused, 0 run, 0 failed)") == 5, second
     # the same figures and numbers; only the wall-time sentence differs
     for name in PNGS:
         assert (out / name).read_bytes() == pngs[name], name
     md2 = (out / "fig3.md").read_text(encoding="utf-8")
     assert md2.splitlines()[3:] == md.splitlines()[3:]
-    assert "0 replications run, 12 reused" in md2
+    assert "0 replications run, 15 reused" in md2
 
 
 def test_store_records_carry_the_trajectory_metrics(quick) -> None:
     con = sqlite3.connect(quick[0] / "fig3.sqlite")
     rows = con.execute("SELECT seed, record, arrays FROM replication").fetchall()
     con.close()
-    assert len(rows) == 12
+    assert len(rows) == 15
     for seed, rec, blob in rows:
         assert seed == 1  # common random numbers: run.seed + rep at every value
         ctl = json.loads(rec)["control"]
