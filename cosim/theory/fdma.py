@@ -17,6 +17,10 @@ decided before the outer search: the loops' least feasible bandwidths
 ("bandwidth", "frames") or their bandwidths at eps_max ("eps_max") do not fit
 in W_0. Past the capacity each loop gets a share of W_0 in proportion to its
 minimum bandwidth and today's ``fallback_allocation`` at that share.
+
+Under a design bound (``NetworkModel.bound``, docs/model.md section 2.12) distinct
+loops get the shares of the joint stage under exp(-theta C d), each designed with
+its bound at its share, when that is feasible; otherwise the search above decides.
 """
 
 from __future__ import annotations
@@ -28,11 +32,14 @@ from functools import cached_property
 
 from scipy.optimize import brentq
 
-from cosim.theory._search import boundary, largest_true
+from cosim.theory._search import boundary, largest_true, largest_true_near
 from cosim.theory.allocation import Allocation, NetworkModel, fallback_allocation, network_stage
 
 #: relative margin above a bandwidth threshold at which a loop is taken to be feasible
 _EDGE = 1e-10
+#: relative tolerance of the roots on W and t under a design bound (its t(W) steps with the
+#: frame counts, so a finer root buys nothing and costs network stages)
+DESIGN_REL = 1e-3
 
 
 @dataclass
@@ -107,7 +114,8 @@ class _Loop:
             return lo
         if self.t(w_max) < t:
             return math.inf
-        return brentq(lambda w: self.t(w) - t, lo, w_max, xtol=1e-13 * w_max, rtol=1e-14)
+        rel = 1e-13 if self.net.bound is None else DESIGN_REL
+        return brentq(lambda w: self.t(w) - t, lo, w_max, xtol=rel * w_max, rtol=max(rel, 1e-14))
 
 
 def _least_bandwidth(net: NetworkModel) -> tuple[float, float, str]:
@@ -123,8 +131,8 @@ def _least_bandwidth(net: NetworkModel) -> tuple[float, float, str]:
     hi = w_u_min + dn.min_bandwidth(net.lambda_d(w_u_min))  # lambda_d falls as W_u grows
     lo = w_u_min + dn.min_bandwidth(net.lambda_d(hi))
 
-    def reason_at(w: float) -> str:
-        a = network_stage(replace(net, bandwidth_total=w, eps_max=1.0))
+    def reason_at(w: float) -> str:  # the design bound cannot matter with eps_max = 1
+        a = network_stage(replace(net, bandwidth_total=w, eps_max=1.0, bound=None))
         return "" if a.feasible else (a.reason or "bandwidth")
 
     if hi - lo > 1e-12 * hi:  # lambda_d varies with W_u here: bisect the bandwidth test
@@ -170,17 +178,38 @@ def fdma_stage(models: Sequence[NetworkModel], bandwidth_total: float) -> FdmaRe
     loops, which = _group(models)
     if len(loops) == 1:
         return _identical(loops[0], len(models), w0)
-    reason = _infeasible(loops, w0)
-    if reason:
-        return _fallback(loops, which, w0, reason)
-    w = _equalise(loops, w0)
-    allocs = [loops[j].stage(w[j]) for j in range(len(loops))]
+    allocs = _design_shares(loops, w0)
+    if allocs is None:
+        reason = _infeasible(loops, w0)
+        if reason:
+            return _fallback(loops, which, w0, reason)
+        w = _equalise(loops, w0)
+        allocs = [loops[j].stage(w[j]) for j in range(len(loops))]
     bad = [a.reason for a in allocs if not a.feasible]
     if bad:  # only at the very edge of feasibility, from round-off
         return _fallback(loops, which, w0, bad[0])
     t = min(-a.log10_eps_c * math.log(10) for a in allocs)
     return FdmaResult(True, "", t, [_copy(allocs[j]) for j in which],
                       ["optimal"] * len(which), w0)
+
+
+def _design_shares(loops: list[_Loop], w0: float) -> list[Allocation] | None:
+    """Under a design bound: each loop's stage at the shares of W_0 [Hz] that the joint
+    stage under exp(-theta C d) gives (a few network stages instead of hundreds: the
+    design bound's t(W) steps with the frame counts, so its own max-min roots are slow);
+    None when there is no design bound, or the shares are not feasible with it (then the
+    exact search decides)."""
+    if all(lp.net.bound is None for lp in loops):
+        return None
+    plain = [replace(lp.net, bound=None) for lp in loops]
+    models = [m for m, lp in zip(plain, loops, strict=True) for _ in range(lp.count)]
+    res = fdma_stage(models, w0)
+    if not res.feasible:
+        return None
+    first = [sum(lp.count for lp in loops[:j]) for j in range(len(loops))]
+    allocs = [lp.stage(res.allocations[i].W_u + res.allocations[i].W_d)
+              for lp, i in zip(loops, first, strict=True)]
+    return allocs if all(a.feasible for a in allocs) else None
 
 
 def _identical(loop: _Loop, m: int, w0: float) -> FdmaResult:
@@ -220,7 +249,8 @@ def _equalise(loops: list[_Loop], w0: float) -> list[float]:
     t_hi = min(lp.t(w0 / lp.count) for lp in loops)
     t_star = t_lo
     if t_hi > t_lo and excess(t_lo) < 0:
-        t_star = brentq(excess, t_lo, t_hi, xtol=1e-13 * abs(t_hi), rtol=1e-14)
+        rel = 1e-13 if all(lp.net.bound is None for lp in loops) else DESIGN_REL
+        t_star = brentq(excess, t_lo, t_hi, xtol=rel * abs(t_hi), rtol=max(rel, 1e-14))
     w = [lp.bandwidth_for(t_star, w0 / lp.count) for lp in loops]
     scale = w0 / sum(lp.count * wj for lp, wj in zip(loops, w, strict=True))
     return [wj * scale for wj in w]  # the root's residual (~1e-13) spread over all loops
@@ -246,14 +276,18 @@ def max_loops(model: NetworkModel, bandwidth_total: float | None = None,
 
     W_0 is ``bandwidth_total`` or the model's own. M copies are feasible iff the
     single-loop stage at W_0 / M is (eps_c <= eps_max included), which only
-    gets harder as M grows: a doubling search and a bisection on M. 0 if not
-    even one loop fits; at most ``limit``.
+    gets harder as M grows: a doubling search and a bisection on M (under a
+    design bound: galloping out from the count under exp(-theta C d)). 0 if
+    not even one loop fits; at most ``limit``.
     """
     w0 = float(model.bandwidth_total if bandwidth_total is None else bandwidth_total)
 
     def ok(m: int) -> bool:
         return network_stage(replace(model, bandwidth_total=w0 / m)).feasible
 
+    if model.bound is not None:  # gallop out from the count under exp(-theta C d) (cheap)
+        guess = max_loops(replace(model, bound=None), w0, limit)
+        return largest_true_near(ok, guess, limit + 1)
     if not ok(1):
         return 0
     # start from the bandwidth threshold: more copies than W_0 / W_bw cannot fit
