@@ -20,8 +20,10 @@ import simpy
 
 from cosim import events
 from cosim.control.controller import ControllerPort, EdgeController
+from cosim.engine.actuator import LazyActuator, event_at
 from cosim.engine.links import LinkShare, build_link
 from cosim.engine.result import ClosedRounds, LinkCounts, RunResult
+from cosim.engine.sources import PoissonSource
 from cosim.log.loop_log import LoopLog
 from cosim.names import LINKS
 from cosim.network.packet import Packet
@@ -56,6 +58,11 @@ class Loop:
     loop's own; their packets are logged to ``/net/<link>/packet`` with a
     ``loop`` field. ``core``: the ``simpy.Resource`` of the edge server's cores
     shared by the cell's controllers (None: unlimited).
+
+    An open-loop loop without a log runs lean (``lean``): the plant rests and
+    every command is zero, so sensor noise is not drawn and the actuator is
+    evaluated only at the steps where its choice can change
+    (:class:`~cosim.engine.actuator.LazyActuator`); the results are the same.
     """
 
     def __init__(self, spec: LoopSpec, *, log: Any = None,
@@ -123,6 +130,12 @@ class Loop:
                 log=log, core=core))
             self.on_ready = self.controller.on_ready
         self.wall_seconds = math.nan
+        #: open loop, no log: no sensor noise, no per-step clock event
+        self.lean = not self.closed and log is None
+        self._act = LazyActuator(
+            self._select, steps=self.steps, dt=self.dt, lag=self.simultaneous,
+            horizon=self.horizon, ratio=self.ratio,
+            fresh=self.actuator != "buffer") if self.lean else None
 
     # -- construction -----------------------------------------------------------------------
     def _make_link(self, ls: LinkSpec, on_depart: Callable[[Packet, float, bool], None]):
@@ -149,6 +162,9 @@ class Loop:
 
     def _sample(self, rnd: Round, sensor: int, t: float) -> None:
         x = self.x
+        if self.lean:  # open loop: no one reads the samples
+            self.uplink.put(Packet(self.spec.beta, (rnd, sensor, None)))
+            return
         y = x + self.sensor_rngs[sensor].normal(0.0, self.sigma, x.size) if self.sigma > 0 \
             else x.copy()
         if self.log is not None:
@@ -174,20 +190,10 @@ class Loop:
             self._sample(rnd, sensor, env.now)
             j += 1
 
-    def _poisson(self):
-        env = self.env
-        rng = self.spec.rng("arrivals")
-        j = 0
-        t = 0.0
-        while True:
-            t += float(rng.exponential(self.period))
-            if t > self.duration:
-                return
-            yield env.timeout(t - env.now)
-            m = int(math.floor(t / self.dt + 1e-9))
-            rnd = self._new_round(j, t, m)
-            self._sample(rnd, 0, t)
-            j += 1
+    def _poisson(self, j: int, t: float) -> None:
+        """The j-th Poisson arrival, at ``t`` [s] (:class:`~cosim.engine.sources.PoissonSource`)."""
+        rnd = self._new_round(j, t, int(math.floor(t / self.dt + 1e-9)))
+        self._sample(rnd, 0, t)
 
     # -- links ------------------------------------------------------------------------------
     def _uplink_depart(self, p: Packet, t: float, dropped: bool) -> None:
@@ -223,6 +229,8 @@ class Loop:
     def lose(self, rnd: Round, reason: str) -> None:
         """Round ``rnd``'s command will never be delivered (no samples, dropped, stale)."""
         rnd.lost = True
+        if self._act is not None:
+            self._act.catch_up(self.env.now)
         self._close_round(rnd)
 
     def _release_open_loop(self, rnd: Round) -> None:
@@ -250,6 +258,9 @@ class Loop:
         self.departures["downlink"].append(t)
         self.departed_bits["downlink"].append(p.bits)
         rnd.t_delivered = t
+        if self._act is not None:
+            self._act.catch_up(t)
+            self._act.delivered(rnd, t)
         self.delivered_rounds.append(rnd)
 
     def _close_round(self, rnd: Round) -> None:
@@ -273,7 +284,10 @@ class Loop:
     def _actuate(self, m: int) -> float | np.ndarray:
         """U_m from the delivered command sequences (docs/model.md section 3, Actuator),
         clipped to the command limits."""
-        u = self._select(m)
+        return self._clip(self._select(m, self.env.now))
+
+    def _clip(self, u: float | np.ndarray) -> float | np.ndarray:
+        """Command ``u`` clipped to the actuator's limits (if any)."""
         box = self.u_box
         if box is None:
             return u
@@ -281,9 +295,8 @@ class Loop:
             return float(min(max(u, box[0][0]), box[1][0]))
         return np.clip(u, box[0], box[1])
 
-    def _select(self, m: int) -> float | np.ndarray:
-        """The command the actuator's rule picks for step ``m`` (0 if none)."""
-        t_now = self.env.now
+    def _select(self, m: int, t_now: float) -> float | np.ndarray:
+        """The command the actuator's rule picks for step ``m``, at ``t_now`` [s] (0 if none)."""
         n = self.horizon
         chosen: Round | None = None
         keep: list[Round] = []
@@ -353,19 +366,48 @@ class Loop:
         self.env.run(until=clock)
         return self.finish(time.perf_counter() - w0)
 
+    def _lean_clock(self):
+        """The clock of a lean loop: synchronous sensing and the last actuator instant only."""
+        env, act = self.env, self._act
+        if self.spec.arrivals == "periodic" and self.spec.phase == "synchronous":
+            for m in range(0, self.steps + 1, self.ratio):
+                yield event_at(env, act.plant_at[m], events.PLANT)
+                j = m // self.ratio
+                rnd = self._new_round(j, j * self.period, m)
+                for i in range(self.ks):
+                    self._sample(rnd, i, m * self.dt)
+        yield event_at(env, act.at[self.steps], events.ACTUATOR)
+
+    def _ticker(self):
+        """A lean loop's progress reports (every 20 steps; they change nothing)."""
+        for m in range(0, self.steps + 1, 20):
+            yield event_at(self.env, self._act.plant_at[m], events.ACTUATOR)
+            self.progress(m * self.dt)
+
     def start(self) -> simpy.Process:
         """Start the loop's processes in its environment; the plant clock's process."""
         env = self.env
         if self.spec.arrivals == "poisson":
-            env.process(self._poisson())
+            PoissonSource(env, self.spec.rng("arrivals"), self.period, self.duration,
+                          self._poisson)
         elif self.spec.phase == "staggered":
             for i in range(self.ks):
                 env.process(self._staggered(i))
+        if self.lean:
+            if self.progress is not None:
+                env.process(self._ticker())
+            return env.process(self._lean_clock())
         return env.process(self._clock())
 
     def finish(self, wall_seconds: float) -> RunResult:
         """Close the rounds still at the device and return the result of the run."""
         self.wall_seconds = wall_seconds
+        if self._act is not None:
+            self._act.finish()
+            zero: Any = 0.0 if self.inputs == 1 else np.zeros(self.inputs)
+            u = self._clip(zero)
+            self.trajectory = [self.x.tolist()] * (self.steps + 1)
+            self.commands = [u] * (self.steps + 1)
         for rnd in list(self.delivered_rounds):
             self._close_round(rnd)
         self.delivered_rounds = []

@@ -32,7 +32,7 @@ from cosim.network.service import check_deadline
 
 INF = math.inf
 
-__all__ = ["Packet", "OnDepart", "Link", "check_bandwidth"]
+__all__ = ["Packet", "OnDepart", "Link", "check_bandwidth", "exact_delay"]
 
 
 class Packet:
@@ -207,11 +207,8 @@ class Link:
         env = self.env
         now = env.now
         delay = t - now
-        if now + delay != t:  # SimPy stores now + delay: make it exactly t
-            while now + delay < t:
-                delay = math.nextafter(delay, INF)
-            while now + delay > t:
-                delay = math.nextafter(delay, -INF)
+        if now + delay != t:
+            delay = exact_delay(now, t)
         ev = Event(env)
         ev._ok = True
         ev._value = None
@@ -234,3 +231,13 @@ def check_bandwidth(w: float) -> float:
     if not (w > 0 and math.isfinite(w)):
         raise ValueError(f"bandwidth must be a finite bandwidth > 0 Hz, got {w!r}")
     return w
+
+
+def exact_delay(now: float, t: float) -> float:
+    """The delay [s] with ``now + delay == t`` exactly (SimPy schedules at ``now + delay``)."""
+    delay = t - now
+    while now + delay < t:
+        delay = math.nextafter(delay, INF)
+    while now + delay > t:
+        delay = math.nextafter(delay, -INF)
+    return delay

@@ -1,0 +1,73 @@
+"""SimPy arrival sources driven by event callbacks, without a process resume per arrival.
+
+Units: time in s. :class:`PoissonSource` puts the loop's Poisson verification
+arrivals (docs/model.md section 3): ``t += exponential(T_s)`` per arrival,
+while ``t <= duration``, each at SimPy time ``now + (t - now)`` with normal
+priority, exactly the times and the event order of a process that waits
+``t - now`` for each arrival. The gaps are drawn in batches from the same
+generator (numpy draws ``exponential(scale, size)`` as ``size`` successive
+scalar draws), so they are the very same floats.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import simpy
+from simpy.events import NORMAL, URGENT, Event
+
+BATCH = 4096
+"""Gaps drawn at once."""
+
+
+class PoissonSource:
+    """Calls ``arrive(j, t)`` at the j-th Poisson arrival time ``t`` [s], j = 0, 1, ...
+
+    ``period`` is the mean gap [s]; arrivals stop after ``duration`` [s]. Started like a
+    process: its first draw happens at t = 0 in an urgent event.
+    """
+
+    def __init__(self, env: simpy.Environment, rng: np.random.Generator, period: float,
+                 duration: float, arrive: Callable[[int, float], None]) -> None:
+        self.env = env
+        self.rng = rng
+        self.period = period
+        self.duration = duration
+        self.arrive = arrive
+        self._gaps: list[float] = []
+        self._i = 0
+        self._j = 0
+        self._t = 0.0
+        ev = Event(env)
+        ev._ok = True
+        ev._value = None
+        ev.callbacks.append(self._next)
+        env.schedule(ev, URGENT)
+
+    def _gap(self) -> float:
+        i = self._i
+        if i == len(self._gaps):
+            self._gaps = self.rng.exponential(self.period, BATCH).tolist()
+            i = 0
+        self._i = i + 1
+        return self._gaps[i]
+
+    def _next(self, _ev: Event | None = None) -> None:
+        """Schedule the next arrival (or none past the duration)."""
+        t = self._t + self._gap()
+        self._t = t
+        if t > self.duration:
+            return
+        env = self.env
+        ev = Event(env)
+        ev._ok = True
+        ev._value = None
+        ev.callbacks.append(self._fire)
+        env.schedule(ev, NORMAL, t - env.now)
+
+    def _fire(self, _ev: Event) -> None:
+        j = self._j
+        self._j = j + 1
+        self.arrive(j, self._t)
+        self._next()
