@@ -72,15 +72,24 @@ def step_instants(steps: int, dt: float, lag: float) -> tuple[np.ndarray, np.nda
 class LazyActuator:
     """The actuator steps of an open-loop run, evaluated at the change steps only.
 
-    ``select(m, t)`` is the loop's rule at step ``m``, actuator instant ``t`` [s];
-    ``steps`` the last step; ``dt`` = T_d [s]; ``lag`` the actuator's delay after the
-    step instant [s]; ``horizon`` N; ``ratio`` r; ``fresh`` whether the rule is
-    ``"fresh-only"``.
+    ``close(rnd)`` closes a round (the loop's bookkeeping); ``steps`` is the last
+    step; ``dt`` = T_d [s]; ``lag`` the actuator's delay after the step instant
+    [s]; ``horizon`` N; ``ratio`` r; ``fresh`` whether the rule is ``"fresh-only"``.
+
+    A delivered round is *usable* at the steps of one interval, ``[max(m_1, m_j),
+    m_j + N)`` (``"buffer"``), intersected with its freshness window ``[m_0, m_0 +
+    r)`` (``"fresh-only"``), where ``m_1`` is the first actuator step at or after its
+    delivery, ``m_j`` its sensing step and ``m_0 = ceil((t_delivered - lag) / T_d)``;
+    it closes at step ``max(m_1, m_j + N)``. At a step the rule picks the usable
+    round with the largest j (:meth:`cosim.engine.loop.Loop._select`); the rounds
+    that close at one step close in delivery order.
     """
 
-    def __init__(self, select: Callable[[int, float], object], *, steps: int, dt: float,
+    _CLOSE, _END, _START = 0, 1, 2  # the order of a step's changes: all before the pick
+
+    def __init__(self, close: Callable[[Round], object], *, steps: int, dt: float,
                  lag: float, horizon: int, ratio: int, fresh: bool) -> None:
-        self.select = select
+        self.close = close
         self.steps = steps
         self.dt = dt
         self.lag = lag
@@ -89,7 +98,11 @@ class LazyActuator:
         self.fresh = fresh
         self.plant_at, at = step_instants(steps, dt, lag)
         self.at = at.tolist()  # a_m [s], Python floats for cheap comparisons
-        self._heap: list[int] = []
+        self._changes: list[tuple[int, int, int, Round]] = []  # (step, kind, seq, round)
+        self._usable: set[int] = set()  # seqs of the usable rounds
+        self._pick: list[tuple[int, int, Round]] = []  # (-j, seq, round): usable ones and stale
+        self._pending: list[Round] = []  # delivered rounds in delivery order (closed ones pruned)
+        self._seq = 0
 
     def first_step_at_or_after(self, t: float) -> int:
         """The first step m whose actuator instant ``a_m >= t`` (``steps + 1`` if none)."""
@@ -104,31 +117,53 @@ class LazyActuator:
 
     def delivered(self, rnd: Round, t: float) -> None:
         """Round ``rnd``'s command arrived at ``t`` [s]: note the steps where it matters."""
+        pending = self._pending
+        pending.append(rnd)
+        if len(pending) >= 4096 and self._seq % 4096 == 0:
+            self._pending = [r for r in pending if not r.done]
+        self._seq = seq = self._seq + 1
         m1 = self.first_step_at_or_after(t)
-        last, heap = self.steps, self._heap
+        last, changes = self.steps, self._changes
         if m1 > last:
             return  # the actuator never sees it: it closes at the end of the run
-        heappush(heap, m1)
-        marks = [rnd.m + self.horizon, rnd.m]
+        expiry = rnd.m + self.horizon
+        lo, hi = max(m1, rnd.m), expiry
         if self.fresh:
             m0 = math.ceil((t - self.lag) / self.dt)
-            marks += [m0, m0 + self.ratio]
-        for m in marks:
-            if m1 < m <= last:
-                heappush(heap, m)
+            lo, hi = max(lo, m0), min(hi, m0 + self.ratio)
+        close = max(m1, expiry)
+        if close <= last:
+            heappush(changes, (close, self._CLOSE, seq, rnd))
+        if lo < hi and lo <= last:
+            heappush(changes, (lo, self._START, seq, rnd))
+            if hi <= last:
+                heappush(changes, (hi, self._END, seq, rnd))
 
     def catch_up(self, t: float, inclusive: bool = False) -> None:
         """Evaluate the change steps whose instant is before ``t`` [s] (or at it: ``inclusive``)."""
-        heap, at = self._heap, self.at
-        while heap:
-            m = heap[0]
+        changes, at, usable, pick = self._changes, self.at, self._usable, self._pick
+        while changes:
+            m = changes[0][0]
             a = at[m]
             if a > t or (a == t and not inclusive):
                 return
-            while heap and heap[0] == m:
-                heappop(heap)
-            self.select(m, a)
+            while changes and changes[0][0] == m:
+                _, kind, seq, rnd = heappop(changes)
+                if kind == self._CLOSE:
+                    self.close(rnd)
+                elif kind == self._END:
+                    usable.discard(seq)
+                else:
+                    usable.add(seq)
+                    heappush(pick, (-rnd.j, seq, rnd))
+            while pick and pick[0][1] not in usable:
+                heappop(pick)
+            if pick:
+                chosen = pick[0][2]
+                if chosen.t_applied is None:
+                    chosen.t_applied = a
 
-    def finish(self) -> None:
-        """Evaluate every change step left (the run has reached its last step)."""
+    def finish(self) -> list[Round]:
+        """Evaluate every change step left; the delivered rounds still open, in delivery order."""
         self.catch_up(math.inf)
+        return [r for r in self._pending if not r.done]

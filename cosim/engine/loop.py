@@ -133,7 +133,7 @@ class Loop:
         #: open loop, no log: no sensor noise, no per-step clock event
         self.lean = not self.closed and log is None
         self._act = LazyActuator(
-            self._select, steps=self.steps, dt=self.dt, lag=self.simultaneous,
+            self._close_round, steps=self.steps, dt=self.dt, lag=self.simultaneous,
             horizon=self.horizon, ratio=self.ratio,
             fresh=self.actuator != "buffer") if self.lean else None
 
@@ -261,6 +261,7 @@ class Loop:
         if self._act is not None:
             self._act.catch_up(t)
             self._act.delivered(rnd, t)
+            return
         self.delivered_rounds.append(rnd)
 
     def _close_round(self, rnd: Round) -> None:
@@ -403,7 +404,7 @@ class Loop:
         """Close the rounds still at the device and return the result of the run."""
         self.wall_seconds = wall_seconds
         if self._act is not None:
-            self._act.finish()
+            self.delivered_rounds = self._act.finish()
             zero: Any = 0.0 if self.inputs == 1 else np.zeros(self.inputs)
             u = self._clip(zero)
             self.trajectory = [self.x.tolist()] * (self.steps + 1)
