@@ -34,17 +34,19 @@ import numpy as np
 import simpy
 from simpy.events import Event
 
-from cosim.network.packet import exact_delay
+from cosim.network.packet import Wake, schedule_at
 from cosim.round import Round
 
 
 def event_at(env: simpy.Environment, t: float, priority: int) -> Event:
     """An event that fires at exactly ``t`` [s] (>= now), with SimPy ``priority``."""
-    ev = Event(env)
-    ev._ok = True
-    ev._value = None
-    env.schedule(ev, priority, exact_delay(env.now, t))
+    ev = Wake(env, _nothing)
+    schedule_at(env, ev, priority, t)
     return ev
+
+
+def _nothing(_ev: Event) -> None:
+    """The callback of a bare event (a process waiting on it adds its own)."""
 
 
 def step_instants(steps: int, dt: float, lag: float) -> tuple[np.ndarray, np.ndarray]:

@@ -17,6 +17,8 @@ import numpy as np
 import simpy
 from simpy.events import NORMAL, URGENT, Event
 
+from cosim.network.packet import Wake, schedule_at
+
 BATCH = 4096
 """Gaps drawn at once."""
 
@@ -39,11 +41,7 @@ class PoissonSource:
         self._i = 0
         self._j = 0
         self._t = 0.0
-        ev = Event(env)
-        ev._ok = True
-        ev._value = None
-        ev.callbacks.append(self._next)
-        env.schedule(ev, URGENT)
+        schedule_at(env, Wake(env, self._next), URGENT, env.now)
 
     def _gap(self) -> float:
         i = self._i
@@ -60,11 +58,8 @@ class PoissonSource:
         if t > self.duration:
             return
         env = self.env
-        ev = Event(env)
-        ev._ok = True
-        ev._value = None
-        ev.callbacks.append(self._fire)
-        env.schedule(ev, NORMAL, t - env.now)
+        now = env.now
+        schedule_at(env, Wake(env, self._fire), NORMAL, now + (t - now))  # as a timeout does
 
     def _fire(self, _ev: Event) -> None:
         j = self._j

@@ -75,6 +75,8 @@ class FrameLink(Link):
         self.blocklength = frames.blocklength
         self._n = float(frames.blocklength)
         self._paper = frames.bandwidth_dependent
+        #: the head's search, ``(k_start, need, W) -> (k, left)``: the frames' own unless "paper"
+        self._find = self._search if self._paper else frames.finish_frame
         # Frame grid: start(k) = te + (k - ke) * Tf for k >= ke; start(ke - 1) = prev_start.
         self._tf = self._n / bandwidth
         self._te = 0.0
@@ -201,8 +203,10 @@ class FrameLink(Link):
 
     # -- queue -----------------------------------------------------------------------------------
 
-    def _search(self, k_start: int, need: float) -> tuple[int, float]:
-        """``frames.finish_frame``, with the paper model's bits of frame ke - 1 accounted for."""
+    def _search(self, k_start: int, need: float, _bandwidth: float | None = None
+                ) -> tuple[int, float]:
+        """``frames.finish_frame`` at the current bandwidth, with the paper model's bits of
+        frame ke - 1 accounted for."""
         if self._paper and k_start < self._ke:
             s = self._s_before
             if need <= s + BIT_TOL:
@@ -259,11 +263,11 @@ class FrameLink(Link):
                     hleft = 0.0
             else:
                 self._h_ks, self._h_need = kc + 1, p.bits - left
-                kf, hleft = self._search(kc + 1, p.bits - left)
+                kf, hleft = self._find(kc + 1, p.bits - left, self.bandwidth)
         else:
             ks = kc + 1 if p._ka <= kc else p._ka
             self._h_ks, self._h_need = ks, p.bits
-            kf, hleft = self._search(ks, p.bits)
+            kf, hleft = self._find(ks, p.bits, self.bandwidth)
         self._kf = kf
         self._hleft = hleft
         if kf == NEVER:

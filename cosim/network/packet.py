@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Callable
+from heapq import heappush
 from typing import Any
 
 import simpy
@@ -32,7 +33,7 @@ from cosim.network.service import check_deadline
 
 INF = math.inf
 
-__all__ = ["Packet", "OnDepart", "Link", "check_bandwidth", "exact_delay"]
+__all__ = ["Packet", "OnDepart", "Link", "Wake", "check_bandwidth", "schedule_at"]
 
 
 class Packet:
@@ -204,16 +205,8 @@ class Link:
         """Make sure ``_advance`` runs at exactly ``t`` (unless a wake-up is due earlier)."""
         if t >= self._timer_at:
             return
-        env = self.env
-        now = env.now
-        delay = t - now
-        if now + delay != t:
-            delay = exact_delay(now, t)
-        ev = Event(env)
-        ev._ok = True
-        ev._value = None
-        ev.callbacks.append(self._on_wake)
-        env.schedule(ev, self._priority, delay)
+        ev = Wake(self.env, self._on_wake)
+        schedule_at(self.env, ev, self._priority, t)
         self._timer = ev
         self._timer_at = t
 
@@ -233,11 +226,20 @@ def check_bandwidth(w: float) -> float:
     return w
 
 
-def exact_delay(now: float, t: float) -> float:
-    """The delay [s] with ``now + delay == t`` exactly (SimPy schedules at ``now + delay``)."""
-    delay = t - now
-    while now + delay < t:
-        delay = math.nextafter(delay, INF)
-    while now + delay > t:
-        delay = math.nextafter(delay, -INF)
-    return delay
+class Wake(Event):
+    """An event born triggered (ok, value None) with one ``callback``; see :func:`schedule_at`."""
+
+    def __init__(self, env: simpy.Environment, callback: Callable[[Event], None]) -> None:
+        self.env = env
+        self.callbacks = [callback]
+        self._ok = True
+        self._value = None
+
+
+def schedule_at(env: simpy.Environment, ev: Event, priority: int, t: float) -> None:
+    """Queue ``ev`` at exactly ``t`` [s] (>= now) with ``priority``.
+
+    What ``env.schedule(ev, priority, delay)`` does for the delay with ``now + delay
+    == t`` (SimPy queues ``(now + delay, priority, eid, ev)``), without computing it.
+    """
+    heappush(env._queue, (t, priority, next(env._eid), ev))

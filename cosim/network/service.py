@@ -53,6 +53,9 @@ WINDOW_BUSY = 4096
 WINDOW_MAX = 1 << 16
 """Frames: the largest search window (a search needing more opens several)."""
 
+_NEAR = 16
+"""Frames: a search looks this far from its first frame before bisecting the rest."""
+
 
 def check_deadline(deadline: float) -> float:
     """A link's relative deadline [s] as a float: ``d >= 0``, or inf for none.
@@ -153,7 +156,7 @@ class FrameService:
         self._awgn_bits = float(n * self._rate(np.array([self.snr]))[0])
         # The SimPy link's search window: cumulative bits of frames _w0, _w0 + 1, ...
         self._w0 = 0
-        self._wcum: list[float] = []
+        self._wcum: memoryview | list[float] = []
         self._wbw: float | None = None
         self._mean: float | None = None  # mean_bits, for the window estimate
 
@@ -277,8 +280,12 @@ class FrameService:
         # A gain above 50 has probability below 1e-10 under both fading laws (m >= 0.5).
         return float(self._rate(np.array([self.snr * 50.0]))[0]) > 0.0
 
-    def _open_window(self, k0: int, frames: int, bandwidth: float | None) -> list[float]:
-        """Make frames ``[k0, k0 + frames)`` the search window; its inclusive cumulative bits."""
+    def _open_window(self, k0: int, frames: int, bandwidth: float | None) -> memoryview:
+        """Make frames ``[k0, k0 + frames)`` the search window; its inclusive cumulative bits.
+
+        A memoryview of the float64 sums: indexing it gives Python floats, so the
+        search bisects it directly and no frame pays for a conversion to a list.
+        """
         self._w0 = k0
         if self.bandwidth_dependent:
             self._wbw = bandwidth
@@ -287,7 +294,7 @@ class FrameService:
             bits = self._bits_of(None if self._gain is None else self._gain.fresh(k0, frames),
                                  None if self._err is None else self._err.fresh(k0, frames),
                                  frames)
-        self._wcum = cum = bits.cumsum().tolist()
+        self._wcum = cum = memoryview(bits.cumsum())
         return cum
 
     def finish_frame(
@@ -314,8 +321,12 @@ class FrameService:
             j = 0
         target = (cum[j - 1] if j else 0.0) + need
         while True:
-            i = bisect_left(cum, target - BIT_TOL, j)
-            if i < len(cum):
+            x, n = target - BIT_TOL, len(cum)
+            near = j + _NEAR if j + _NEAR < n else n  # most packets finish within a few frames
+            i = bisect_left(cum, x, j, near)
+            if i == near < n:
+                i = bisect_left(cum, x, near, n)
+            if i < n:
                 left = cum[i] - target
                 return self._w0 + i, (left if left > 0.0 else 0.0)
             if cum[-1] == (cum[j - 1] if j else 0.0) and not self.serves(bandwidth):
