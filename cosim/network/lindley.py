@@ -154,6 +154,10 @@ def last_boundary(t_end: float, tf: float) -> int:
 # -- frame bits at chosen frames -------------------------------------------------------------------
 
 
+_FEW_RANGES = 16
+"""FrameBits.ranges: up to this many ranges are drawn one by one, as contiguous frames."""
+
+
 class FrameBits:
     """Bits served by chosen frames of a :class:`FrameService` at one bandwidth [Hz].
 
@@ -167,10 +171,27 @@ class FrameBits:
         self.bandwidth = float(bandwidth)
         self.serves = frames.serves(self.bandwidth)
         self.typical = frames.nominal_bits(self.bandwidth)  # bits of a frame at g = 1
+        self.mean = frames.rough_mean_bits(self.bandwidth)  # about E[S], bits per frame
 
     def at(self, fr: np.ndarray) -> np.ndarray:
         """Bits of frames ``fr`` (int64 array; cheapest non-decreasing)."""
         return self.frames.bits_at(fr, self.bandwidth)
+
+    def ranges(self, lo: np.ndarray, hi: np.ndarray, off: np.ndarray) -> np.ndarray:
+        """Bits of the frames of ranges ``[lo_i, hi_i)`` laid end to end (range i from ``off[i]``).
+
+        A few ranges are drawn one by one as contiguous frames (:meth:`FrameService.bits`,
+        no index array); many short ones in one random-access draw (:meth:`at`).
+        """
+        if lo.size > _FEW_RANGES:
+            fr = np.repeat(lo - off[:-1], hi - lo) + np.arange(int(off[-1]), dtype=np.int64)
+            return self.at(fr)
+        out = np.empty(int(off[-1]))
+        bits, w = self.frames.bits, self.bandwidth
+        for a, b, o in zip(lo.tolist(), hi.tolist(), off.tolist(), strict=False):
+            if b > a:
+                out[o:o + b - a] = bits(a, b, w)
+        return out
 
 
 # -- the clamp scan ------------------------------------------------------------------------------
@@ -216,7 +237,8 @@ class FrameQueue:
     ``frames.bits_at``. Tuning (results do
     not depend on it): ``gap`` (frames) splits clusters, ``margin`` (frames
     evaluated past a cluster's last arrival; default about 1.5 packets' worth
-    at the SNR without fading), ``window_packets`` and ``window_span``
+    at the SNR without fading; left unset, each cluster is also evaluated on
+    at least 1.25 times the mean frames its bits take), ``window_packets`` and ``window_span``
     (frames) bound one window.
 
     Call :meth:`run` with packets in arrival order (times never decreasing
@@ -325,6 +347,8 @@ class FrameQueue:
         lo = wka[cs].copy()
         lo[0] = anchor
         hi = np.minimum(np.maximum(wka[ce - 1], lo) + margin, last)
+        if self.margin is None and self.bits.mean > 0.0:
+            hi = self._demand(hi, lo, cs, wb)
 
         status = np.full(nw, _UNRESOLVED, dtype=np.int8)
         wres = np.full(nw, -1, dtype=np.int64)
@@ -387,6 +411,17 @@ class FrameQueue:
         self.left = left if left > 0.0 else 0.0
         return i + nw
 
+    def _demand(self, hi, lo, cs, wb) -> np.ndarray:
+        """Cluster ends ``hi`` raised to 1.25 times the mean frames of each cluster's bits.
+
+        So a busy cluster, or a carried backlog, is evaluated far enough in one pass
+        instead of being extended (or cut into small windows) packet by packet; never
+        past the next cluster's first frame (or the last frame that counts).
+        """
+        need = np.ceil(np.add.reduceat(wb, cs) * (1.25 / self.bits.mean)).astype(np.int64)
+        cap = np.append(lo[1:], self.last)
+        return np.maximum(hi, np.minimum(lo + need, cap))
+
     def _solve(self, act, cs, ce, lo, hi, wka, wkd, wb, pre, p0, carried,
                status, wres, wE, wnext) -> None:
         """Evaluate clusters ``act`` (sorted) on one compressed frame axis; write results."""
@@ -394,11 +429,10 @@ class FrameQueue:
         flen = chi - clo
         foff = np.concatenate(([0], np.cumsum(flen)))
         nf = int(foff[-1])
-        fr = np.repeat(clo - foff[:-1], flen) + np.arange(nf, dtype=np.int64)
         self.frames_evaluated += nf
         fcum = np.empty(nf + 1)
         fcum[0] = 0.0
-        np.cumsum(self.bits.at(fr), out=fcum[1:])
+        np.cumsum(self.bits.ranges(clo, chi, foff), out=fcum[1:])
 
         pcs, pce = cs[act], ce[act]
         plen = pce - pcs

@@ -345,6 +345,20 @@ class FrameService:
 
     # -- summaries ---------------------------------------------------------------------------
 
+    def rough_mean_bits(self, bandwidth: float | None = None) -> float:
+        """E[S] [bits per frame] on a 64-point quantile grid of the gain law (about 0.1 ms).
+
+        A cost-tuning estimate (how many frames to evaluate at once), never a result:
+        :meth:`mean_bits` integrates properly.
+        """
+        if self.rate_model == "paper":
+            return self.paper_frame_bits(bandwidth)
+        ok = (1.0 - self.error_prob) if self.rate_model == "fbl" else 1.0
+        if self._gain is None:
+            return ok * self._awgn_bits
+        grid = (np.arange(64) + 0.5) / 64.0
+        return ok * float(self._bits_of(grid, None, 64).mean())
+
     def mean_bits(self, bandwidth: float | None = None) -> float:
         """Expected bits per frame E[S] (numerical integration over the gain law)."""
         if self.rate_model == "paper":
