@@ -119,26 +119,25 @@ class LazyActuator:
 
     def delivered(self, rnd: Round, t: float) -> None:
         """Round ``rnd``'s command arrived at ``t`` [s]: note the steps where it matters."""
-        pending = self._pending
-        pending.append(rnd)
-        if len(pending) >= 4096 and self._seq % 4096 == 0:
-            self._pending = [r for r in pending if not r.done]
+        self._pending.append(rnd)
         self._seq = seq = self._seq + 1
+        if seq % 4096 == 0:  # prune the closed rounds now and then
+            self._pending = [r for r in self._pending if not r.done]
         m1 = self.first_step_at_or_after(t)
         last, changes = self.steps, self._changes
         if m1 > last:
             return  # the actuator never sees it: it closes at the end of the run
         expiry = rnd.m + self.horizon
-        lo, hi = max(m1, rnd.m), expiry
+        lo, hi = (m1 if m1 > rnd.m else rnd.m), expiry
         if self.fresh:
             m0 = math.ceil((t - self.lag) / self.dt)
             lo, hi = max(lo, m0), min(hi, m0 + self.ratio)
-        close = max(m1, expiry)
+        close = m1 if m1 > expiry else expiry  # it is usable before it closes, not after
         if close <= last:
             heappush(changes, (close, self._CLOSE, seq, rnd))
         if lo < hi and lo <= last:
             heappush(changes, (lo, self._START, seq, rnd))
-            if hi <= last:
+            if hi < close and hi <= last:  # else its close ends it
                 heappush(changes, (hi, self._END, seq, rnd))
 
     def catch_up(self, t: float, inclusive: bool = False) -> None:
@@ -152,6 +151,7 @@ class LazyActuator:
             while changes and changes[0][0] == m:
                 _, kind, seq, rnd = heappop(changes)
                 if kind == self._CLOSE:
+                    usable.discard(seq)
                     self.close(rnd)
                 elif kind == self._END:
                     usable.discard(seq)
