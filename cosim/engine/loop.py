@@ -59,17 +59,18 @@ class Loop:
     ``loop`` field. ``core``: the ``simpy.Resource`` of the edge server's cores
     shared by the cell's controllers (None: unlimited).
 
-    An open-loop loop without a log runs lean (``lean``): the plant rests and
-    every command is zero, so sensor noise is not drawn and the actuator is
-    evaluated only at the steps where its choice can change
-    (:class:`~cosim.engine.actuator.LazyActuator`); the results are the same.
+    An open-loop loop without a log runs lean (``lean``, None: then; False:
+    never): the plant rests and every command is zero, so sensor noise is not
+    drawn and the actuator is evaluated only at the steps where its choice can
+    change (:class:`~cosim.engine.actuator.LazyActuator`); the results are the
+    same as with the per-step clock.
     """
 
     def __init__(self, spec: LoopSpec, *, log: Any = None,
                  progress: Callable[[float], None] | None = None,
                  flush_every: float = 1.0, env: simpy.Environment | None = None,
                  links: tuple[Any, Any] | None = None,
-                 core: simpy.Resource | None = None) -> None:
+                 core: simpy.Resource | None = None, lean: bool | None = None) -> None:
         self.spec = spec
         #: where link packets are logged, and the ``loop`` field they carry (shared links)
         self._net_log, self._net_loop = log, spec.name if links is not None else None
@@ -130,8 +131,11 @@ class Loop:
                 log=log, core=core))
             self.on_ready = self.controller.on_ready
         self.wall_seconds = math.nan
+        #: open loop: the zero commands every round sends (one read-only sequence)
+        self._zeros: Any = [0.0] * self.horizon if self.inputs == 1 else \
+            np.zeros((self.horizon, self.inputs))
         #: open loop, no log: no sensor noise, no per-step clock event
-        self.lean = not self.closed and log is None
+        self.lean = not self.closed and log is None and lean is not False
         self._act = LazyActuator(
             self._close_round, steps=self.steps, dt=self.dt, lag=self.simultaneous,
             horizon=self.horizon, ratio=self.ratio,
@@ -235,8 +239,7 @@ class Loop:
 
     def _release_open_loop(self, rnd: Round) -> None:
         if rnd.samples:
-            zero: Any = 0.0 if self.inputs == 1 else [0.0] * self.inputs
-            self.send_command(rnd, [zero] * self.horizon)
+            self.send_command(rnd, self._zeros)
         else:
             self.lose(rnd, "no samples")
 
