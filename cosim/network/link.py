@@ -229,8 +229,8 @@ class FrameLink(Link):
     def _enqueue(self, p: Packet, now: float) -> None:
         t = self._admit(p, now)
         self._q.append(p)
-        if self._head is None:
-            self._start_head()
+        if self._head is None:  # the queue held no live packet (and so, no packet): p is next
+            self._plan_head(p)
             if self._tdep < t:
                 t = self._tdep
         if t < INF:

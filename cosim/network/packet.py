@@ -205,8 +205,9 @@ class Link:
         """Make sure ``_advance`` runs at exactly ``t`` (unless a wake-up is due earlier)."""
         if t >= self._timer_at:
             return
-        ev = Wake(self.env, self._on_wake)
-        schedule_at(self.env, ev, self._priority, t)
+        env = self.env
+        ev = Wake(env, self._on_wake)
+        heappush(env._queue, (t, self._priority, next(env._eid), ev))  # schedule_at, inlined
         self._timer = ev
         self._timer_at = t
 
