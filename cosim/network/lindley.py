@@ -60,15 +60,17 @@ seen (tests/test_vector.py compares every packet with the SimPy engine).
 Frames are only evaluated where packets need them. Packets of a window are
 split into *clusters* where the gap between arrival frames exceeds ``gap``
 frames; a cluster is evaluated on frames ``[first arrival, last arrival +
-margin)`` and clusters are laid end to end on one compressed service axis
-(idle frames between them never enter a cumulative sum). A cluster is
-assumed to start on an empty link; that is checked (the previous cluster must
-be resolved by the next one's first arrival frame), and a cluster whose last
-packet is unresolved within its frames is extended. Failing checks merge the
-two clusters; the rounds repeat on the changed clusters only. Windows bound
-memory (``window_packets`` packets, ``window_span`` frames); the state carried
-from one window to the next is SimPy's own: the frame ``kc`` that served the
-last packet and the bits ``left`` unused in it.
+margin)`` (by default also on at least 1.25 times the mean frames its bits
+take, so that a busy cluster or a carried backlog is solved in one pass) and
+clusters are laid end to end on one compressed service axis (idle frames
+between them never enter a cumulative sum). A cluster is assumed to start on
+an empty link; that is checked (the previous cluster must be resolved by the
+next one's first arrival frame), and a cluster whose last packet is unresolved
+within its frames is extended. Failing checks merge the two clusters; the
+rounds repeat on the changed clusters only. Windows bound memory
+(``window_packets`` packets, ``window_span`` frames); the state carried from
+one window to the next is SimPy's own: the frame ``kc`` that served the last
+packet and the bits ``left`` unused in it.
 
 Floating point: positions are relative to the window's first frame, so their
 magnitudes (and rounding, about 1e-8 bit) stay bounded however long the run;
