@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Callable
+from heapq import heappush
 from typing import Any
 
 import simpy
@@ -32,7 +33,7 @@ from cosim.network.service import check_deadline
 
 INF = math.inf
 
-__all__ = ["Packet", "OnDepart", "Link", "check_bandwidth"]
+__all__ = ["Packet", "OnDepart", "Link", "Wake", "check_bandwidth", "schedule_at"]
 
 
 class Packet:
@@ -205,18 +206,8 @@ class Link:
         if t >= self._timer_at:
             return
         env = self.env
-        now = env.now
-        delay = t - now
-        if now + delay != t:  # SimPy stores now + delay: make it exactly t
-            while now + delay < t:
-                delay = math.nextafter(delay, INF)
-            while now + delay > t:
-                delay = math.nextafter(delay, -INF)
-        ev = Event(env)
-        ev._ok = True
-        ev._value = None
-        ev.callbacks.append(self._on_wake)
-        env.schedule(ev, self._priority, delay)
+        ev = Wake(env, self._on_wake)
+        heappush(env._queue, (t, self._priority, next(env._eid), ev))  # schedule_at, inlined
         self._timer = ev
         self._timer_at = t
 
@@ -234,3 +225,22 @@ def check_bandwidth(w: float) -> float:
     if not (w > 0 and math.isfinite(w)):
         raise ValueError(f"bandwidth must be a finite bandwidth > 0 Hz, got {w!r}")
     return w
+
+
+class Wake(Event):
+    """An event born triggered (ok, value None) with one ``callback``; see :func:`schedule_at`."""
+
+    def __init__(self, env: simpy.Environment, callback: Callable[[Event], None]) -> None:
+        self.env = env
+        self.callbacks = [callback]
+        self._ok = True
+        self._value = None
+
+
+def schedule_at(env: simpy.Environment, ev: Event, priority: int, t: float) -> None:
+    """Queue ``ev`` at exactly ``t`` [s] (>= now) with ``priority``.
+
+    What ``env.schedule(ev, priority, delay)`` does for the delay with ``now + delay
+    == t`` (SimPy queues ``(now + delay, priority, eid, ev)``), without computing it.
+    """
+    heappush(env._queue, (t, priority, next(env._eid), ev))
