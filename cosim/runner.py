@@ -21,9 +21,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from cosim.errors import EngineError, LogError, LogPathError, ScenarioError, UsageError
+from cosim.errors import EngineError, LogPathError, UsageError
 from cosim.progress import ProgressBar
-from cosim.scenario import Scenario, from_json
+from cosim.scenario import Scenario
 from cosim.version import __version__
 
 if TYPE_CHECKING:
@@ -263,19 +263,17 @@ def verify_log(path: str) -> tuple[int, str]:
     from cosim.log.accumulator import logged_value
     from cosim.log.compare import compare_logs
     from cosim.log.reader import LogReader
+    from cosim.log.replay import logged_scenario
 
     reader = LogReader(path)
-    meta = reader.metadata
+    meta = reader.metadata  # a bad seed, scenario or version field: LogError naming it
     if logged_value(meta["scenario"], "control.compute_delay", 0.0) == "measured":
         raise UsageError(f"--verify: {path} was run with control.compute_delay = 'measured' "
                          "(wall-clock solve times), so a re-run cannot reproduce it")
     if meta["cosim_version"] != __version__:
         return 1, (f"not verified: {path} was written by cosim {meta['cosim_version']}, this is "
                    f"cosim {__version__} (a re-run only reproduces a log of the same version)")
-    try:
-        sc = from_json(reader.raw_metadata["scenario"])
-    except ScenarioError as exc:
-        raise LogError(f"{path}: the logged scenario is not valid ({exc})") from None
+    sc = logged_scenario(reader)
     measured = [n for n, lsc in sc.loop_scenarios()
                 if lsc["control"]["compute_delay"] == "measured"]
     if measured:

@@ -23,6 +23,7 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
+from cosim import scenario_domain as domain
 from cosim.errors import ScenarioError
 from cosim.fmt import literal as _fmt
 from cosim.names import FADINGS, RATE_MODELS, SCHEDULERS, SERVICES
@@ -135,8 +136,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
                            check=_ge1),
         "fading": Key("choice", "rayleigh", "", "block fading of the power gain",
                       choices=FADINGS),
-        "nakagami_m": Key("float", 1.0, "", "Nakagami shape m >= 1/2 (fading = nakagami)",
-                          check=lambda v: None if v >= 0.5 else "must be >= 0.5"),
+        "nakagami_m": Key("float", 1.0, "", "Nakagami shape m in [1/2, 1e4] (fading = "
+                          "nakagami)", check=lambda v: None if v >= 0.5 else "must be >= 0.5"),
         "rate_model": Key("choice", "fbl", "", "service rate formula",
                           choices=RATE_MODELS),
         "departure_model": Key("choice", "chang", "", "downlink arrival model of Theorem 2",
@@ -172,6 +173,7 @@ def keys() -> Iterable[tuple[str, Key]]:
 
 
 KEYS: dict[str, Key] = dict(keys())
+_DEFAULTS = {k: spec.default for k, spec in KEYS.items()}
 
 
 def _flatten(raw: dict, prefix: str = "") -> dict[str, Any]:
@@ -368,6 +370,7 @@ def _cross_checks(v: dict[str, Any], given: dict[str, Any], dims: tuple[int, int
     if v["plant.discretization"] is None:
         v["plant.discretization"] = "zoh" if v["plant.model"] == "lti" else "euler"
     lti_checks(v)
+    domain.time_grid(v, _DEFAULTS)
     ratio = v["sensing.period"] / v["plant.dt"]
     if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
         raise ScenarioError(f"sensing.period: T_s / T_d must be a positive integer, got "
@@ -384,7 +387,7 @@ def _cross_checks(v: dict[str, Any], given: dict[str, Any], dims: tuple[int, int
         if given.get(p + "snr") is not None and given.get(p + "snr_db") is not None:
             raise ScenarioError(f"{p}snr_db: give snr or snr_db, not both")
         if v[p + "snr_db"] is not None:
-            v[p + "snr"] = 10.0 ** (v[p + "snr_db"] / 10.0)
+            v[p + "snr"] = domain.snr_from_db(p + "snr_db", v[p + "snr_db"])
         service = v[p + "service"]
         if service != "fading" and closed:
             raise ScenarioError(f"{p}service: {service!r} is a verification mode and needs "
@@ -403,6 +406,7 @@ def _cross_checks(v: dict[str, Any], given: dict[str, Any], dims: tuple[int, int
                             "network.sharing = 'fdma' (the shared links are split once)")
     if v["run.duration"] < v["plant.dt"]:
         raise ScenarioError("run.duration: must be at least one plant step plant.dt")
+    domain.model_checks(v, _DEFAULTS)
     param = v["sweep.parameter"]
     if param is not None:
         is_loop = param.startswith("loops.")
@@ -416,10 +420,24 @@ def _cross_checks(v: dict[str, Any], given: dict[str, Any], dims: tuple[int, int
                     _loop_key(param)
                 else:
                     _value(param, x, KEYS[param], dims)
+                    _resolve_point(given, param, x)
             except ScenarioError as exc:
                 raise ScenarioError(f"sweep.values[{i}]: {exc}") from None
     elif v["sweep.values"] is not None:
         raise ScenarioError("sweep.parameter: required with sweep.values")
+
+
+def _resolve_point(given: dict[str, Any], param: str, x: Any) -> None:
+    """Resolve the sweep point ``param = x`` whole (its derived quantities too), so that a
+    sweep is refused before any of its points runs."""
+    point = {k: v for k, v in given.items() if not k.startswith("sweep.")}
+    for link in ("uplink", "downlink"):
+        p = f"network.{link}."
+        if param in (p + "snr", p + "snr_db"):
+            point.pop(p + "snr", None)
+            point.pop(p + "snr_db", None)
+    point[param] = x
+    resolve(point)
 
 
 # --- [[loops]]: several loops, each the top-level plant/sensing/control plus its overrides ------

@@ -16,6 +16,7 @@ import numpy as np
 
 from cosim.errors import ScenarioError
 from cosim.fmt import literal as _fmt
+from cosim.scenario_domain import MAX_INT
 from cosim.scenario_plant import AGV_DIMS, input_bound, real_matrix, weight_r
 
 MATRIX_DOC = "a 3x3 list of lists or a flat list of the diagonal"
@@ -62,10 +63,22 @@ def number(key: str, v: Any, spec: Key) -> float:
         if spec.allow_inf and isinstance(v, str) and v.strip().lower() in ("inf", "+inf"):
             return math.inf
         raise ScenarioError(f"{key}: expected a number, got {_fmt(v)}")
-    x = float(v)
+    try:
+        x = float(v)
+    except OverflowError:  # an integer beyond the range of a float
+        raise ScenarioError(f"{key}: {_big(v)} is too large for a float") from None
     if math.isnan(x) or (math.isinf(x) and not spec.allow_inf):
         raise ScenarioError(f"{key}: must be finite, got {_fmt(v)}")
+    if x == -math.inf:  # only +inf has a meaning ("none")
+        raise ScenarioError(f"{key}: cannot be -inf (inf: none)")
     return x
+
+
+def _big(v: int) -> str:
+    """A huge integer, short: its leading digits and its number of digits."""
+    text = str(abs(v))
+    return f"{'-' if v < 0 else ''}{text[:6]}... ({len(text)} digits)" if len(text) > 20 else \
+        str(v)
 
 
 def matrix(key: str, v: Any, size: int = 3) -> list[list[float]]:
@@ -111,6 +124,8 @@ def value(key: str, v: Any, spec: Key, dims: tuple[int, int] = AGV_DIMS) -> Any:
         if isinstance(v, bool) or not isinstance(v, (int, float)) or (
                 isinstance(v, float) and not v.is_integer()):
             raise ScenarioError(f"{key}: expected an integer, got {_fmt(v)}")
+        if abs(v) > MAX_INT:
+            raise ScenarioError(f"{key}: {_big(int(v))} is too large (at most 2^63 - 1)")
         x = int(v)
     elif k == "bool":
         if not isinstance(v, bool):

@@ -111,15 +111,29 @@ class LogReader:
         ``versions`` (dict package -> version str).
         """
         raw = self.raw_metadata
+        return {"scenario": self._field(raw, "scenario", dict, "a JSON object"),
+                "seed": self._field(raw, "seed", int, "an integer"),
+                "cosim_version": self._field(raw, "cosim_version", str, "a string"),
+                "versions": self._field(raw, "versions", dict, "a JSON object")}
+
+    def _field(self, raw: dict[str, str], key: str, kind: type, what: str) -> Any:
+        """One field of the metadata record, parsed (JSON, an integer or the string itself);
+        :class:`LogError` naming ``metadata.<key>`` when it is missing or not ``what``."""
+        if key not in raw:
+            raise self._bad(key, "missing")
+        text = raw[key]
         try:
-            return {
-                "scenario": json.loads(raw["scenario"]),
-                "seed": int(raw["seed"]),
-                "cosim_version": raw["cosim_version"],
-                "versions": json.loads(raw["versions"]),
-            }
-        except (KeyError, ValueError) as exc:
-            raise _one_line(self.path, "malformed 'scenario' metadata record", exc) from None
+            value = text if kind is str else int(text) if kind is int else json.loads(text)
+        except (ValueError, RecursionError):
+            value = None
+        if key == "seed" and not (isinstance(value, int) and 0 <= value < 2**63):
+            raise self._bad(key, f"must be an integer in 0..2^63 - 1, got {text[:40]!r}")
+        if not isinstance(value, kind):
+            raise self._bad(key, f"expected {what}, got {text[:40]!r}")
+        return value
+
+    def _bad(self, key: str, what: str) -> LogError:
+        return LogError(" ".join(f"metadata.{key}: {what} (in {self.path})".split()))
 
     def messages(self, topics: Iterable[str] | str | None = None) -> Iterator[LogMessage]:
         """Yield ``(topic, log_time_ns, message)`` in log-time order, streaming.

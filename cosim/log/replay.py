@@ -22,9 +22,37 @@ from cosim.log.schemas import split_topic
 from cosim.names import LINKS
 from cosim.summary import combine_loops
 
-__all__ = ["replay_log", "resolve_path"]
+__all__ = ["logged_scenario", "replay_log", "resolve_path"]
 
 
+def logged_scenario(reader: LogReader) -> Any:
+    """The logged scenario of ``reader``, validated as ``cosim run`` validates a file.
+
+    :raises LogError: one line naming ``metadata.<field>`` (a missing or bad seed,
+        a scenario that is not a JSON object, ...) or ``metadata.scenario.<dotted
+        key>`` (a section that is not an object, a value the validator refuses).
+    """
+    from cosim.errors import ScenarioError
+    from cosim.scenario import SCHEMA, from_json
+
+    data = reader.metadata["scenario"]
+    where = f"(in {reader.path})"
+    for section in SCHEMA:
+        node: Any = data
+        for i, part in enumerate(section.split(".")):
+            node = node.get(part) if isinstance(node, dict) else None
+            if node is not None and not isinstance(node, dict):
+                name = ".".join(section.split(".")[:i + 1])
+                raise LogError(f"metadata.scenario.{name}: expected a JSON object, got "
+                               f"{type(node).__name__} {where}")
+    try:
+        return from_json(reader.raw_metadata["scenario"])
+    except ScenarioError as exc:
+        raise LogError(" ".join(f"metadata.scenario.{exc} {where}".split())) from None
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
+        key = "metadata.scenario.loops" if data.get("loops") is not None else \
+            "metadata.scenario"
+        raise LogError(f"{key}: malformed ({type(exc).__name__}: {exc}) {where}") from None
 
 
 def resolve_path(path: str) -> tuple[str, bool]:
@@ -93,6 +121,7 @@ def replay_log(path: str, *, series: bool = False) -> tuple[dict[str, Any], dict
     """
     reader = LogReader(path)
     meta = reader.metadata
+    logged_scenario(reader)  # refused here, in one line, if the replay cannot read it
     loops = _logged_loops(meta, reader.raw_metadata["scenario"])
     if len(loops) > 1:
         return _replay_loops(path, reader, loops, series)
