@@ -176,6 +176,15 @@ KEYS: dict[str, Key] = dict(keys())
 _DEFAULTS = {k: spec.default for k, spec in KEYS.items()}
 
 
+_KEY_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_.[]")
+
+
+def shown(key: str) -> str:
+    """A key as an error line names it: as is if it is a plain dotted name, else quoted
+    (``repr``: control characters and spaces escaped, so the line stays one line)."""
+    return key if key and set(key) <= _KEY_CHARS else repr(key)
+
+
 def _flatten(raw: dict, prefix: str = "") -> dict[str, Any]:
     out: dict[str, Any] = {}
     for k, v in raw.items():
@@ -185,13 +194,13 @@ def _flatten(raw: dict, prefix: str = "") -> dict[str, Any]:
             continue
         if isinstance(v, dict):
             if dotted not in SCHEMA:
-                raise ScenarioError(f"{dotted}: unknown section")
+                raise ScenarioError(f"{shown(dotted)}: unknown section")
             out.update(_flatten(v, dotted + "."))
         else:
             if dotted in SCHEMA:
                 raise ScenarioError(f"{dotted}: expected a table")
             if dotted not in KEYS:
-                raise ScenarioError(f"{dotted}: unknown key")
+                raise ScenarioError(f"{shown(dotted)}: unknown key")
             out[dotted] = v
     return out
 
@@ -201,8 +210,10 @@ def parse_override(text: str) -> tuple[str, Any]:
     if "=" not in text:
         raise ScenarioError(f"--set: expected dotted.key=value, got {text!r}")
     key, raw = (s.strip() for s in text.split("=", 1))
+    if not key:
+        raise ScenarioError(f"--set: expected dotted.key=value, got {text!r}")
     if key not in KEYS and not key.startswith("loops."):
-        raise ScenarioError(f"{key}: unknown key (in --set {text!r})")
+        raise ScenarioError(f"{shown(key)}: unknown key (in --set {text!r})")
     try:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
@@ -493,13 +504,13 @@ def _loop_key(key: str) -> str:
     """The dotted key a ``loops.<name>.<key>`` override sets (``count`` or a per-loop key)."""
     parts = key.split(".")
     if len(parts) < 3:
-        raise ScenarioError(f"{key}: expected loops.<name>.<section>.<key> or "
+        raise ScenarioError(f"{shown(key)}: expected loops.<name>.<section>.<key> or "
                             "loops.<name>.count")
     inner = ".".join(parts[2:])
     if inner == "count":
         return inner
     if inner not in KEYS:
-        raise ScenarioError(f"{key}: unknown key")
+        raise ScenarioError(f"{shown(key)}: unknown key")
     if inner.split(".")[0] not in LOOP_SECTIONS:
         raise ScenarioError(f"{key}: a loop may override only the {', '.join(LOOP_SECTIONS)} "
                             "sections")
@@ -591,7 +602,7 @@ def override_items(overrides: Overrides) -> Iterable[tuple[str, Any]]:
     if isinstance(overrides, Mapping):
         for key, value in overrides.items():
             if key not in KEYS and not key.startswith("loops."):
-                raise ScenarioError(f"{key}: unknown key (in overrides)")
+                raise ScenarioError(f"{shown(key)}: unknown key (in overrides)")
             yield key, value
         return
     if isinstance(overrides, str):
