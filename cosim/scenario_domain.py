@@ -29,13 +29,16 @@ import numpy as np
 
 from cosim.errors import ScenarioError
 
-__all__ = ["MAX_FRAME_BITS", "MAX_HORIZON", "MAX_INT", "MAX_NAKAGAMI_M", "MAX_NEED_RATIO",
-           "MAX_SCALE", "MAX_SPAN_FRAMES", "MAX_WORK", "model_checks", "snr_from_db", "time_grid"]
+__all__ = ["MAX_DELAY_STEPS", "MAX_FRAME_BITS", "MAX_HORIZON", "MAX_INT", "MAX_NAKAGAMI_M",
+           "MAX_NEED_RATIO", "MAX_SCALE", "MAX_SPAN_FRAMES", "MAX_WORK", "model_checks",
+           "snr_from_db", "time_grid"]
 
 #: most plant steps, packets, frames (each link) or commands one run may take
 MAX_WORK = 1e9
 #: longest deadline [frames]: t + D stays exact to a fraction of a frame
 MAX_SPAN_FRAMES = 1e12
+#: longest simulated solve time [plant steps] (t + delay stays on the time grid)
+MAX_DELAY_STEPS = 1e15
 #: most commands per downlink packet N (the controller's matrices grow as N^2)
 MAX_HORIZON = 1000
 #: most bits one frame may serve, n log2(1 + snr) (exact in a float far below 2^53)
@@ -94,6 +97,11 @@ def time_grid(v: Mapping[str, Any], ref: Mapping[str, Any]) -> None:
         key = _worst(v, ref, {"sensing.ks": 1.0, "run.duration": 1.0, "sensing.period": -1.0})
         raise ScenarioError(f"{key}: {v['sensing.ks']} sensors over {_g(rounds)} rounds is "
                             f"{_g(packets)} packets, above the cap of 1e9")
+    delay = v["control.compute_delay"]
+    if isinstance(delay, float) and not delay / dt <= MAX_DELAY_STEPS:
+        raise ScenarioError(f"control.compute_delay: {_g(delay)} s is {_g(delay / dt)} plant "
+                            f"steps of {_g(dt)} s, above the cap of 1e15 (a later completion "
+                            "time loses the time grid)")
     if v["control.horizon"] > MAX_HORIZON:
         raise ScenarioError(f"control.horizon: {v['control.horizon']} commands per packet, "
                             f"above the cap of {MAX_HORIZON}")

@@ -28,7 +28,7 @@ from cosim.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 TABLE1 = str(ROOT / "scenarios" / "paper-table1.toml")
-ERROR = re.compile(r"^cosim: error: (\S+?): \S")
+ERROR = re.compile(r"^cosim: error: ('(?:[^'\\]|\\.)*'|\"(?:[^\"\\]|\\.)*\"|\S+?): \S")
 
 
 def cli(argv: Sequence[str]) -> tuple[int, str, str]:
