@@ -374,7 +374,24 @@ def resolve(flat: dict[str, Any], source: str = "") -> Scenario:
     if raw_loops is not None:
         data["loops"] = _check_loops(raw_loops, flat)
         data["loops_base"] = {k: v for k, v in flat.items() if v is not None}
+    param = values["sweep.parameter"]
+    if param is not None and param.startswith("loops."):
+        _resolve_loop_points(flat, raw_loops or [], param, values["sweep.values"])
     return Scenario(data, source)
+
+
+def _resolve_loop_points(flat: dict[str, Any], raw_loops: list[dict[str, Any]], param: str,
+                         points: list[Any]) -> None:
+    """Resolve every point of a sweep of a ``loops.<name>.<key>`` whole (as
+    :func:`_resolve_point` does for a top-level key)."""
+    for i, x in enumerate(points):
+        point = {k: v for k, v in flat.items() if not k.startswith("sweep.")}
+        point["loops"] = [{**e, "overrides": dict(e["overrides"])} for e in raw_loops]
+        try:
+            _set_flat(point, param, x)
+            resolve(point)
+        except ScenarioError as exc:
+            raise ScenarioError(f"sweep.values[{i}]: {exc}") from None
 
 
 def _cross_checks(v: dict[str, Any], given: dict[str, Any], dims: tuple[int, int]) -> None:

@@ -189,6 +189,13 @@ FILE_CASES = [
     ('[[loops]]\nname = "a"\nsensing.sigma = 1e300\n', "loops.a.sensing.sigma", "overflow"),
     ('[[loops]]\nname = "a"\nplant.varsigma = 1e-300\n', "loops.a.plant.varsigma",
      "Riccati"),
+    # found while fuzzing: the points of a sweep of a loop's key were not resolved at load
+    ('[[loops]]\nname = "agv"\ncount = 2\n[sweep]\nparameter = "loops.agv.count"\n'
+     "values = [2, 0]\n", "sweep.values[1]", "must be an integer in 1..1000"),
+    ('[[loops]]\nname = "agv"\n[sweep]\nparameter = "loops.agv.sensing.sigma"\n'
+     "values = [1.0, 1e300]\n", "sweep.values[1]", "overflow"),
+    ('[sweep]\nparameter = "loops.agv.sensing.sigma"\nvalues = [1.0]\n', "sweep.values[0]",
+     "no such loop"),
 ]
 
 
