@@ -400,7 +400,8 @@ def _cross_checks(v: dict[str, Any], given: dict[str, Any], dims: tuple[int, int
     lti_checks(v)
     domain.time_grid(v, _DEFAULTS)
     ratio = v["sensing.period"] / v["plant.dt"]
-    if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
+    if not math.isfinite(ratio) or abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) \
+            or round(ratio) < 1:
         raise ScenarioError(f"sensing.period: T_s / T_d must be a positive integer, got "
                             f"{v['sensing.period']!r} / {v['plant.dt']!r} = {ratio:g}")
     closed = v["run.mode"] == "closed-loop"

@@ -218,12 +218,41 @@ def _traffic(v: Mapping[str, Any], ref: Mapping[str, Any]) -> None:
                             f"{_g(w_min[1])} Hz at their design exponents, a ratio of "
                             f"{_g(ratio)} outside [1e-12, 1e12]: no split of a band "
                             "serves both")
+    _fallback(v, ref, w_min[0], scale)
     if not (math.isfinite(scale) and scale > 0 and math.isfinite(scale * v[
             "network.downlink.theta"])):
         key = _worst(v, ref, {**{k: -p for k, p in up.items() if k != "sensing.period"},
                               "control.command_bits": 1.0, "control.horizon": 1.0})
         raise ScenarioError(f"{key}: the downlink carries {_g(scale)} bits per uplink bit "
                             "(N gamma / (beta k_s)), outside the range of a float")
+
+
+def _fallback(v: Mapping[str, Any], ref: Mapping[str, Any], w_u_min: float,
+              scale: float) -> None:
+    """The downlink rate of Theorem 2 at the uplink's minimum bandwidth, finite: the fallback
+    allocation splits W_0 by the two links' needs there (docs/model.md section 2.10)."""
+    from cosim.theory import NetworkModel
+
+    net = NetworkModel(
+        uplink=_link_model(v, "uplink"), downlink=_link_model(v, "downlink"),
+        ks=int(v["sensing.ks"]), beta=float(v["sensing.packet_bits"]),
+        gamma=float(v["control.command_bits"]), horizon=int(v["control.horizon"]),
+        period=float(v["sensing.period"]), bandwidth_total=float(v["network.bandwidth_total"]),
+        cycle_deadline=float(v["network.cycle_deadline"]), eps_max=float(v["network.eps_max"]),
+        departure_model=v["network.departure_model"], frame_aware=bool(v["network.frame_aware"]))
+    try:
+        lam_d = net.lambda_d(w_u_min)
+        w_d = net.downlink.min_bandwidth(lam_d)
+    except (ArithmeticError, ValueError, RuntimeError):
+        lam_d = w_d = math.nan
+    if not (math.isfinite(lam_d) and math.isfinite(w_d)):
+        key = _worst(v, ref, {"sensing.packet_bits": -1.0, "sensing.ks": -1.0,
+                              "control.command_bits": 1.0, "control.horizon": 1.0,
+                              "network.downlink.theta": 1.0})
+        raise ScenarioError(f"{key}: the downlink arrival rate of Theorem 2 at the uplink's "
+                            f"minimum bandwidth ({_g(w_u_min)} Hz) is {_g(lam_d)} bit/s, with "
+                            f"{_g(scale)} downlink bits per uplink bit (N gamma / (beta k_s)): "
+                            "no allocation, not even the fallback, serves it")
 
 
 def _agv_plant(v: Mapping[str, Any], ref: Mapping[str, Any]) -> None:

@@ -23,10 +23,29 @@ AGV_DIMS = (3, 1)
 _LTI_KEYS = ("A", "B", "Ad", "Bd")
 
 
+def finite_float(x: Any) -> float | None:
+    """``x`` as a finite float, or None (not a number, a bool, NaN, infinite, or an integer
+    beyond the range of a float)."""
+    if isinstance(x, bool) or not isinstance(x, (int, float)):
+        return None
+    try:
+        f = float(x)
+    except OverflowError:
+        return None
+    return f if math.isfinite(f) else None
+
+
 def _entry(key: str, x: Any) -> float:
-    if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
-        raise ScenarioError(f"{key}: entries must be finite numbers, got {_fmt(x)}")
-    return float(x)
+    f = finite_float(x)
+    if f is None:
+        raise ScenarioError(f"{key}: entries must be finite numbers, got {_short(x)}")
+    return f
+
+
+def _short(x: Any) -> str:
+    """A value for an error line, a huge integer cut short."""
+    return _fmt(x) if not isinstance(x, int) or abs(x) < 10**20 else f"{str(x)[:6]}... " \
+        f"({len(str(abs(x)))} digits)"
 
 
 def real_matrix(key: str, v: Any) -> list[list[float]]:
@@ -77,8 +96,8 @@ def input_bound(key: str, v: Any, m: int, sign: float) -> list[float]:
     def num(x: Any) -> float:
         if isinstance(x, str) and x.strip().lower() in ("inf", "+inf", "-inf"):
             x = -math.inf if x.strip().startswith("-") else math.inf
-        if isinstance(x, bool) or not isinstance(x, (int, float)) or math.isnan(x):
-            raise ScenarioError(f"{key}: expected a number or a list of {m}, got {_fmt(v)}")
+        if not (isinstance(x, float) and math.isinf(x)) and finite_float(x) is None:
+            raise ScenarioError(f"{key}: expected a number or a list of {m}, got {_short(v)}")
         if math.isinf(x) and (x > 0) != (sign > 0):
             raise ScenarioError(f"{key}: cannot be {_fmt(x)}")
         return float(x)

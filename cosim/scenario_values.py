@@ -17,7 +17,7 @@ import numpy as np
 from cosim.errors import ScenarioError
 from cosim.fmt import literal as _fmt
 from cosim.scenario_domain import MAX_INT
-from cosim.scenario_plant import AGV_DIMS, input_bound, real_matrix, weight_r
+from cosim.scenario_plant import AGV_DIMS, finite_float, input_bound, real_matrix, weight_r
 
 MATRIX_DOC = "a 3x3 list of lists or a flat list of the diagonal"
 
@@ -84,9 +84,11 @@ def _big(v: int) -> str:
 def matrix(key: str, v: Any, size: int = 3) -> list[list[float]]:
     """A symmetric positive semidefinite ``size`` x ``size`` matrix (or its diagonal)."""
     def num(x):
-        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
-            raise ScenarioError(f"{key}: entries must be finite numbers, got {_fmt(x)}")
-        return float(x)
+        f = finite_float(x)
+        if f is None:
+            raise ScenarioError(f"{key}: entries must be finite numbers, got "
+                                f"{_big(x) if isinstance(x, int) else _fmt(x)}")
+        return f
 
     if isinstance(v, (int, float)) and not isinstance(v, bool) and size == 1:
         m = [[num(v)]]
