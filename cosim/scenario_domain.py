@@ -146,6 +146,9 @@ def _link(v: Mapping[str, Any], ref: Mapping[str, Any], link: str) -> None:
         raise ScenarioError(f"network.blocklength: a frame of {n} channel uses at {p}snr = "
                             f"{_g(snr)} serves up to {_g(bits)} bits, above the cap of "
                             f"1e15")
+    if v[p + "bandwidth"] is not None and not math.isfinite(n / v[p + "bandwidth"]):
+        raise ScenarioError(f"{p}bandwidth: at {_g(v[p + 'bandwidth'])} Hz the frame time "
+                            f"n / W of {n} channel uses overflows a float")
     if v[p + "service"] == "fading" and not v["network.ideal"]:
         w_key = p + "bandwidth" if v[p + "bandwidth"] is not None else "network.bandwidth_total"
         frames = v["run.duration"] * v[w_key] / n
@@ -218,6 +221,11 @@ def _traffic(v: Mapping[str, Any], ref: Mapping[str, Any]) -> None:
                             f"{_g(w_min[1])} Hz at their design exponents, a ratio of "
                             f"{_g(ratio)} outside [1e-12, 1e12]: no split of a band "
                             "serves both")
+    w0, n = v["network.bandwidth_total"], v["network.blocklength"]
+    share = w0 * min(w_min) / (w_min[0] + w_min[1])
+    if not (share > 0 and math.isfinite(n / share)):
+        raise ScenarioError(f"network.bandwidth_total: {_g(w0)} Hz split by the links' needs "
+                            f"leaves {_g(share)} Hz, whose frame time n / W overflows a float")
     _fallback(v, ref, w_min[0], scale)
     if not (math.isfinite(scale) and scale > 0 and math.isfinite(scale * v[
             "network.downlink.theta"])):

@@ -119,6 +119,8 @@ SET_CASES = [
     (["control.command_bits=158260.0"], "control.command_bits", "Theorem 2"),
     (["sensing.packet_bits=0.001", "network.bandwidth_total=1500.0"], "sensing.packet_bits",
      "not even the fallback"),
+    (["network.bandwidth_total=1E-322"], "network.bandwidth_total", "frame time"),
+    (["network.uplink.bandwidth=5e-324", OPEN], "network.uplink.bandwidth", "frame time"),
     # a sweep whose points are refused before anything runs
     (['sweep.parameter="network.uplink.snr"', "sweep.values=[20.0, 0.001]"],
      "sweep.values[1]", "FBL rate is zero"),
