@@ -30,8 +30,8 @@ import numpy as np
 from cosim.errors import ScenarioError
 
 __all__ = ["MAX_DELAY_STEPS", "MAX_FRAME_BITS", "MAX_HORIZON", "MAX_INT", "MAX_NAKAGAMI_M",
-           "MAX_NEED_RATIO", "MAX_SCALE", "MAX_SPAN_FRAMES", "MAX_WORK", "model_checks",
-           "snr_from_db", "time_grid"]
+           "MAX_NEED_RATIO", "MAX_PREDICTION_GROWTH", "MAX_SCALE", "MAX_SPAN_FRAMES",
+           "MAX_WORK", "model_checks", "snr_from_db", "time_grid"]
 
 #: most plant steps, packets, frames (each link) or commands one run may take
 MAX_WORK = 1e9
@@ -39,6 +39,8 @@ MAX_WORK = 1e9
 MAX_SPAN_FRAMES = 1e12
 #: longest simulated solve time [plant steps] (t + delay stays on the time grid)
 MAX_DELAY_STEPS = 1e15
+#: largest growth rho(Ad)^N of the plant's prediction over the horizon
+MAX_PREDICTION_GROWTH = 1e8
 #: most commands per downlink packet N (the controller's matrices grow as N^2)
 MAX_HORIZON = 1000
 #: most bits one frame may serve, n log2(1 + snr) (exact in a float far below 2^53)
@@ -116,6 +118,7 @@ def model_checks(v: Mapping[str, Any], ref: Mapping[str, Any]) -> None:
         _traffic(v, ref)
         if v["plant.model"] == "agv":
             _agv_plant(v, ref)
+        _prediction(v, ref)
         _noise(v)
 
 
@@ -273,6 +276,31 @@ def _agv_plant(v: Mapping[str, Any], ref: Mapping[str, Any]) -> None:
                        v["plant.discretization"], p, float(v["control.R"]))
     if why:
         raise ScenarioError(f"{key}: {why} (plant.dt / plant.varsigma = {_g(ratio)})")
+
+
+def _prediction(v: Mapping[str, Any], ref: Mapping[str, Any]) -> None:
+    """The growth rho(Ad)^N of the plant's prediction over the horizon, at most
+    :data:`MAX_PREDICTION_GROWTH` (the control stage's Hessian holds its square)."""
+    from cosim.scenario_plant import discrete_pair
+    from cosim.theory import agv_discrete
+
+    n_h = v["control.horizon"]
+    if v["plant.model"] == "agv":
+        at, _ = agv_discrete(float(v["plant.varsigma"]), float(v["plant.dt"]),
+                             v["plant.discretization"])
+        ratio = v["plant.dt"] / v["plant.varsigma"]
+        key = _worst(v, ref, {"plant.dt": 1.0 if ratio >= 1 else -1.0,
+                              "plant.varsigma": -1.0 if ratio >= 1 else 1.0})
+    else:
+        at, _ = discrete_pair(v)
+        key = "plant.Ad" if v["plant.Ad"] is not None else "plant.A"
+    rho = float(np.max(np.abs(np.linalg.eigvals(at))))
+    growth = n_h * math.log10(rho) if rho > 0 else -math.inf
+    if growth > math.log10(MAX_PREDICTION_GROWTH):
+        raise ScenarioError(f"{key}: the discretised plant's spectral radius {_g(rho)} grows "
+                            f"its prediction over the horizon N = {n_h} by {_g(rho)}^{n_h} = "
+                            f"1e{growth:.0f}, above 1e8: the control stage is numerically "
+                            "singular (a shorter plant.dt or horizon)")
 
 
 @lru_cache(maxsize=256)

@@ -120,6 +120,8 @@ SET_CASES = [
     (["sensing.packet_bits=0.001", "network.bandwidth_total=1500.0"], "sensing.packet_bits",
      "not even the fallback"),
     (["network.bandwidth_total=1E-322"], "network.bandwidth_total", "frame time"),
+    (["plant.varsigma=0.001953125"], "plant.varsigma", "numerically singular"),
+    (["control.horizon=100", "plant.varsigma=0.02"], "plant.varsigma", "1.5^100"),
     (["network.uplink.bandwidth=5e-324", OPEN], "network.uplink.bandwidth", "frame time"),
     # a sweep whose points are refused before anything runs
     (['sweep.parameter="network.uplink.snr"', "sweep.values=[20.0, 0.001]"],
