@@ -116,9 +116,10 @@ def model_checks(v: Mapping[str, Any], ref: Mapping[str, Any]) -> None:
         for link in _LINKS:
             _link(v, ref, link)
         _traffic(v, ref)
-        if v["plant.model"] == "agv":
-            _agv_plant(v, ref)
-        _prediction(v, ref)
+        if v["run.mode"] == "closed-loop":  # the controller's quantities
+            if v["plant.model"] == "agv":
+                _agv_plant(v, ref)
+            _prediction(v, ref)
         _noise(v)
 
 
