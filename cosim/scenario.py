@@ -23,6 +23,7 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
+from cosim import scenario_domain as domain
 from cosim.errors import ScenarioError
 from cosim.fmt import literal as _fmt
 from cosim.names import FADINGS, RATE_MODELS, SCHEDULERS, SERVICES
@@ -135,8 +136,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
                            check=_ge1),
         "fading": Key("choice", "rayleigh", "", "block fading of the power gain",
                       choices=FADINGS),
-        "nakagami_m": Key("float", 1.0, "", "Nakagami shape m >= 1/2 (fading = nakagami)",
-                          check=lambda v: None if v >= 0.5 else "must be >= 0.5"),
+        "nakagami_m": Key("float", 1.0, "", "Nakagami shape m in [1/2, 1e4] (fading = "
+                          "nakagami)", check=lambda v: None if v >= 0.5 else "must be >= 0.5"),
         "rate_model": Key("choice", "fbl", "", "service rate formula",
                           choices=RATE_MODELS),
         "departure_model": Key("choice", "chang", "", "downlink arrival model of Theorem 2",
@@ -176,6 +177,16 @@ def keys() -> Iterable[tuple[str, Key]]:
 
 
 KEYS: dict[str, Key] = dict(keys())
+_DEFAULTS = {k: spec.default for k, spec in KEYS.items()}
+
+
+_KEY_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_.[]")
+
+
+def shown(key: str) -> str:
+    """A key as an error line names it: as is if it is a plain dotted name, else quoted
+    (``repr``: control characters and spaces escaped, so the line stays one line)."""
+    return key if key and set(key) <= _KEY_CHARS else repr(key)
 
 
 def _flatten(raw: dict, prefix: str = "") -> dict[str, Any]:
@@ -187,13 +198,13 @@ def _flatten(raw: dict, prefix: str = "") -> dict[str, Any]:
             continue
         if isinstance(v, dict):
             if dotted not in SCHEMA:
-                raise ScenarioError(f"{dotted}: unknown section")
+                raise ScenarioError(f"{shown(dotted)}: unknown section")
             out.update(_flatten(v, dotted + "."))
         else:
             if dotted in SCHEMA:
                 raise ScenarioError(f"{dotted}: expected a table")
             if dotted not in KEYS:
-                raise ScenarioError(f"{dotted}: unknown key")
+                raise ScenarioError(f"{shown(dotted)}: unknown key")
             out[dotted] = v
     return out
 
@@ -203,8 +214,10 @@ def parse_override(text: str) -> tuple[str, Any]:
     if "=" not in text:
         raise ScenarioError(f"--set: expected dotted.key=value, got {text!r}")
     key, raw = (s.strip() for s in text.split("=", 1))
+    if not key:
+        raise ScenarioError(f"--set: expected dotted.key=value, got {text!r}")
     if key not in KEYS and not key.startswith("loops."):
-        raise ScenarioError(f"{key}: unknown key (in --set {text!r})")
+        raise ScenarioError(f"{shown(key)}: unknown key (in --set {text!r})")
     try:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
@@ -366,15 +379,34 @@ def resolve(flat: dict[str, Any], source: str = "") -> Scenario:
     if raw_loops is not None:
         data["loops"] = _check_loops(raw_loops, flat)
         data["loops_base"] = {k: v for k, v in flat.items() if v is not None}
+    param = values["sweep.parameter"]
+    if param is not None and param.startswith("loops."):
+        _resolve_loop_points(flat, raw_loops or [], param, values["sweep.values"])
     return Scenario(data, source)
+
+
+def _resolve_loop_points(flat: dict[str, Any], raw_loops: list[dict[str, Any]], param: str,
+                         points: list[Any]) -> None:
+    """Resolve every point of a sweep of a ``loops.<name>.<key>`` whole (as
+    :func:`_resolve_point` does for a top-level key)."""
+    for i, x in enumerate(points):
+        point = {k: v for k, v in flat.items() if not k.startswith("sweep.")}
+        point["loops"] = [{**e, "overrides": dict(e["overrides"])} for e in raw_loops]
+        try:
+            _set_flat(point, param, x)
+            resolve(point)
+        except ScenarioError as exc:
+            raise ScenarioError(f"sweep.values[{i}]: {exc}") from None
 
 
 def _cross_checks(v: dict[str, Any], given: dict[str, Any], dims: tuple[int, int]) -> None:
     if v["plant.discretization"] is None:
         v["plant.discretization"] = "zoh" if v["plant.model"] == "lti" else "euler"
     lti_checks(v)
+    domain.time_grid(v, _DEFAULTS)
     ratio = v["sensing.period"] / v["plant.dt"]
-    if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
+    if not math.isfinite(ratio) or abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) \
+            or round(ratio) < 1:
         raise ScenarioError(f"sensing.period: T_s / T_d must be a positive integer, got "
                             f"{v['sensing.period']!r} / {v['plant.dt']!r} = {ratio:g}")
     closed = v["run.mode"] == "closed-loop"
@@ -389,7 +421,7 @@ def _cross_checks(v: dict[str, Any], given: dict[str, Any], dims: tuple[int, int
         if given.get(p + "snr") is not None and given.get(p + "snr_db") is not None:
             raise ScenarioError(f"{p}snr_db: give snr or snr_db, not both")
         if v[p + "snr_db"] is not None:
-            v[p + "snr"] = 10.0 ** (v[p + "snr_db"] / 10.0)
+            v[p + "snr"] = domain.snr_from_db(p + "snr_db", v[p + "snr_db"])
         service = v[p + "service"]
         if service != "fading" and closed:
             raise ScenarioError(f"{p}service: {service!r} is a verification mode and needs "
@@ -417,6 +449,7 @@ def _cross_checks(v: dict[str, Any], given: dict[str, Any], dims: tuple[int, int
                             "queue has no bound)")
     if v["run.duration"] < v["plant.dt"]:
         raise ScenarioError("run.duration: must be at least one plant step plant.dt")
+    domain.model_checks(v, _DEFAULTS)
     param = v["sweep.parameter"]
     if param is not None:
         is_loop = param.startswith("loops.")
@@ -430,10 +463,24 @@ def _cross_checks(v: dict[str, Any], given: dict[str, Any], dims: tuple[int, int
                     _loop_key(param)
                 else:
                     _value(param, x, KEYS[param], dims)
+                    _resolve_point(given, param, x)
             except ScenarioError as exc:
                 raise ScenarioError(f"sweep.values[{i}]: {exc}") from None
     elif v["sweep.values"] is not None:
         raise ScenarioError("sweep.parameter: required with sweep.values")
+
+
+def _resolve_point(given: dict[str, Any], param: str, x: Any) -> None:
+    """Resolve the sweep point ``param = x`` whole (its derived quantities too), so that a
+    sweep is refused before any of its points runs."""
+    point = {k: v for k, v in given.items() if not k.startswith("sweep.")}
+    for link in ("uplink", "downlink"):
+        p = f"network.{link}."
+        if param in (p + "snr", p + "snr_db"):
+            point.pop(p + "snr", None)
+            point.pop(p + "snr_db", None)
+    point[param] = x
+    resolve(point)
 
 
 # --- [[loops]]: several loops, each the top-level plant/sensing/control plus its overrides ------
@@ -489,13 +536,13 @@ def _loop_key(key: str) -> str:
     """The dotted key a ``loops.<name>.<key>`` override sets (``count`` or a per-loop key)."""
     parts = key.split(".")
     if len(parts) < 3:
-        raise ScenarioError(f"{key}: expected loops.<name>.<section>.<key> or "
+        raise ScenarioError(f"{shown(key)}: expected loops.<name>.<section>.<key> or "
                             "loops.<name>.count")
     inner = ".".join(parts[2:])
     if inner == "count":
         return inner
     if inner not in KEYS:
-        raise ScenarioError(f"{key}: unknown key")
+        raise ScenarioError(f"{shown(key)}: unknown key")
     if inner.split(".")[0] not in LOOP_SECTIONS:
         raise ScenarioError(f"{key}: a loop may override only the {', '.join(LOOP_SECTIONS)} "
                             "sections")
@@ -587,7 +634,7 @@ def override_items(overrides: Overrides) -> Iterable[tuple[str, Any]]:
     if isinstance(overrides, Mapping):
         for key, value in overrides.items():
             if key not in KEYS and not key.startswith("loops."):
-                raise ScenarioError(f"{key}: unknown key (in overrides)")
+                raise ScenarioError(f"{shown(key)}: unknown key (in overrides)")
             yield key, value
         return
     if isinstance(overrides, str):

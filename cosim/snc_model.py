@@ -129,7 +129,7 @@ def snc_loop(spec: LoopSpec) -> SncLoop:
     d_u, c = float(spec.uplink.deadline), _compute_delay(spec)
     cap = d_u
     if spec.closed and c == 0:
-        offset = (arr_u.packets - 1) * arr_u.period / arr_u.packets \
-            if arr_u.kind == "staggered" else 0.0
-        cap = min(d_u, (spec.period - offset) * (1 - 1e-9))
+        # round j+1 is ready no earlier than (j+1) T_s + offset and round j's last packet
+        # arrives at j T_s + offset: round j goes stale only after a sojourn of T_s
+        cap = min(d_u, spec.period * (1 - 1e-9))
     return SncLoop(arr_u, svc_u, arr_d, svc_d, d_u, float(spec.downlink.deadline), c, cap)

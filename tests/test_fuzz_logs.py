@@ -339,24 +339,26 @@ def edited(changes: dict[str, Any], cut_summary: bool = False, drop_metadata: bo
 
 FINDINGS = [
     # 1-4: a logged value of the wrong type reached the arithmetic (TypeError/ValueError)
-    ({"sensing.ks": {"a": 1}}, {}, (), "sensing.ks must be an integer >= 0, got {'a': 1}"),
-    ({"sensing.ks": "\r\x80n"}, {}, ("--json",), "sensing.ks must be an integer >= 0"),
-    ({"plant.x0": [{"a": 2**70}, [], {}]}, {}, (), "plant.x0 must be a list of numbers"),
-    ({"run.duration": []}, {}, (), "run.duration must be a number [s], got []"),
+    ({"sensing.ks": {"a": 1}}, {}, (), "metadata.scenario.sensing.ks: expected an integer"),
+    ({"sensing.ks": "\r\x80n"}, {}, ("--json",), "metadata.scenario.sensing.ks: "),
+    ({"plant.x0": [{"a": 2**70}, [], {}]}, {}, (), "metadata.scenario.plant.x0: "),
+    ({"run.duration": []}, {}, (), "metadata.scenario.run.duration: expected a number"),
     # 5: a negative seed reached numpy's SeedSequence in the re-run (ValueError)
-    ({"meta:seed": "-1"}, {}, ("--verify",), "malformed 'scenario' metadata record"),
+    ({"meta:seed": "-1"}, {}, ("--verify",), "metadata.seed: must be an integer"),
     # 6: versions that are not an object were iterated by the re-run's report
-    ({"meta:versions": "[1, 2]"}, {}, ("--json",), "versions is not a JSON object"),
+    ({"meta:versions": "[1, 2]"}, {}, ("--json",), "metadata.versions: expected a JSON object"),
     # 6b: a version with a control character (U+001E ends a line) made the verdict two lines
-    ({"meta:cosim_version": "\x1e"}, {}, ("--verify",), "cosim_version '\\x1e' is not text"),
-    ({"meta:versions": '{"numpy": "1\\n2"}'}, {}, (), "versions is not a JSON object"),
+    ({"meta:cosim_version": "\x1e"}, {}, ("--verify",),
+     "metadata.cosim_version: not printable text"),
+    ({"meta:versions": '{"numpy": "1\\n2"}'}, {}, (),
+     "metadata.versions: expected a JSON object of package"),
     # 7: a truncated log without metadata: the truncation warning and the error (two lines)
     ({}, {"cut_summary": True, "drop_metadata": True}, ("--verify",),
      "no 'scenario' metadata record"),
     # 8: a logged scenario the re-run refuses, with --plot: the figure was written first
     #    (left under its final name) and the truncation warning preceded the error
     ({"network.eps_max": "high"}, {"cut_summary": True}, ("--verify", "--plot"),
-     "the logged scenario is not valid"),
+     "metadata.scenario.network.eps_max: "),
 ]
 
 

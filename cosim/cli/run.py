@@ -237,7 +237,8 @@ def _print_pair(pair: dict[str, Any]) -> None:
     for name, r in pair["links"].items():
         ec, sn = r.get("effective_capacity"), r.get("snc")
         if ec is None or sn is None:
-            rows.append((f"{name}: no allocation", "n/a", "n/a"))
+            why = "no deadline (D_max = inf)" if r.get("D_max") == math.inf else "no allocation"
+            rows.append((f"{name}: {why}", "n/a", "n/a"))
             continue
         rows += [
             (f"{name} Pr{{D > D_max = {si(r['D_max'])}}}",

@@ -216,6 +216,8 @@ def round_spread(bound: SncBound, tr: _Traffic, resolve_u: float) -> float:
     its arrival (max(D_u, T_f,u)) and the compute delay; rounded up to JITTER_STEP T_s."""
     off = (tr.ks - 1) * tr.period / tr.ks if bound.phase == "staggered" else 0.0
     x = off + resolve_u + bound.compute
+    if not math.isfinite(x):  # no uplink deadline: the release is unbounded (no envelope)
+        return math.inf
     q = JITTER_STEP * tr.period
     return max(x, math.ceil(x / q) * q)
 
