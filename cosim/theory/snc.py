@@ -108,7 +108,7 @@ def decay_exponent(arr: Arrivals, svc: Service) -> float:
     Per-packet server: k ln(mu/(mu - theta)) = theta T per period of k
     packets; Poisson: mu - lambda. inf: the walk never rises.
     """
-    if not math.isfinite(arr.jitter):
+    if not arr.enveloped:
         return 0.0
     if svc.kind == "exponential":
         mu, lam = svc.mu, arr.packets / arr.period
@@ -262,7 +262,7 @@ def _as_delays(d) -> tuple[np.ndarray, bool]:
 def _log_bound(arr: Arrivals, svc: Service, d, position: int | None = None) -> np.ndarray:
     dd, _ = _as_delays(d)
     out = np.zeros(dd.size)
-    if not math.isfinite(arr.jitter):  # arrivals without an envelope: no bound
+    if not arr.enveloped:  # arrivals without an envelope: no bound
         return out
     ok = dd >= 0
     if np.any(ok):

@@ -29,6 +29,9 @@ from functools import lru_cache
 #: floating-point slack [frames] on every frame count (the grids are computed in floats)
 ETA = 1e-6
 KINDS = ("batch", "staggered", "poisson", "periodic-jitter")
+#: a release jitter longer than this many periods is treated as no envelope (bound 1):
+#: the terms of the rounds released late would be that many (and the bound near 1 anyway)
+MAX_JITTER_PERIODS = 10_000
 
 
 @dataclass(frozen=True)
@@ -66,6 +69,12 @@ class Arrivals:
             raise ValueError("period must be > 0 s")
         if not self.jitter >= 0:
             raise ValueError("jitter must be >= 0 s (inf: unknown)")
+
+    @property
+    def enveloped(self) -> bool:
+        """Whether the arrivals have an envelope the bounds use: a jitter of at most
+        MAX_JITTER_PERIODS periods (beyond it, or inf, the bound is the trivial 1)."""
+        return self.jitter <= MAX_JITTER_PERIODS * self.period
 
     @property
     def rate(self) -> float:
