@@ -19,10 +19,18 @@ so does the cycle under a compute delay > 0 (stale rounds are lost).
   counted from the delivered delays themselves (exact at any d).
 * ``snc_loss`` (link, at = the deadline in s): the drop rate.
 
-Both count per packet, with the interval of :func:`clustered` (a round's
-k_s uplink packets are one sample: ``round_packets``).
 * ``snc_cycle`` (at = d in s): the share of rounds whose command was not
   delivered within d (lost rounds count as late).
+
+The estimate is the pooled share; its interval (:func:`honest_share`) is the
+widest of three, because near saturation one busy period spans many rounds and
+no single packet or round is an independent sample: the per-round interval of
+:func:`clustered` (a round's k_s uplink packets are one sample:
+``round_packets``), the t interval of batch means over :data:`BATCHES` long
+blocks of rounds per replication (pooled over the replications), and, with two
+replications or more, the t interval of the replications' own estimates.
+``snc_loss`` has no batch means (the drops' positions are not stored).
+docs/model.md section 8.6.
 """
 
 from __future__ import annotations
@@ -32,13 +40,15 @@ from typing import Any
 
 import numpy as np
 
-from cosim.montecarlo.stats import clopper_pearson, make_verdict, proportion
+from cosim.montecarlo.stats import clopper_pearson, make_verdict, t_interval
 from cosim.names import LINKS
 from cosim.snc_model import SncUnsupported, snc_loop
 from cosim.spec import LoopSpec
 from cosim.theory import snc
 
 LEVELS = (("1e-3", 1e-3), ("1e-6", 1e-6))
+#: blocks of rounds per replication of the batch-means interval (docs/model.md section 8.6)
+BATCHES = 20
 
 
 def _num(x: float) -> float | None:
@@ -136,6 +146,44 @@ def snc_predictions(spec: LoopSpec, links: dict[str, Any], cycle_at: list[float]
     return out, cycle
 
 
+def honest_share(k: float, n: float, m: int, reps: list[float],
+                 batches: list[float]) -> tuple[float, float, float]:
+    """``(k/n, low, high)``: the pooled share with the widest of three intervals.
+
+    :func:`clustered` (rounds of ``m`` packets as the samples), the t interval
+    of the batch means ``batches`` (late shares of long blocks of rounds) and
+    that of the replications' estimates ``reps``; each of the latter two only
+    with two values or more. Clipped to [0, 1]. docs/model.md section 8.6.
+    """
+    est, lo, hi = clustered(k, n, m)
+    for vals in (batches, reps):
+        if len(vals) >= 2:
+            t_lo, t_hi = t_interval(vals)
+            lo, hi = min(lo, max(0.0, t_lo)), max(hi, min(1.0, t_hi))
+    return est, lo, hi
+
+
+class _Blocks:
+    """One replication's sequence cut into contiguous blocks of about equal length.
+
+    ``values``: delays or cycle times [s] in delivery / round order (NaN = never
+    delivered); ``blocks``: how many (at most one per ``per_round`` values).
+    :meth:`late` gives each block's count of values not within d.
+    """
+
+    def __init__(self, values: np.ndarray, per_round: int, blocks: int = BATCHES) -> None:
+        v = np.asarray(values, dtype=float)
+        nb = min(blocks, v.size // max(1, per_round))
+        parts = np.array_split(v, nb) if nb >= 2 else []
+        self.sizes = np.array([p.size for p in parts], dtype=float)
+        self.sorted = [np.sort(p[np.isfinite(p)]) for p in parts]
+
+    def late(self, d: float) -> np.ndarray:
+        """Per block, the values above d or NaN (a count, float array)."""
+        ok = np.array([np.searchsorted(x, d, side="right") for x in self.sorted], dtype=float)
+        return self.sizes - ok
+
+
 def snc_verdicts(model: dict[str, Any], recs: list[dict[str, Any]],
                  arrs: list[dict[str, np.ndarray]]) -> list[dict[str, Any]]:
     """``snc_delay``, ``snc_loss`` per link and ``snc_cycle`` of one loop (module docstring).
@@ -147,29 +195,44 @@ def snc_verdicts(model: dict[str, Any], recs: list[dict[str, Any]],
         sn = model["links"][name].get("snc")
         if not sn or not sn.get("available"):
             continue
-        delivered = sum(r["links"][name]["delivered"] for r in recs)
-        dropped = sum(r["links"][name]["dropped"] for r in recs)
-        n = delivered + dropped
+        deliv = [r["links"][name]["delivered"] for r in recs]
+        drop = [r["links"][name]["dropped"] for r in recs]
+        n_r = [a + b for a, b in zip(deliv, drop, strict=True)]
+        n, dropped = sum(n_r), sum(drop)
         m = int(model.get("ks", 1)) if name == "uplink" else 1
-        rate, lo, hi = clustered(dropped, n, m)
+        rate, lo, hi = honest_share(dropped, n, m, [b / t for b, t in zip(drop, n_r,
+                                                                          strict=True) if t], [])
         out.append(make_verdict("snc_loss", sn["loss"], rate, lo, hi, link=name,
                                 at=sn["deadline"], dropped=dropped, packets=n))
         if not arrs:
             continue
-        d = np.sort(np.concatenate([np.asarray(a[f"delay_{name}"], dtype=float) for a in arrs]))
+        seqs = [np.asarray(a[f"delay_{name}"], dtype=float) for a in arrs]
+        blocks = [_Blocks(x, m) for x in seqs]
+        d = np.sort(np.concatenate(seqs))
         for p in sn["points"]:
             late = int(d.size - np.searchsorted(d, p["at"], side="right")) + dropped
-            est, lo_d, hi_d = clustered(late, n, m)
+            reps, bm = [], []
+            for x, b, k_drop, tot in zip(seqs, blocks, drop, n_r, strict=True):
+                if not tot:
+                    continue
+                reps.append((int(np.sum(x > p["at"])) + k_drop) / tot)
+                if b.sizes.size:  # drops spread evenly over the blocks (positions not stored)
+                    bm.extend(b.late(p["at"]) / b.sizes * (x.size / tot) + k_drop / tot)
+            est, lo_d, hi_d = honest_share(late, n, m, reps, bm)
             out.append(make_verdict("snc_delay", p["bound"], est, lo_d, hi_d, link=name,
                                     at=p["at"], point=p["point"], round_packets=m))
     cy = model.get("snc_cycle")
     if cy and cy.get("available") and arrs:
-        ct = np.concatenate([np.asarray(a["cycle_time"], dtype=float) for a in arrs])
+        cts = [np.asarray(a["cycle_time"], dtype=float) for a in arrs]
+        blocks = [_Blocks(c, 1) for c in cts]
+        ct = np.concatenate(cts)
         ok = np.sort(ct[np.isfinite(ct)])
         rounds = ct.size
         for p in cy["points"]:
             late = rounds - int(np.searchsorted(ok, p["at"], side="right"))
-            est, lo_c, hi_c = proportion(late, rounds)
+            reps = [float(np.mean(~(c <= p["at"]))) for c in cts if c.size]
+            bm = [x for b in blocks if b.sizes.size for x in b.late(p["at"]) / b.sizes]
+            est, lo_c, hi_c = honest_share(late, rounds, 1, reps, bm)
             out.append(make_verdict("snc_cycle", p["bound"], est, lo_c, hi_c, at=p["at"],
                                     point=p["point"], rounds=rounds))
     return out

@@ -7,6 +7,8 @@
 * :func:`bootstrap_ci`: percentile bootstrap interval of any statistic (used for
   the empirical effective bandwidth and the realised cost), with a fixed seed so
   that a report is reproducible.
+* :func:`t_interval`: Student t interval of a mean of a few (nearly) independent
+  estimates: batch means, or one estimate per replication.
 * :func:`verdict`: "holds" / "violated" / "inconclusive" for one bound.
 
 Caveat, stated in the report: pooling treats packets (or rounds) as
@@ -82,6 +84,24 @@ def quantile_ci(sample: Sequence[float] | np.ndarray, q: float,
     lo = float(x[lo_i - 1]) if lo_i >= 1 else -math.inf
     hi = float(x[hi_i - 1]) if hi_i <= n else math.inf
     return est, lo, hi
+
+
+def t_interval(values: Sequence[float] | np.ndarray,
+               confidence: float = CONFIDENCE) -> tuple[float, float]:
+    """Student t interval ``(low, high)`` for the mean of ``values`` (any unit).
+
+    mean +- t_{n-1, 1-alpha/2} s / sqrt(n), s the sample standard deviation:
+    the interval of batch means or of one estimate per replication, whose
+    values are nearly independent where single samples are not. Fewer than two
+    values give ``(nan, nan)``.
+    """
+    v = np.asarray(values, dtype=float)
+    if v.size < 2:
+        return math.nan, math.nan
+    half = float(_st.t.ppf(0.5 + confidence / 2, v.size - 1)) * float(v.std(ddof=1))
+    half /= math.sqrt(v.size)
+    mean = float(v.mean())
+    return mean - half, mean + half
 
 
 def bootstrap_ci(data: np.ndarray, statistic: Callable[[np.ndarray], np.ndarray],
