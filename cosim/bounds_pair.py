@@ -5,8 +5,9 @@ What ``cosim bounds`` prints beside the allocation (docs/model.md section
 D_i,max [s]: the effective-capacity violation exp(-theta_i C_i D_i,max) and
 the SNC delay-violation and loss bounds at D_i,max; the delay [s] at which
 each reaches the design eps_i, 1e-3 and 1e-6. For the loop: eps_c of both
-(from the per-link losses at D_u,max, D_d,max) and the SNC cycle-time bound at
-D_c,max. Probabilities are plain numbers (they underflow to 0 far out; their
+(from the per-link losses at D_u,max, D_d,max: the paper's 1 - (1 - eps_u)(1 -
+eps_d), the SNC's union bound min(1, eps_u + eps_d)) and the SNC cycle-time
+bound at D_c,max. Probabilities are plain numbers (they underflow to 0 far out; their
 log10 is given beside).
 """
 
@@ -17,7 +18,7 @@ from typing import Any
 
 from cosim.theory import snc
 from cosim.theory.allocation import Allocation, NetworkModel
-from cosim.theory.bounds import log_loop_loss
+from cosim.theory.bounds import log_loop_loss, log_loop_loss_union
 from cosim.theory.snc_design import SncBound, log_round_loss
 
 #: violation levels at which both bounds' delays are reported
@@ -84,8 +85,9 @@ def side_by_side(net: NetworkModel, alloc: Allocation, design: SncBound) -> dict
         losses[name] = (lm.theta * cap * d_max, -log_round_loss(arr, svc, d_max))
     loop: dict[str, Any] = {"D_c_max": alloc.D_c_max}
     if len(losses) == 2:
-        for key, i in (("effective_capacity", 0), ("snc", 1)):
-            lg = float(log_loop_loss(losses["uplink"][i], losses["downlink"][i]))
+        for key, i, comb in (("effective_capacity", 0, log_loop_loss),
+                             ("snc", 1, log_loop_loss_union)):  # union: no independence
+            lg = float(comb(losses["uplink"][i], losses["downlink"][i]))
             loop[key] = {"eps_c": math.exp(lg), "log10_eps_c": lg / _LN10}
         (au, su), (ad, sd) = pairs["uplink"], pairs["downlink"]
         lc = float(snc.log_cycle_bound(au, su, ad, sd, alloc.D_c_max, deadline_u=alloc.D_u_max,

@@ -20,10 +20,10 @@ from cosim.theory import (
     fallback_allocation,
     fdma_stage,
     knee,
-    log_loop_loss,
     max_loops,
     network_stage,
 )
+from cosim.theory.allocation import loop_log_loss
 from cosim.theory.snc_design import SncBound
 
 
@@ -118,7 +118,7 @@ def _fixed_allocation(sc: Scenario, net: NetworkModel, best: Allocation) -> Allo
             l = a * d
         out[name] = (cap, l, d)
     (c_u, l_u, d_u), (c_d, l_d, d_d) = out["u"], out["d"]
-    lg = float(log_loop_loss(l_u, l_d))
+    lg = loop_log_loss(net, l_u, l_d)
     ok = c_u >= net.lambda_u and c_d >= lam_d
     return Allocation(ok, "" if ok else "capacity", w_u, w_d, math.exp(-l_u), math.exp(-l_d),
                       math.exp(lg), lg / math.log(10), d_u, d_d, d_u + d_d, c_u, c_d,

@@ -37,7 +37,8 @@ def _net(path: Path, *over: str):
 
 
 def _eps_direct(net, w_u: float, d_u: np.ndarray) -> np.ndarray:
-    """eps_c at W_u [Hz] and each D_u [s] (D_d = D_0 - D_u), from the SNC bounds directly:
+    """eps_c = min(1, eps_u + eps_d) at W_u [Hz] and each D_u [s] (D_d = D_0 - D_u), from the
+    SNC bounds directly:
     the batch's last packet on the uplink; one command per round on the downlink, released
     at most max(D_u, T_f,u) after the round's start (rounded up as the design does)."""
     w_d = net.bandwidth_total - w_u
@@ -50,7 +51,7 @@ def _eps_direct(net, w_u: float, d_u: np.ndarray) -> np.ndarray:
         jit = math.ceil(max(du, svc_u.frame_time) / q) * q
         arr_d = Arrivals("periodic-jitter", net.horizon * net.gamma, 1.0, net.period, jit)
         ld = float(log_delay_bound(arr_d, svc_d, net.cycle_deadline - du))
-        out[i] = 1 - (1 - math.exp(lu[i])) * (1 - math.exp(ld))
+        out[i] = min(1.0, math.exp(lu[i]) + math.exp(ld))  # the union bound (no independence)
     return out
 
 
@@ -81,7 +82,9 @@ def test_the_design_eps_are_the_snc_bounds_and_the_constraints_hold():
     assert a.feasible
     eps_c = _eps_direct(net, a.W_u, np.array([a.D_u_max]))[0]
     assert a.eps_c == pytest.approx(eps_c, rel=1e-9)
-    assert a.eps_c == pytest.approx(1 - (1 - a.eps_u) * (1 - a.eps_d), rel=1e-12)
+    # the union bound, valid without independence of the links' losses (docs/model.md 2.12)
+    assert a.eps_c == pytest.approx(min(1.0, a.eps_u + a.eps_d), rel=1e-12)
+    assert a.eps_c - (1 - (1 - a.eps_u) * (1 - a.eps_d)) <= a.eps_u * a.eps_d * (1 + 1e-9)
     assert a.W_u + a.W_d <= net.bandwidth_total * (1 + 1e-12)
     assert a.D_u_max + a.D_d_max <= net.cycle_deadline * (1 + 1e-12)
     assert a.C_u >= a.lambda_u and a.C_d >= a.lambda_d
@@ -176,6 +179,31 @@ def test_cosim_bounds_json_keeps_its_keys_and_adds_both_bounds():
         assert ec["delay_at_1e-3"] == pytest.approx(math.log(1e3) / (theta * cap))
         assert row["snc"]["delay_at_1e-3"] < row["snc"]["delay_at_1e-6"]
     assert sn["loop"]["snc"]["eps_c"] == pytest.approx(rep["eps_c"], rel=1e-9)
+    assert rep["eps_c"] == pytest.approx(min(1.0, rep["eps_u"] + rep["eps_d"]), rel=1e-12)
+    # the paper's path keeps its product form
+    assert base["eps_c"] == pytest.approx(1 - (1 - base["eps_u"]) * (1 - base["eps_d"]),
+                                          rel=1e-12)
+    ec_u = sn["links"]["uplink"]["effective_capacity"]["at_D_max"]
+    ec_d = sn["links"]["downlink"]["effective_capacity"]["at_D_max"]
+    assert sn["loop"]["effective_capacity"]["eps_c"] == pytest.approx(
+        1 - (1 - ec_u) * (1 - ec_d), rel=1e-9)
+
+
+def test_union_loop_loss_is_min_one_and_the_sum():
+    from cosim.theory import log_loop_loss, log_loop_loss_union
+
+    rng = np.random.default_rng(3)
+    l_u, l_d = rng.uniform(0, 30, 200), rng.uniform(0, 30, 200)
+    l_u[:3], l_d[:3] = [0.0, np.inf, 1e-3], [np.inf, np.inf, 1e-3]
+    eu, ed = np.exp(-l_u), np.exp(-l_d)
+    union = np.exp(log_loop_loss_union(l_u, l_d))
+    prod = np.exp(log_loop_loss(l_u, l_d))
+    assert np.allclose(union, np.minimum(1.0, eu + ed), rtol=1e-12, atol=0)
+    assert np.all(union >= prod * (1 - 1e-12))
+    assert np.all(union - prod <= eu * ed * (1 + 1e-9) + 1e-12 * union)  # rounding of -
+    assert union[1] == 0.0 and union[2] == 1.0  # no loss on either link; capped at 1
+    # far out: no underflow of the logarithm
+    assert log_loop_loss_union(2000.0, 1500.0) == pytest.approx(-1500.0, abs=1e-9)
 
 
 def _network_verdicts(res: dict) -> list[tuple[int, str, str]]:

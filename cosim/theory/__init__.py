@@ -18,6 +18,7 @@ from cosim.theory.bounds import (
     delay_bound,
     downlink_arrival_rate,
     log_loop_loss,
+    log_loop_loss_union,
     loop_loss,
     uplink_departure_rate,
     violation_probability,
@@ -52,7 +53,8 @@ __all__ = [
     "PREDICTED_KEYS", "Allocation", "FdmaResult", "LinkModel", "NetworkModel", "agv_continuous",
     "agv_discrete", "capacity_per_hz", "dare_lyapunov", "decay_rate", "delay_bound", "dispersion",
     "downlink_arrival_rate", "effective_capacity", "fallback_allocation", "fbl_rate",
-    "fdma_stage", "knee", "log_loop_loss", "loop_loss", "lqr_gain", "max_loops",
+    "fdma_stage", "knee", "log_loop_loss", "log_loop_loss_union", "loop_loss", "lqr_gain",
+    "max_loops",
     "mean_frame_bits", "network_stage", "paper_rate", "qinv", "shannon_rate", "stability_terms",
     "uplink_departure_rate", "violation_probability",
 ]

@@ -32,7 +32,12 @@ import numpy as np
 from scipy.optimize import brentq, minimize_scalar
 
 from cosim.theory._search import largest_true, largest_true_near
-from cosim.theory.bounds import decay_rate, downlink_arrival_rate, log_loop_loss
+from cosim.theory.bounds import (
+    decay_rate,
+    downlink_arrival_rate,
+    log_loop_loss,
+    log_loop_loss_union,
+)
 from cosim.theory.capacity import effective_capacity
 from cosim.theory.fbl import qinv
 
@@ -268,9 +273,18 @@ class _Stage:
         else:
             du, l_u, l_d = net.bound.split(net, w_u, w_d, lo_u, lo_d)
             dd = d0 - du
-        lg = float(log_loop_loss(l_u, l_d))
+        lg = loop_log_loss(net, l_u, l_d)
         return Allocation(True, "", w_u, w_d, math.exp(-l_u), math.exp(-l_d), math.exp(lg),
                           lg / math.log(10), du, dd, du + dd, c_u, c_d, lam_u, lam_d, l_u, l_d)
+
+
+def loop_log_loss(net: NetworkModel, l_u: float, l_d: float) -> float:
+    """ln eps_c from l_i = -ln eps_i: 1 - (1 - eps_u)(1 - eps_d) under the paper's bound
+    (its independence assumption), the union bound min(1, eps_u + eps_d) under a design
+    bound (valid without it). docs/model.md section 2.12."""
+    if net.bound is None:
+        return float(log_loop_loss(l_u, l_d))
+    return float(log_loop_loss_union(l_u, l_d))
 
 
 def network_stage(net: NetworkModel, grid: int | None = None) -> Allocation:
@@ -380,7 +394,7 @@ def _proportional_fallback(net: NetworkModel) -> Allocation:
         l_u, l_d = up.theta * c_u * d, dn.theta * c_d * d
     else:
         l_u, l_d = -net.log_eps("uplink", w_u, d), -net.log_eps("downlink", w_d, d)
-    lg = float(log_loop_loss(l_u, l_d))
+    lg = loop_log_loss(net, l_u, l_d)
     return Allocation(False, "infeasible_fallback", w_u, w_d, math.exp(-l_u), math.exp(-l_d),
                       math.exp(lg), lg / math.log(10), d, d, 2 * d, c_u, c_d, net.lambda_u,
                       net.lambda_d(w_u), l_u, l_d)

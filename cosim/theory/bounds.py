@@ -63,6 +63,19 @@ def log_loop_loss(l_u, l_d) -> np.ndarray:
     return s + corr
 
 
+def log_loop_loss_union(l_u, l_d) -> np.ndarray:
+    """``ln min(1, eps_u + eps_d)`` from ``l_i = -ln eps_i``: the union bound on eps_c.
+
+    Pr{a round loses its samples or its command} <= eps_u + eps_d holds whatever
+    the dependence between the two links' losses (the product form of
+    :func:`log_loop_loss` needs them independent); it exceeds the product form by
+    at most eps_u eps_d. The SNC design's eps_c (docs/model.md section 2.12).
+    """
+    a = -as_float(l_u, "l_u")
+    b = -as_float(l_d, "l_d")
+    return np.minimum(0.0, np.logaddexp(a, b))
+
+
 def decay_rate(arrival_rate, capacity_at: Callable[[float], float]) -> np.ndarray:
     """theta* [1/bit] solving ``C(theta*) = lambda`` for a constant-rate source.
 

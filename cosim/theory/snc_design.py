@@ -19,8 +19,10 @@ the FDMA searches see the arrivals of every k_s:
   round's start (a jitter that depends on the split, rounded up to T_s / 64).
 
 eps_i is the bound on the loss of a *round* (some packet of it dropped:
-:func:`log_round_loss`), so that eps_c = 1 - (1 - eps_u)(1 - eps_d) bounds the
-rounds with a drop, and eps_u also bounds the per-sample drop rate.
+:func:`log_round_loss`), so that the union bound eps_c = min(1, eps_u + eps_d)
+bounds the rounds with a drop whatever the dependence between the links' losses
+(the product form would need them independent, and they are not: both follow
+the same round's timing), and eps_u also bounds the per-sample drop rate.
 
 The deadline split: for fixed W_u, W_d, ln eps_c(D_u) on zooming grids of
 ``SPLIT_GRID`` deadlines (the bounds are decreasing in D_i, so all of D_0 is
@@ -37,7 +39,7 @@ import numpy as np
 
 from cosim.theory import snc
 from cosim.theory.allocation import LinkModel, NetworkModel
-from cosim.theory.bounds import log_loop_loss
+from cosim.theory.bounds import log_loop_loss_union
 
 #: deadlines per level of the deadline split's zooming grid, and at most this many levels
 SPLIT_GRID = 17
@@ -137,7 +139,7 @@ class SncBound:
     def split(self, net: NetworkModel, w_u: float, w_d: float, lo_u: float,
               lo_d: float) -> tuple[float, float, float]:
         """(D_u [s], l_u, l_d): the uplink deadline in [lo_u, D_0 - lo_d] minimising
-        eps_c = 1 - (1 - eps_u)(1 - eps_d) with D_d = D_0 - D_u, and l_i = -ln eps_i."""
+        eps_c = min(1, eps_u + eps_d) with D_d = D_0 - D_u, and l_i = -ln eps_i."""
         return _split(self, net, float(w_u), float(w_d), float(lo_u), float(lo_d))
 
 
@@ -165,7 +167,7 @@ def _split(bound: SncBound, net: NetworkModel, w_u: float, w_d: float, lo_u: flo
         xs = np.linspace(a, b, SPLIT_GRID)
         lu = log_round_losses(arr_u, svc_u, xs)
         ld = _downlink_losses(bound, tr, svc_u.frame_time, svc_d, xs, d0)
-        g = log_loop_loss(-lu, -ld)
+        g = log_loop_loss_union(-lu, -ld)
         k = int(np.argmin(g))
         if best is None or g[k] < best[0]:
             best = (float(g[k]), float(xs[k]), -float(lu[k]), -float(ld[k]))
