@@ -195,3 +195,20 @@ def test_adapter_jitter_compute_delay_and_unsupported_links():
     links, cycle = snc_predictions(slow, {n: {"check_d": []} for n in ("uplink", "downlink")},
                                    [0.15])
     assert links["uplink"]["available"] and not cycle["available"]  # stale rounds at c > 0
+
+
+def test_log_bounds_near_one_are_exactly_one():
+    """A bound within 1e-12 of 1 (in ln) is 1 exactly: a share measured at 1 never trips it
+    (docs/model.md 8.4); further out the bound is untouched."""
+    from cosim.theory.snc import LOG_ONE, snap_one
+
+    x = np.array([-1e-16, -2.2e-16, -1e-13, LOG_ONE, -1e-11, -0.5, 0.0])
+    assert snap_one(x).tolist() == [0.0, 0.0, 0.0, LOG_ONE, -1e-11, -0.5, 0.0]
+    # Poisson packets: the phase average came out at 1 - 1e-16 at small d before the rounding
+    svc = frame_service(LinkModel(20.0, 200, 1e-3, 1e-3), 891.4e3)
+    d = np.linspace(0.0, 0.02, 2001)
+    for arr in (Arrivals("poisson", 1000.0, 1.0, 0.05), Arrivals("batch", 1000.0, 10.0, 0.05)):
+        lg = log_delay_bound(arr, svc, d)
+        assert np.all((lg == 0.0) | (lg <= LOG_ONE))
+        assert np.any(lg == 0.0) and np.any(lg < -10)
+        assert np.all(np.diff(lg) <= 0)

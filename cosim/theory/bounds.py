@@ -73,7 +73,8 @@ def log_loop_loss_union(l_u, l_d) -> np.ndarray:
     """
     a = -as_float(l_u, "l_u")
     b = -as_float(l_d, "l_d")
-    return np.minimum(0.0, np.logaddexp(a, b))
+    lg = np.minimum(0.0, np.logaddexp(a, b))
+    return np.where(lg > -1e-12, 0.0, lg)  # 1 - 2e-16 is 1 (as cosim.theory.snc.snap_one)
 
 
 def decay_rate(arrival_rate, capacity_at: Callable[[float], float]) -> np.ndarray:

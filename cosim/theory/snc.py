@@ -48,6 +48,14 @@ MASTER = 1300
 THETA_LO = 1e-6
 #: per-packet server's theta grid (Poisson heads)
 GRID = 400
+#: log-bounds above this are rounded to 0: a bound of 1 - 2e-16 is 1 up to rounding, and
+#: against a measured share of exactly 1 it would trip the comparison (docs/model.md 8.4)
+LOG_ONE = -1e-12
+
+
+def snap_one(lg: np.ndarray) -> np.ndarray:
+    """``lg`` (ln of bounds, <= 0) with values above :data:`LOG_ONE` set to 0 exactly."""
+    return np.where(lg > LOG_ONE, 0.0, lg)
 
 
 # -- frames: kappa on a grid, theta*, the plan ------------------------------------------------
@@ -271,7 +279,7 @@ def _log_bound(arr: Arrivals, svc: Service, d, position: int | None = None) -> n
             out[ok] = _log_exponential(arr, svc, di, position)
         else:
             out[ok] = _log_frames(arr, svc, di, position)
-    return out
+    return snap_one(out)
 
 
 def log_delay_bound(arr: Arrivals, svc: Service, d, *, position: int | None = None):
@@ -389,4 +397,5 @@ def log_cycle_bound(arr_u: Arrivals, svc_u: Service, arr_d: Arrivals, svc_d: Ser
         lu = _log_bound(arr_u, svc_u, up, pos)
         ld = _log_bound(arr_d, svc_d, dn)
         out[i] = min(0.0, float(np.logaddexp(lu, ld).min()))
+    out = snap_one(out)
     return float(out[0]) if np.ndim(d) == 0 else out.reshape(np.shape(d))

@@ -257,7 +257,7 @@ def log_round_losses(arr: snc.Arrivals, svc: snc.Service, deadlines: np.ndarray)
             lg = snc.log_delay_bound(arr, svc, d[fin])
             if arr.kind == "staggered":
                 lg = lg + math.log(arr.packets)
-        out[fin] = np.minimum(0.0, lg)
+        out[fin] = snc.snap_one(np.minimum(0.0, lg))
     inf = np.isinf(d) & (d > 0)
     if np.any(inf):
         out[inf] = snc.log_loss_bound(arr, svc, math.inf)
