@@ -574,7 +574,7 @@ def _loop_flat(top: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]
 
 def _check_loops(entries: list[dict[str, Any]], top: dict[str, Any]) -> list[dict[str, Any]]:
     """Validate the entries against the top-level values; their canonical form."""
-    out, names = [], set()
+    out, names, scs = [], set(), []
     for e in entries:
         name, count = e["name"], e["count"]
         if count is not None and (isinstance(count, bool) or not isinstance(count, int)
@@ -587,6 +587,7 @@ def _check_loops(entries: list[dict[str, Any]], top: dict[str, Any]) -> list[dic
             key = str(exc).split(":", 1)[0]
             sep = "." if key in e["overrides"] else ": "
             raise ScenarioError(f"loops.{name}{sep}{exc}") from None
+        scs.append(resolved)
         ov = {key: resolved.get(key) for key in e["overrides"]}
         entry = {"name": name, "count": count, "overrides": ov}
         for n in loop_names(entry):
@@ -597,6 +598,7 @@ def _check_loops(entries: list[dict[str, Any]], top: dict[str, Any]) -> list[dic
     if len(names) > MAX_LOOPS:
         raise ScenarioError(f"loops: {len(names)} loops, at most {MAX_LOOPS}")
     if len(names) > 1:
+        domain.shared_snc_check(scs, len(names))
         for e in out:
             if _loop_flat(top, e["overrides"]).get("control.p1") == "joint":
                 raise ScenarioError(f"loops.{e['name']}.control.p1: 'joint' changes its own "

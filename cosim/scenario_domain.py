@@ -333,3 +333,33 @@ def _noise(v: Mapping[str, Any]) -> None:
         if abs(x) > MAX_SCALE:
             raise ScenarioError(f"plant.x0: entry {i} ({_g(x)}) is above {MAX_SCALE:g} in "
                                 "magnitude, beyond which the cost overflows a float")
+
+
+def shared_snc_check(loops: list[Any], n_loops: int) -> None:
+    """Refuse ``network.bound = "snc"`` with ``network.sharing = "shared"`` unless it bounds.
+
+    The shared design treats the loops' merged traffic as one batch per T_s
+    (docs/model.md section 2.12), an envelope of the merged arrivals only when
+    every loop senses synchronously, periodically, with the same period T_s
+    [s]; all loops start at t = 0, so they then share the phase too. ``loops``:
+    each loop's resolved ``Scenario`` (one per ``[[loops]]`` entry, whatever its
+    ``count``); ``n_loops``: the loops they expand to.
+    """
+    if n_loops < 2 or not loops:
+        return
+    net = loops[0]["network"]
+    if net["bound"] != "snc" or net["sharing"] != "shared":
+        return
+    for sc in loops:
+        s = sc["sensing"]
+        if s["phase"] != "synchronous" or s["arrivals"] != "periodic":
+            raise ScenarioError("network.bound: 'snc' with network.sharing = 'shared' bounds "
+                                "the merged traffic as one batch per period only when every "
+                                "loop is synchronous and periodic (sensing.phase, "
+                                "sensing.arrivals)")
+    periods = {float(sc["sensing"]["period"]) for sc in loops}
+    if len(periods) > 1:
+        raise ScenarioError("network.bound: 'snc' with network.sharing = 'shared' bounds the "
+                            "merged traffic as one batch per period only when every loop has "
+                            "the same sensing.period (got "
+                            + ", ".join(f"{p:g}" for p in sorted(periods)) + " s)")
