@@ -86,3 +86,12 @@ def test_a_real_violation_is_still_found():
     vs = [v for v in snc_verdicts(bad, [record, record], [arrs, arrs])
           if v["bound"] == "snc_delay" and v["link"] == "uplink" and v["measured"] > 0.05]
     assert vs and all(v["verdict"] == "violated" for v in vs)
+
+
+def test_cli_names_snc_points_in_ms():
+    from cosim.cli.validate import _at
+
+    assert _at({"bound": "snc_delay", "at": 0.00493606, "point": "1e-3"}) == "d=4.94 ms (1e-3)"
+    assert _at({"bound": "snc_cycle", "at": 0.15, "point": "check"}) == "d=150 ms (check)"
+    assert _at({"bound": "snc_loss", "at": 0.0593397}) == "D=59.3 ms"
+    assert _at({"bound": "snc_loss", "at": None}) == ""

@@ -197,11 +197,15 @@ def print_validation(res: dict[str, Any]) -> None:
                   f"  {v['verdict']}")
 
 
-#: Where a verdict is taken, by bound: ``d`` a delay [ms], ``theta`` the decay rate [1/bit].
+#: Where a verdict is taken, by bound: ``d`` a delay [ms], ``theta`` the decay rate [1/bit],
+#: ``D`` a deadline [ms]; the SNC verdicts name their point (check, 1e-3 or 1e-6).
 _WHERE = {
     "delay_violation": "d={ms} ms ({label})",
     "departure_eb": "theta={at} ({label})",
     "cycle_time": "d={ms} ms",
+    "snc_delay": "d={ms} ms ({point})",
+    "snc_loss": "D={ms} ms",
+    "snc_cycle": "d={ms} ms ({point})",
 }
 
 
@@ -210,4 +214,5 @@ def _at(v: dict[str, Any]) -> str:
     if at is None:
         return ""
     where = _WHERE.get(v["bound"], "at {g}")
-    return where.format(ms=f"{at * 1e3:.3g}", at=f"{at:.3g}", g=f"{at:g}", label=v.get("theta"))
+    return where.format(ms=f"{at * 1e3:.3g}", at=f"{at:.3g}", g=f"{at:g}", label=v.get("theta"),
+                        point=v.get("point"))
