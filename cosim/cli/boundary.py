@@ -53,8 +53,22 @@ class Terminated(BaseException):
     """SIGTERM, raised like KeyboardInterrupt for SIGINT (exit status 143)."""
 
 
+#: the last SIGINT/SIGTERM taken while a command ran (None: none), so that an exception
+#: an extension made of the interrupt (an ImportError of a module whose initialisation
+#: it cut, say) still ends as the signal it was
+_received: int | None = None
+
+
 def _raise_terminated(signum: int, frame: Any) -> None:  # noqa: ARG001
+    global _received
+    _received = signum
     raise Terminated()
+
+
+def _raise_interrupt(signum: int, frame: Any) -> None:  # noqa: ARG001
+    global _received
+    _received = signum
+    raise KeyboardInterrupt
 
 
 def _die_quietly(signum: int, frame: Any) -> None:  # noqa: ARG001
@@ -90,7 +104,7 @@ def _command_handlers() -> Iterator[None]:
     if not _in_main_thread():
         yield
         return
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGINT, _raise_interrupt)
     signal.signal(signal.SIGTERM, _raise_terminated)
     yield
 
@@ -180,6 +194,8 @@ def guarded(argv: list[str], command: Callable[[list[str]], int], *,
     the output is written (the interpreter's exit cannot be cut either);
     otherwise the caller's handlers are restored.
     """
+    global _received
+    _received = None
     debug = _debug(argv)
     argv = [a for a in argv if a != "--debug"]
     main_thread = _in_main_thread()
@@ -199,6 +215,9 @@ def guarded(argv: list[str], command: Callable[[list[str]], int], *,
             status, line = 141, None
         else:
             status, line = _status_of(exc)
+        if _received is not None and status < 128:  # the signal, whatever it was made into
+            status = 128 + _received
+            line = "cosim: interrupted" if _received == signal.SIGINT else "cosim: terminated"
         if debug and line is not None and not isinstance(exc, SystemExit):
             traceback.print_exception(exc, file=real_err)
     blocked = main_thread and hasattr(signal, "pthread_sigmask")
