@@ -35,7 +35,6 @@ from cosim.theory._search import largest_true, largest_true_near
 from cosim.theory.bounds import (
     decay_rate,
     downlink_arrival_rate,
-    log_loop_loss,
     log_loop_loss_union,
 )
 from cosim.theory.capacity import effective_capacity
@@ -228,9 +227,20 @@ def _split_deadline(a_u: float, a_d: float, d0: float, lo_u: float, lo_d: float)
     if hi <= lo:
         return lo
 
+    log_a_u, log_a_d = math.log(a_u), math.log(a_d)
+    log, log1p, exp, expm1 = math.log, math.log1p, math.exp, math.expm1
+
     def phi(du: float) -> float:  # d/dD_u of ln(1-eps_c), as a difference of logs
-        return (math.log(a_u) - _log_expm1(max(a_u * du, 1e-300))
-                - math.log(a_d) + _log_expm1(max(a_d * (d0 - du), 1e-300)))
+        # _log_expm1 inlined (the same operations, so the same root: a speed-up only)
+        x = a_u * du
+        if x < 1e-300:
+            x = 1e-300
+        y = a_d * (d0 - du)
+        if y < 1e-300:
+            y = 1e-300
+        lx = x + log1p(-exp(-x)) if x > 30 else log(expm1(x))
+        ly = y + log1p(-exp(-y)) if y > 30 else log(expm1(y))
+        return log_a_u - lx - log_a_d + ly
 
     f_lo, f_hi = phi(max(lo, 1e-15 * d0)), phi(min(hi, d0 * (1 - 1e-15)))
     if f_lo <= 0:
@@ -283,8 +293,18 @@ def loop_log_loss(net: NetworkModel, l_u: float, l_d: float) -> float:
     (its independence assumption), the union bound min(1, eps_u + eps_d) under a design
     bound (valid without it). docs/model.md section 2.12."""
     if net.bound is None:
-        return float(log_loop_loss(l_u, l_d))
+        return _log_loop_loss(float(l_u), float(l_d))
     return float(log_loop_loss_union(l_u, l_d))
+
+
+def _log_loop_loss(l_u: float, l_d: float) -> float:
+    """:func:`~cosim.theory.bounds.log_loop_loss` of two numbers: the same ufuncs in the
+    same order (so the same bits), without its array checks (a speed-up only)."""
+    a, b = -l_u, -l_d
+    s = np.logaddexp(a, b)
+    if s == -math.inf:  # both l infinite: eps_c = 0
+        return -math.inf
+    return float(s + np.log1p(-np.exp(a + b - s)))
 
 
 def network_stage(net: NetworkModel, grid: int | None = None) -> Allocation:

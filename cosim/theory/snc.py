@@ -128,6 +128,21 @@ def decay_exponent(arr: Arrivals, svc: Service) -> float:
             return 0.0
         return float(brentq(lambda th: k * math.log(mu / (mu - th)) - th * tau,
                             1e-12 * mu, mu * (1 - 1e-15), xtol=1e-300, rtol=1e-13))
+    return _frame_decay(_walk_key(arr), svc)
+
+
+def _walk_key(arr: Arrivals) -> Arrivals:
+    """``arr`` as far as its walk step goes: a periodic-jitter source's step (one packet
+    per period against the frames surely in it) does not depend on its jitter, so every
+    jitter shares one theta* (and one grid of :func:`_plan`)."""
+    if arr.kind == "periodic-jitter" and arr.jitter != 0.0:
+        return Arrivals(arr.kind, arr.packet_bits, arr.packets, arr.period, 0.0)
+    return arr
+
+
+@lru_cache(maxsize=4096)
+def _frame_decay(arr: Arrivals, svc: Service) -> float:
+    """theta* [1/bit] of a frame link with an envelope (:func:`decay_exponent`)."""
     th, kap = _master(_law(svc))
     root, i = _chord_root(th, _walk_g(arr, svc, th, kap))
     return math.inf if i == th.size - 1 else root
@@ -136,20 +151,28 @@ def decay_exponent(arr: Arrivals, svc: Service) -> float:
 @lru_cache(maxsize=4096)
 def _plan(arr: Arrivals, svc: Service, position: int | None):
     """Cached pieces of a frame link's bound: theta grid (<= theta*), kappa, terms."""
-    mth, mkap = _master(_law(svc))
-    ts = decay_exponent(arr, svc)
-    if ts <= 0:
+    if decay_exponent(arr, svc) <= 0:
         return np.zeros(1), np.zeros(1), None
-    top = min(ts, mth[-1])
-    sel = (mth >= top * THETA_LO) & (mth < top)
-    th = np.concatenate(([0.0], mth[sel], [top]))
-    kap = np.concatenate(([0.0], mkap[sel], [float(np.interp(top, mth, mkap))]))
+    th, kap = _theta_grid(_walk_key(arr), svc)
     if arr.kind == "poisson":
         return th, kap, None
     t = frame_terms(arr, svc.frame_time, position)
     uniq, first, inv = np.unique(np.asarray(t.pos), return_index=True, return_inverse=True)
     logw = np.log(np.asarray(t.weight)[first])
     return th, kap, (np.asarray(t.h), np.asarray(t.f), inv, uniq.size, logw)
+
+
+@lru_cache(maxsize=4096)
+def _theta_grid(arr: Arrivals, svc: Service) -> tuple[np.ndarray, np.ndarray]:
+    """(theta grid [1/bit] from THETA_LO theta* to theta*, kappa on it) of a stable frame
+    link (``arr`` its :func:`_walk_key`: the grid depends on the arrivals only through
+    theta*)."""
+    mth, mkap = _master(_law(svc))
+    top = min(decay_exponent(arr, svc), mth[-1])
+    sel = (mth >= top * THETA_LO) & (mth < top)
+    th = np.concatenate(([0.0], mth[sel], [top]))
+    kap = np.concatenate(([0.0], mkap[sel], [float(np.interp(top, mth, mkap))]))
+    return th, kap
 
 
 def _lse_rows(e: np.ndarray, group: np.ndarray, ngroups: int) -> np.ndarray:

@@ -134,6 +134,7 @@ def _pack(rows, step_packets: float, step_frames: int, step_time: float) -> Term
                  float(step_time))
 
 
+@lru_cache(maxsize=4096)
 def walk_periods(ratio: float) -> int:
     """Periods per walk step for ``ratio`` frames per period.
 

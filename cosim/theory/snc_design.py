@@ -37,7 +37,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from cosim.theory import snc
+from cosim.theory import snc, snc_many
 from cosim.theory.allocation import LinkModel, NetworkModel
 from cosim.theory.bounds import log_loop_loss_union
 
@@ -166,9 +166,7 @@ def _split(bound: SncBound, net: NetworkModel, w_u: float, w_d: float, lo_u: flo
     for _ in range(SPLIT_LEVELS):
         xs = np.linspace(a, b, SPLIT_GRID)
         lu = log_round_losses(arr_u, svc_u, xs)
-        ld = _downlink_losses(bound, tr, svc_u.frame_time, svc_d, xs, d0)
-        g = log_loop_loss_union(-lu, -ld)
-        k = int(np.argmin(g))
+        k, g, ld = _level_best(bound, tr, svc_u.frame_time, svc_d, xs, d0, lu)
         if best is None or g[k] < best[0]:
             best = (float(g[k]), float(xs[k]), -float(lu[k]), -float(ld[k]))
         if not g[k] < 0 or b - a <= stop:  # eps_c = 1 everywhere, or resolved to the frame
@@ -176,6 +174,35 @@ def _split(bound: SncBound, net: NetworkModel, w_u: float, w_d: float, lo_u: flo
         a, b = float(xs[max(k - 1, 0)]), float(xs[min(k + 1, SPLIT_GRID - 1)])
     assert best is not None
     return best[1], best[2], best[3]
+
+
+def _level_best(bound: SncBound, tr: _Traffic, frame_u: float, svc_d: snc.Service,
+                xs: np.ndarray, d0: float, lu: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
+    """(k, g, ld) of one level of the split on the uplink deadlines ``xs`` [s]: the first
+    index of the least ln eps_c, ln eps_c (``g``) and the downlink's ln eps_d (``ld``),
+    exact at k (elsewhere they may be a few ulp off).
+
+    The same k and the same figures at k as :func:`_downlink_losses` on all of ``xs``
+    (a speed-up only): the downlink bounds of all jitters at once
+    (:func:`~cosim.theory.snc_many.log_jitter_bounds`, a few ulp off) find the points
+    within :data:`~cosim.theory.snc_many.TOLERANCE` of the least, where alone the exact
+    least can be; only their jitters are evaluated exactly.
+    """
+    arrs = [downlink_arrivals(bound, tr, max(float(x), frame_u)) for x in xs]
+    dd = d0 - xs
+    ld = snc_many.log_jitter_bounds(arrs, svc_d, dd)
+    if ld is None:  # not for this pass: every jitter exactly
+        ld = _downlink_losses(bound, tr, frame_u, svc_d, xs, d0)
+        g = log_loop_loss_union(-lu, -ld)
+        return int(np.argmin(g)), g, ld
+    g = log_loop_loss_union(-lu, -ld)
+    low = float(g.min())
+    cand = np.flatnonzero(g <= low + snc_many.TOLERANCE * max(1.0, abs(low)))
+    for arr in {arrs[i] for i in cand}:
+        idx = np.array([i for i, a in enumerate(arrs) if a == arr])
+        ld[idx] = log_round_losses(arr, svc_d, dd[idx])
+    g = log_loop_loss_union(-lu, -ld)
+    return int(cand[np.argmin(g[cand])]), g, ld
 
 
 def _downlink_losses(bound: SncBound, tr: _Traffic, frame_u: float, svc_d: snc.Service,
