@@ -12,16 +12,32 @@ uses it as a filter and takes every figure it returns from the exact bound
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
 
 from cosim.theory import snc
-from cosim.theory.snc_arrivals import Arrivals, frame_terms
+from cosim.theory.snc_arrivals import Arrivals, _frames, walk_periods
 
 #: absolute error [ln units] that :func:`log_jitter_bounds` may have per unit of |ln b| + 1
 #: (the rounding of a sum of a few terms and of the snap to 1 is ~1e-12 at most; generous)
 TOLERANCE = 1e-10
+
+
+def jitter_terms(arr: Arrivals, frame_time: float, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """(h [bit], f [frames]) of the terms of periodic-jitter arrivals on frames of
+    ``frame_time`` s with ``steps`` periods per walk step: those of
+    :func:`~cosim.theory.snc_arrivals.frame_terms` (the rounds released before the tagged
+    one's frame, then one term per period of the walk step; per f the largest head),
+    without building its records (their order may differ)."""
+    per, jit, beta = arr.period, arr.jitter, arr.packet_bits
+    m1 = math.ceil(jit / per) if jit > 0 else 0
+    best: dict[int, float] = {0: m1 * beta} if m1 > 0 else {}
+    for m in range(m1, m1 + steps):
+        f, h = _frames((m * per - jit) / frame_time), (m + 1) * beta
+        best[f] = max(best.get(f, h), h)
+    return np.array(list(best.values())), np.array(list(best.keys()), dtype=float)
 
 
 def log_jitter_bounds(arrs: Sequence[Arrivals], svc: snc.Service,
@@ -38,13 +54,14 @@ def log_jitter_bounds(arrs: Sequence[Arrivals], svc: snc.Service,
     if snc.decay_exponent(arrs[0], svc) <= 0:  # unstable (theta* is the jitter's as well)
         return None
     th, kap = snc._theta_grid(snc._walk_key(arrs[0]), svc)
+    key = snc._walk_key(arrs[0])
+    steps = walk_periods(arrs[0].period / svc.frame_time)
     terms: dict[Arrivals, tuple[np.ndarray, np.ndarray]] = {}
     for a in arrs:
         if a not in terms:
-            t = frame_terms(a, svc.frame_time, None)
-            if snc._walk_key(a) != snc._walk_key(arrs[0]) or len(set(t.pos)) != 1:
-                return None  # one theta grid, one tagged position: as the exact bound's
-            terms[a] = (np.asarray(t.h), np.asarray(t.f))
+            if snc._walk_key(a) != key:  # one theta grid: as the exact bound's
+                return None
+            terms[a] = jitter_terms(a, svc.frame_time, steps)
     k = snc._frames_in(svc, np.minimum(d, 1e300))
     # the bound depends on (jitter, K(D)) only: each distinct pair once
     pairs: dict[tuple[Arrivals, float], int] = {}
