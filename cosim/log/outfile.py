@@ -21,6 +21,7 @@ import fcntl
 import glob
 import os
 import secrets
+import time
 from typing import IO
 
 from cosim.errors import LogPathError
@@ -69,6 +70,17 @@ def find_part(path: str) -> str | None:
     return None if best is None else best[1]
 
 
+def _holder(fd: int) -> str:
+    """The pid the lock's holder wrote into the lock file ("unknown" if none): the holder
+    writes it just after taking the lock, so an empty file is read again a few times."""
+    for _ in range(20):
+        text = os.pread(fd, 32, 0).decode("ascii", "replace").strip()
+        if text:
+            return text
+        time.sleep(0.005)
+    return "unknown"
+
+
 def _lock(path: str) -> int:
     """An fd holding the exclusive lock of ``path``'s lock file; :class:`LogBusy` if taken.
 
@@ -82,7 +94,7 @@ def _lock(path: str) -> int:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             try:
-                pid = os.read(fd, 32).decode("ascii", "replace").strip() or "unknown"
+                pid = _holder(fd)
             finally:
                 os.close(fd)
             raise LogBusy(path, pid) from None
