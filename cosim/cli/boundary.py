@@ -203,6 +203,7 @@ def guarded(argv: list[str], command: Callable[[list[str]], int], *,
     real_out, real_err = sys.stdout, sys.stderr
     buf = io.StringIO()
     status, line = 0, None
+    blocked = main_thread and hasattr(signal, "pthread_sigmask")
     try:
         sys.stdout = buf
         try:
@@ -210,6 +211,8 @@ def guarded(argv: list[str], command: Callable[[list[str]], int], *,
                 status = int(command(argv) or 0)
         finally:
             sys.stdout = real_out
+            if blocked:  # from here on a signal waits (_pending_signal), so none escapes
+                signal.pthread_sigmask(signal.SIG_BLOCK, _SIGNALS)
     except BaseException as exc:  # the boundary: whatever it was, one line and a status
         if isinstance(exc, BrokenPipeError):
             status, line = 141, None
@@ -220,9 +223,6 @@ def guarded(argv: list[str], command: Callable[[list[str]], int], *,
             line = "cosim: interrupted" if _received == signal.SIGINT else "cosim: terminated"
         if debug and line is not None and not isinstance(exc, SystemExit):
             traceback.print_exception(exc, file=real_err)
-    blocked = main_thread and hasattr(signal, "pthread_sigmask")
-    if blocked:
-        signal.pthread_sigmask(signal.SIG_BLOCK, _SIGNALS)
     try:
         failed = _flush_out(buf.getvalue(), real_out)
         if failed is not None and status in (0, 1):
@@ -237,7 +237,9 @@ def guarded(argv: list[str], command: Callable[[list[str]], int], *,
     finally:
         if main_thread:
             for s, h in old.items():
-                signal.signal(s, signal.SIG_IGN if process else h)
+                # None: a handler installed from C, which Python cannot put back
+                signal.signal(s, signal.SIG_IGN if process else signal.SIG_DFL if h is None
+                              else h)
         if blocked:
             signal.pthread_sigmask(signal.SIG_UNBLOCK, _SIGNALS)
     return status

@@ -11,7 +11,7 @@ from typing import Any
 
 from cosim.cli.output import loops_header, note, print_json
 from cosim.cli.paths import check_file_target, writing
-from cosim.errors import EngineError, LogPathError, UsageError
+from cosim.errors import EngineError, LogPathError, OutputError, UsageError
 from cosim.fmt import si
 from cosim.names import ENGINES
 
@@ -71,7 +71,6 @@ def add_keys_parser(sub: Any) -> argparse.ArgumentParser:
 def cmd_run(args: argparse.Namespace) -> int:
     """``cosim run``: one packet-level simulation."""
     from cosim import scenario
-    from cosim.log.outfile import LogWriteError
     from cosim.runner import Interrupted, Progress, default_log_path, run_scenario
 
     sc = scenario.load(args.scenario, args.overrides)
@@ -101,10 +100,9 @@ def cmd_run(args: argparse.Namespace) -> int:
                                    realtime=args.realtime, on_live=_announce_live)
     except (LogPathError, EngineError) as exc:
         raise UsageError(str(exc)) from None
-    except LogWriteError as exc:  # the disk filled up: a failed run, nothing left behind
+    except OutputError:  # the disk filled up (writing() names --out): the line on its own
         progress.close()
-        print(f"cosim: error: --out: {exc}", file=sys.stderr)
-        return 1
+        raise
     except Interrupted as exc:
         progress.close()
         where = f"; log finished at {out}" if out else ""

@@ -56,8 +56,8 @@ def signals_held() -> Iterator[None]:
     try:
         yield
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
+        for s, h in old.items():  # None: a handler installed from C, not restorable
+            signal.signal(s, signal.SIG_DFL if h is None else h)
         if got:
             _deliver(got[0], old[got[0]])
 

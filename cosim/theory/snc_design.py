@@ -32,7 +32,7 @@ used; they step at frame boundaries, which sets the resolution). Units: s, Hz, b
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -308,8 +308,3 @@ def cache_clear() -> None:
     """Forget every cached service and bound (for benchmarks)."""
     for f in (_service, _log_eps, _split):
         f.cache_clear()
-
-
-def with_bound(net: NetworkModel, bound: SncBound | None) -> NetworkModel:
-    """``net`` designed with ``bound`` (None: the paper's exp(-theta C d))."""
-    return replace(net, bound=bound)
