@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 from cosim.spec import LoopSpec
 from cosim.theory.snc import Service, exponential_service, frame_service
-from cosim.theory.snc_arrivals import Arrivals
+from cosim.theory.snc_arrivals import Arrivals, sensor_arrivals
 
 LINK_NAMES = ("uplink", "downlink")
 
@@ -84,10 +84,7 @@ def _compute_delay(spec: LoopSpec) -> float:
 
 
 def _uplink_arrivals(spec: LoopSpec) -> Arrivals:
-    if spec.arrivals == "poisson":
-        return Arrivals("poisson", spec.beta, 1.0, spec.period)
-    kind = "batch" if spec.phase == "synchronous" else "staggered"
-    return Arrivals(kind, spec.beta, float(spec.ks), spec.period)
+    return sensor_arrivals(spec.arrivals, spec.phase, spec.beta, spec.ks, spec.period)
 
 
 def _resolve_by(spec: LoopSpec, svc_u: Service) -> float:

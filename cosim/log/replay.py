@@ -75,16 +75,14 @@ def _messages(reader: LogReader) -> Iterator[tuple[str, float, dict[str, Any]]]:
         yield topic, ns / 1e9, msg
 
 
-def _allocation(meta: dict[str, Any], raw_scenario: str) -> tuple[dict[str, Any] | None, str]:
-    """design_allocation of the logged scenario as a dict, or (None, why not)."""
+def _allocation(sc: Any) -> tuple[dict[str, Any] | None, str]:
+    """design_allocation of the logged (validated) scenario as a dict, or (None, why not)."""
     from cosim.budget import design_allocation
-    from cosim.scenario import from_json
     from cosim.theory import PREDICTED_KEYS
 
     try:
-        sc = from_json(raw_scenario).loop_scenarios()[0][1]  # a file of one loop
-        a, status = design_allocation(sc)
-    except Exception as exc:  # an older/newer scenario schema: figures still come from messages
+        a, status = design_allocation(sc.loop_scenarios()[0][1])  # a file of one loop
+    except Exception as exc:  # noqa: BLE001 - the figures still come from the messages
         return None, f"{type(exc).__name__}: {exc}"
     return {**a.as_dict(PREDICTED_KEYS), "allocation": status}, ""
 
@@ -122,8 +120,8 @@ def replay_log(path: str, *, series: bool = False) -> tuple[dict[str, Any], dict
     """
     reader = LogReader(path)
     meta = reader.metadata
-    logged_scenario(reader)  # refused here, in one line, if the replay cannot read it
-    loops = _logged_loops(meta, reader.raw_metadata["scenario"])
+    sc = logged_scenario(reader)  # refused here, in one line, if the replay cannot read it
+    loops = sc.loop_scenarios() if meta["scenario"].get("loops") else []
     if len(loops) > 1:
         return _replay_loops(path, reader, loops, series)
     if loops:  # a file of one loop entry: that loop's own scenario
@@ -137,7 +135,7 @@ def replay_log(path: str, *, series: bool = False) -> tuple[dict[str, Any], dict
                            "before its first chunk was written)")
         raise LogError(f"{path}: lacks the topic(s) {', '.join(missing)} (not a cosim run log?)"
                        + (" (truncated log)" if reader.truncated else ""))
-    alloc, why = _allocation(meta, reader.raw_metadata["scenario"])
+    alloc, why = _allocation(sc)
     summary = rp.summary(alloc)
     summary = {"log": path, "truncated": reader.truncated,
                "cosim_version": meta["cosim_version"], **summary}
@@ -147,20 +145,6 @@ def replay_log(path: str, *, series: bool = False) -> tuple[dict[str, Any], dict
 
 
 # --- logs of several loops --------------------------------------------------------------
-
-
-def _logged_loops(meta: dict[str, Any], raw_scenario: str) -> list[tuple[str, Any]]:
-    """The loops of a logged scenario with ``[[loops]]`` as (name, scenario), parsed once;
-    [] for a scenario without them (or one this version cannot read)."""
-    sc = meta.get("scenario")
-    if not isinstance(sc, dict) or not sc.get("loops"):
-        return []
-    from cosim.scenario import from_json
-
-    try:
-        return from_json(raw_scenario).loop_scenarios()
-    except Exception:  # noqa: BLE001 - a schema of another version: read it as one loop
-        return []
 
 
 def _loop_meta(meta: dict[str, Any], sc: Any) -> dict[str, Any]:

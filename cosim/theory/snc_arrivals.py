@@ -82,6 +82,18 @@ class Arrivals:
         return self.packet_bits * self.packets / self.period
 
 
+def sensor_arrivals(arrivals: str, phase: str, packet_bits: float, ks: int,
+                    period: float) -> Arrivals:
+    """The uplink's arrivals as the simulation makes them (docs/model.md section 3):
+    ``arrivals = "poisson"``: one Poisson sensor of mean period ``period`` [s];
+    otherwise k_s packets of ``packet_bits`` [bit] per ``period``, at once
+    (``phase = "synchronous"``) or evenly spread ("staggered")."""
+    if arrivals == "poisson":
+        return Arrivals("poisson", packet_bits, 1.0, period)
+    kind = "batch" if phase == "synchronous" else "staggered"
+    return Arrivals(kind, packet_bits, float(ks), period)
+
+
 @dataclass(frozen=True)
 class Terms:
     """The terms of one link's bound (see the module docstring).

@@ -40,6 +40,7 @@ import numpy as np
 from cosim.theory import snc, snc_many
 from cosim.theory.allocation import LinkModel, NetworkModel
 from cosim.theory.bounds import log_loop_loss_union
+from cosim.theory.snc_arrivals import sensor_arrivals
 
 #: deadlines per level of the deadline split's zooming grid, and at most this many levels
 SPLIT_GRID = 17
@@ -233,10 +234,7 @@ def _traffic(net: NetworkModel) -> _Traffic:
 
 def uplink_arrivals(bound: SncBound, tr: _Traffic) -> snc.Arrivals:
     """The uplink's :class:`~cosim.theory.snc.Arrivals`: the sensors' packets."""
-    if bound.arrivals == "poisson":
-        return snc.Arrivals("poisson", tr.beta, 1.0, tr.period)
-    kind = "batch" if bound.phase == "synchronous" else "staggered"
-    return snc.Arrivals(kind, tr.beta, float(tr.ks), tr.period)
+    return sensor_arrivals(bound.arrivals, bound.phase, tr.beta, tr.ks, tr.period)
 
 
 def round_spread(bound: SncBound, tr: _Traffic, resolve_u: float) -> float:
