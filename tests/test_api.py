@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support import without_wall
 
 import cosim
 
@@ -27,12 +28,7 @@ def cli_json(*args: str) -> dict:
     return json.loads(r.stdout)
 
 
-def no_wall(d):
-    if isinstance(d, dict):
-        return {k: no_wall(v) for k, v in d.items() if not k.startswith("wall")}
-    if isinstance(d, list):
-        return [no_wall(v) for v in d]
-    return d
+no_wall = without_wall
 
 
 def test_the_readme_example_runs_as_printed(monkeypatch, capsys):

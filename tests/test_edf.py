@@ -14,11 +14,13 @@ import math
 import subprocess
 import sys
 import tomllib
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import pytest
 import simpy
+from support import without_wall
 
 from cosim import scenario
 from cosim.engine.cell import Cell
@@ -414,12 +416,7 @@ def _cosim(*args):
                           text=True, cwd=ROOT, timeout=300)
 
 
-def _no_wall(d):
-    if isinstance(d, dict):
-        return {k: _no_wall(v) for k, v in d.items() if not k.startswith("wall") and k != "log"}
-    if isinstance(d, list):
-        return [_no_wall(v) for v in d]
-    return d
+_no_wall = partial(without_wall, drop=("log",))
 
 
 @pytest.mark.parametrize("text", [FADING_TOML, POISSON_TOML], ids=["fading", "poisson"])

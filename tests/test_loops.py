@@ -6,11 +6,13 @@ import dataclasses
 import json
 import subprocess
 import sys
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+from support import without_wall
 
 import cosim
 from cosim import scenario
@@ -34,12 +36,7 @@ def cosim_cli(*args: str) -> subprocess.CompletedProcess:
                           text=True, cwd=ROOT, timeout=300)
 
 
-def no_wall(d):
-    if isinstance(d, dict):
-        return {k: no_wall(v) for k, v in d.items() if not k.startswith("wall") and k != "log"}
-    if isinstance(d, list):
-        return [no_wall(v) for v in d]
-    return d
+no_wall = partial(without_wall, drop=("log",))
 
 
 def test_a_one_entry_file_is_the_file_without_loops(tmp_path):

@@ -5,11 +5,13 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import pytest
 import simpy
+from support import without_wall
 
 import cosim
 from cosim import scenario
@@ -45,12 +47,7 @@ FADING = {
 }
 
 
-def no_wall(d):
-    if isinstance(d, dict):
-        return {k: no_wall(v) for k, v in d.items() if not k.startswith("wall") and k != "log"}
-    if isinstance(d, list):
-        return [no_wall(v) for v in d]
-    return d
+no_wall = partial(without_wall, drop=("log",))
 
 
 def restrict(d, like):

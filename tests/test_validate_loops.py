@@ -5,9 +5,11 @@ from __future__ import annotations
 
 import json
 import sqlite3
+from functools import partial
 from pathlib import Path
 
 import pytest
+from support import without_wall
 
 from cosim import scenario
 from cosim.cli.validate import print_validation
@@ -26,12 +28,7 @@ COUNT = {"run": {"duration": 1.0}, "network": {"bandwidth_total": 300e3},
          "sweep": {"parameter": "loops.agv.count", "values": [1, 2, 3], "label": "AGVs"}}
 
 
-def _nowall(x):
-    if isinstance(x, dict):
-        return {k: _nowall(v) for k, v in x.items() if not k.startswith("wall_")}
-    if isinstance(x, list):
-        return [_nowall(v) for v in x]
-    return x
+_nowall = partial(without_wall, prefix="wall_")
 
 
 def _rows(path: Path) -> list[tuple[int, int, dict, dict]]:
