@@ -16,9 +16,10 @@ such *change steps* the pick is the same, so evaluating the rule at the change
 steps alone gives the very same closings and ``t_applied`` as evaluating it at
 every step.
 
-:class:`LazyActuator` keeps the change steps in a heap and evaluates them in
-step order, each one before the first event later than its instant (the loop
-calls :meth:`LazyActuator.catch_up` before it closes or delivers a round), so
+:class:`LazyActuator` keeps the change steps in step order (two queues: the rounds'
+first usable steps and their closing steps) and evaluates them each before the
+first round lost later than its instant (the loop calls
+:meth:`LazyActuator.catch_up` before it closes a lost round, and at the end), so
 closings interleave with the rounds lost at link events exactly as under the
 per-step clock. The step instants are the clock's own floats
 (:func:`step_instants`).
@@ -27,8 +28,8 @@ per-step clock. The step instants are the clock's own floats
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Callable
-from heapq import heappop, heappush
 
 import numpy as np
 import simpy
@@ -85,9 +86,17 @@ class LazyActuator:
     it closes at step ``max(m_1, m_j + N)``. At a step the rule picks the usable
     round with the largest j (:meth:`cosim.engine.loop.Loop._select`); the rounds
     that close at one step close in delivery order.
-    """
 
-    _CLOSE, _END, _START = 0, 1, 2  # the order of a step's changes: all before the pick
+    Rounds are delivered in increasing j at non-decreasing times (each loop's
+    commands leave one FIFO downlink in round order), so ``m_1``, ``m_j`` and
+    ``m_0``, and with them each round's first usable step, its last one and its
+    closing step, are non-decreasing in delivery order. Hence the round picked
+    at a step is the last one whose usable interval has started, if it has not
+    ended (an earlier one ends no later); a round is picked, and its
+    ``t_applied`` set, at its first usable step unless a later round starts at
+    that very step. The change steps reduce to two queues in step order, the
+    starts and the closings (:meth:`delivered` refuses a round out of that order).
+    """
 
     def __init__(self, close: Callable[[Round], object], *, steps: int, dt: float,
                  lag: float, horizon: int, ratio: int, fresh: bool) -> None:
@@ -100,11 +109,10 @@ class LazyActuator:
         self.fresh = fresh
         self.plant_at, at = step_instants(steps, dt, lag)
         self.at = at.tolist()  # a_m [s], Python floats for cheap comparisons
-        self._changes: list[tuple[int, int, int, Round]] = []  # (step, kind, seq, round)
-        self._usable: set[int] = set()  # seqs of the usable rounds
-        self._pick: list[tuple[int, int, Round]] = []  # (-j, seq, round): usable ones and stale
-        self._pending: list[Round] = []  # delivered rounds in delivery order (closed ones pruned)
-        self._seq = 0
+        self._starts: deque[tuple[int, Round]] = deque()  # (first usable step, round)
+        self._closes: deque[tuple[int, Round]] = deque()  # (closing step, round)
+        self._last = (0, 0)  # the last round's (first usable step, closing step)
+        self._tail: list[Round] = []  # delivered rounds closing at the end of the run
 
     def first_step_at_or_after(self, t: float) -> int:
         """The first step m whose actuator instant ``a_m >= t`` (``steps + 1`` if none)."""
@@ -118,54 +126,56 @@ class LazyActuator:
         return m
 
     def delivered(self, rnd: Round, t: float) -> None:
-        """Round ``rnd``'s command arrived at ``t`` [s]: note the steps where it matters."""
-        self._pending.append(rnd)
-        self._seq = seq = self._seq + 1
-        if seq % 4096 == 0:  # prune the closed rounds now and then
-            self._pending = [r for r in self._pending if not r.done]
+        """Round ``rnd``'s command arrived at ``t`` [s]: note the steps where it matters.
+
+        Its changes come at steps whose instants are at or after ``t``, so the
+        change steps before ``t`` may be evaluated before or after this call.
+        """
         m1 = self.first_step_at_or_after(t)
-        last, changes = self.steps, self._changes
+        last = self.steps
         if m1 > last:
-            return  # the actuator never sees it: it closes at the end of the run
+            self._tail.append(rnd)  # the actuator never sees it: it closes at the end of the run
+            return
         expiry = rnd.m + self.horizon
         lo, hi = (m1 if m1 > rnd.m else rnd.m), expiry
         if self.fresh:
             m0 = math.ceil((t - self.lag) / self.dt)
             lo, hi = max(lo, m0), min(hi, m0 + self.ratio)
         close = m1 if m1 > expiry else expiry  # it is usable before it closes, not after
+        if lo < self._last[0] or close < self._last[1]:
+            raise ValueError("rounds must be delivered in order (their change steps "
+                             "non-decreasing)")
+        self._last = (lo, close)
         if close <= last:
-            heappush(changes, (close, self._CLOSE, seq, rnd))
+            self._closes.append((close, rnd))
+        else:
+            self._tail.append(rnd)
         if lo < hi and lo <= last:
-            heappush(changes, (lo, self._START, seq, rnd))
-            if hi < close and hi <= last:  # else its close ends it
-                heappush(changes, (hi, self._END, seq, rnd))
+            self._starts.append((lo, rnd))
 
     def catch_up(self, t: float, inclusive: bool = False) -> None:
-        """Evaluate the change steps whose instant is before ``t`` [s] (or at it: ``inclusive``)."""
-        changes, at, usable, pick = self._changes, self.at, self._usable, self._pick
-        while changes:
-            m = changes[0][0]
-            a = at[m]
-            if a > t or (a == t and not inclusive):
-                return
-            while changes and changes[0][0] == m:
-                _, kind, seq, rnd = heappop(changes)
-                if kind == self._CLOSE:
-                    usable.discard(seq)
-                    self.close(rnd)
-                elif kind == self._END:
-                    usable.discard(seq)
-                else:
-                    usable.add(seq)
-                    heappush(pick, (-rnd.j, seq, rnd))
-            while pick and pick[0][1] not in usable:
-                heappop(pick)
-            if pick:
-                chosen = pick[0][2]
-                if chosen.t_applied is None:
-                    chosen.t_applied = a
+        """Evaluate the change steps whose instant is before ``t`` [s] (or at it: ``inclusive``):
+        the closings of each step in delivery order, then its pick."""
+        at, starts, closes, close = self.at, self._starts, self._closes, self.close
+        while closes or starts:
+            mc = closes[0][0] if closes else None
+            ms = starts[0][0] if starts else None
+            if ms is None or (mc is not None and mc <= ms):
+                a = at[mc]
+                if a > t or (a == t and not inclusive):
+                    return
+                while closes and closes[0][0] == mc:
+                    close(closes.popleft()[1])
+            else:
+                a = at[ms]
+                if a > t or (a == t and not inclusive):
+                    return
+                rnd = starts.popleft()[1]
+                while starts and starts[0][0] == ms:  # a later round starts at the same step
+                    rnd = starts.popleft()[1]
+                rnd.t_applied = a
 
     def finish(self) -> list[Round]:
         """Evaluate every change step left; the delivered rounds still open, in delivery order."""
         self.catch_up(math.inf)
-        return [r for r in self._pending if not r.done]
+        return [r for r in self._tail if not r.done]

@@ -27,9 +27,10 @@ OnDepart = Callable[[Packet, float, bool], None]
 
 
 def build_link(env: simpy.Environment, ls: LinkSpec, on_depart: OnDepart,
-               scheduler: str = "fifo") -> Any:
+               scheduler: str = "fifo", fixed: bool = False) -> Any:
     """The SimPy link of ``ls`` (ideal, frame or verification server); ``scheduler`` is
-    the order of its queue ("fifo" or "edf")."""
+    the order of its queue ("fifo" or "edf"); ``fixed``: its bandwidth and deadline will
+    never change (open loop)."""
     if ls.ideal:
         return IdealLink(env, ls.name, on_depart=on_depart)
     return make_link(
@@ -37,7 +38,8 @@ def build_link(env: simpy.Environment, ls: LinkSpec, on_depart: OnDepart,
         blocklength=ls.blocklength, deadline=ls.deadline, on_depart=on_depart,
         snr=ls.snr, error_prob=ls.error_prob, fading=ls.fading, nakagami_m=ls.nakagami_m,
         rate_model=ls.rate_model, mu=ls.mu, rate=ls.rate, fading_seed=ls.fading_seed,
-        error_seed=ls.error_seed, service_seed=ls.service_seed, scheduler=scheduler)
+        error_seed=ls.error_seed, service_seed=ls.service_seed, scheduler=scheduler,
+        fixed=fixed)
 
 
 def _uplink_dispatch(p: Packet, t: float, dropped: bool) -> None:

@@ -100,6 +100,8 @@ class Loop:
         ctl = spec.control
         #: the actuator's limits (None: none), [input units]
         self.u_box = (ctl.u_min, ctl.u_max) if ctl.bounded else None
+        #: open loop, no log: no sensor noise, no per-step clock event
+        self.lean = not self.closed and log is None and lean is not False
         if links is None:
             self.uplink = self._make_link(spec.uplink, self._uplink_depart)
             self.downlink = self._make_link(spec.downlink, self._downlink_depart)
@@ -134,8 +136,6 @@ class Loop:
         #: open loop: the zero commands every round sends (one read-only sequence)
         self._zeros: Any = [0.0] * self.horizon if self.inputs == 1 else \
             np.zeros((self.horizon, self.inputs))
-        #: open loop, no log: no sensor noise, no per-step clock event
-        self.lean = not self.closed and log is None and lean is not False
         self._act = LazyActuator(
             self._close_round, steps=self.steps, dt=self.dt, lag=self.simultaneous,
             horizon=self.horizon, ratio=self.ratio,
@@ -143,7 +143,7 @@ class Loop:
 
     # -- construction -----------------------------------------------------------------------
     def _make_link(self, ls: LinkSpec, on_depart: Callable[[Packet, float, bool], None]):
-        return build_link(self.env, ls, on_depart)
+        return build_link(self.env, ls, on_depart, fixed=self.lean)
 
     # -- what the controller may do to the loop ---------------------------------------------
     def _apply_allocation(self, w_u: float, w_d: float, d_u: float, d_d: float) -> None:
@@ -262,7 +262,6 @@ class Loop:
         self.departed_bits["downlink"].append(p.bits)
         rnd.t_delivered = t
         if self._act is not None:
-            self._act.catch_up(t)
             self._act.delivered(rnd, t)
             return
         self.delivered_rounds.append(rnd)

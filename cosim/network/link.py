@@ -393,6 +393,7 @@ def make_link(
     block_size: int = DEFAULT_BLOCK,
     priority: int = URGENT,
     scheduler: str = "fifo",
+    fixed: bool = False,
 ) -> Link:
     """Build the link for a scenario's per-link ``service``.
 
@@ -401,12 +402,16 @@ def make_link(
     ``error_seed`` for fbl). ``"exponential"`` (``mu``, ``service_seed``) and
     ``"deterministic"`` (``rate``): a :class:`ServerLink`. ``scheduler`` is
     the order of the waiting packets: ``"fifo"`` (those classes) or ``"edf"``
-    (:class:`EdfFrameLink`, :class:`EdfServerLink`).
+    (:class:`EdfFrameLink`, :class:`EdfServerLink`). ``fixed``: the bandwidth and
+    deadline will never change, so a FIFO frame link is a
+    :class:`~cosim.network.fixed_link.FixedFrameLink` (the same departures, cheaper).
     """
+    from cosim.network.fixed_link import FixedFrameLink  # it subclasses FrameLink
+
     if scheduler not in SCHEDULERS:
         raise ValueError(f"scheduler must be one of {SCHEDULERS}, got {scheduler!r}")
     edf = scheduler == "edf"
-    frame_link = EdfFrameLink if edf else FrameLink
+    frame_link = EdfFrameLink if edf else (FixedFrameLink if fixed else FrameLink)
     if isinstance(service, FrameService):
         return frame_link(env, name, frames=service, bandwidth=bandwidth, deadline=deadline,
                           on_depart=on_depart, priority=priority)

@@ -1,0 +1,178 @@
+"""The FIFO frame link of a lean open-loop run: fixed bandwidth and deadline, no drop heap.
+
+Units: time in s, data in bit, bandwidth in Hz, deadlines in s.
+
+:class:`FixedFrameLink` is :class:`~cosim.network.link.FrameLink` (docs/model.md
+section 3.4, same frames, same drop rule, same events) for a link whose bandwidth
+and relative deadline never change, as in an open-loop run (section 3.9). Then
+every packet's deadline is ``t_enqueue + D`` and its first frame is the first
+frame start at or after ``t_enqueue``, both non-decreasing in arrival order, so
+drop times (the frame start of the frame holding the deadline, or the first
+frame if later) are non-decreasing too: the head of the line is always a packet
+whose drop comes first. Two consequences, which :class:`FrameLink` reaches
+through its deadline heap:
+
+- a packet is dropped only as the head (at the instant it becomes the head, at
+  the latest), so the head's departure or drop is the link's next event;
+- a put behind a head never moves that event.
+
+So the link keeps no heap, and schedules exactly :class:`FrameLink`'s wake-ups:
+one when a put finds the link idle, one at the end of each instant whose events
+leave a head, each at the head's departure (if not after its drop time) or drop.
+Events at one instant are FrameLink's too (deliveries in FIFO order, then drops;
+docs/model.md section 3.2), and so is the order of the wake-ups among other
+events (each is queued at the same moment, so its SimPy event id sits at the
+same place). One wake-up is pending at a time: the link reuses one event.
+"""
+
+from __future__ import annotations
+
+import math
+from heapq import heappush
+from typing import Any
+
+import simpy
+
+from cosim.network.link import FrameLink
+from cosim.network.packet import INF, Packet, Wake
+from cosim.network.service import BIT_TOL, NEVER
+
+__all__ = ["FixedFrameLink"]
+
+
+class FixedFrameLink(FrameLink):
+    """A FIFO :class:`FrameLink` whose bandwidth and relative deadline are fixed (see the module
+    docstring); :meth:`set_bandwidth` and :meth:`set_deadline` refuse a change."""
+
+    def __init__(self, env: simpy.Environment, name: str, **kwargs: Any) -> None:
+        super().__init__(env, name, **kwargs)
+        self._wake = Wake(env, self._on_wake)
+        self._callbacks = self._wake.callbacks
+        self._queue = env._queue
+        self._eid = env._eid
+        self._hdrop = INF  # the head's drop time (inf: none)
+        self._hkd = 0  # the frame starting at the head's drop time
+
+    def set_bandwidth(self, bandwidth: float) -> None:
+        """Refused: the bandwidth of this link is fixed (ValueError)."""
+        raise ValueError("a FixedFrameLink's bandwidth is fixed")
+
+    def set_deadline(self, deadline: float) -> None:
+        """Refused unless unchanged: the relative deadline of this link is fixed (ValueError)."""
+        if float(deadline) != self._rel_deadline:
+            raise ValueError("a FixedFrameLink's deadline is fixed")
+
+    def put(self, packet: Packet) -> Packet:
+        """Enqueue ``packet`` now (its arrival): sets seq, t_enqueue and deadline; returns it."""
+        now = self.env.now
+        packet.seq = self._seq
+        self._seq += 1
+        packet.t_enqueue = now
+        packet.deadline = now + self._rel_deadline
+        self.arrived += 1
+        self.arrived_bits += packet.bits
+        tf = self._tf
+        # the first frame start at or after now (FrameLink._first_start_at_or_after, te = 0)
+        if now <= 0.0:
+            ka = 0
+        else:
+            ka = math.ceil(now / tf)
+            while ka > 0 and (ka - 1) * tf >= now:
+                ka -= 1
+            while ka * tf < now:
+                ka += 1
+        packet._ka = ka
+        self._q.append(packet)
+        if self._head is None:
+            self._plan(packet)
+            t = self._tdep if self._tdep <= self._hdrop else self._hdrop
+            if t < INF:
+                self._schedule(t)
+        return packet
+
+    def _plan(self, p: Packet) -> None:
+        """Make ``p`` the head: its drop time (FrameLink._drop_time) and its departure."""
+        dl = p.deadline
+        if dl < INF:
+            tf = self._tf
+            k = int(dl / tf)
+            while (k + 1) * tf <= dl:
+                k += 1
+            while k >= 0 and k * tf > dl:
+                k -= 1
+            if p._ka > k:
+                k = p._ka
+            self._hkd = k
+            self._hdrop = p._td = k * tf
+        else:
+            self._hdrop = INF
+        self._plan_head(p)
+
+    def _plan_head(self, p: Packet) -> None:
+        """FrameLink._plan_head on the fixed grid (frame k starts at k T_f)."""
+        self._head = p
+        kc = self._kc
+        if p._ka <= kc and self._left > 0.0:  # queued at the start of frame kc: its leftover
+            left = self._left
+            if p.bits <= left + BIT_TOL:
+                kf, hleft = kc, left - p.bits
+                if hleft < 0.0:
+                    hleft = 0.0
+            else:
+                kf, hleft = self._find(kc + 1, p.bits - left, self.bandwidth)
+        else:
+            kf, hleft = self._find(kc + 1 if p._ka <= kc else p._ka, p.bits, self.bandwidth)
+        self._kf = kf
+        self._hleft = hleft
+        self._tdep = INF if kf == NEVER else (kf + 1) * self._tf
+
+    def _schedule(self, t: float) -> None:
+        """Queue the wake-up at exactly ``t`` [s] unless it is pending (``Link._wake_at``)."""
+        if t >= self._timer_at:
+            return
+        ev = self._wake
+        ev.callbacks = self._callbacks
+        self._timer_at = t
+        heappush(self._queue, (t, self._priority, next(self._eid), ev))
+
+    def _on_wake(self, _ev: Any) -> None:
+        self._timer_at = INF
+        now = self.env.now
+        q = self._q
+        while True:
+            p = self._head
+            if p is None:
+                return
+            td, tx = self._tdep, self._hdrop
+            if td <= tx:
+                if td > now:
+                    break
+                q.popleft()
+                self._kc = self._kf
+                self._left = self._hleft
+                t, dropped = td, False
+            else:
+                if tx > now:
+                    break
+                q.popleft()
+                self._kc = self._hkd - 1  # frames before the drop went to p
+                self._left = 0.0
+                t, dropped = tx, True
+            if q:
+                self._plan(q[0])
+            else:
+                self._head = None
+                self._tdep = INF
+            p.t_depart = t
+            p.dropped = dropped
+            p._gone = True
+            if dropped:
+                self.dropped += 1
+                self.dropped_bits += p.bits
+            else:
+                self.delivered += 1
+                self.delivered_bits += p.bits
+            cb = self.on_depart
+            if cb is not None:
+                cb(p, t, dropped)
+        self._schedule(td if td < tx else tx)
