@@ -20,7 +20,8 @@ import simpy
 
 from cosim import events
 from cosim.control.controller import ControllerPort, EdgeController
-from cosim.engine.actuator import LazyActuator, event_at
+from cosim.engine.actuator import LazyActuator
+from cosim.engine.lean import LeanPath
 from cosim.engine.links import LinkShare, build_link
 from cosim.engine.result import ClosedRounds, LinkCounts, RunResult
 from cosim.engine.sources import PoissonSource
@@ -140,6 +141,11 @@ class Loop:
             self._close_round, steps=self.steps, dt=self.dt, lag=self.simultaneous,
             horizon=self.horizon, ratio=self.ratio,
             fresh=self.actuator != "buffer") if self.lean else None
+        #: the lean path's callbacks, in place of the general ones
+        self._lean = LeanPath(self) if self.lean else None
+        if self._lean is not None:
+            self.uplink.on_depart = self._lean.uplink_depart
+            self.downlink.on_depart = self._lean.downlink_depart
 
     # -- construction -----------------------------------------------------------------------
     def _make_link(self, ls: LinkSpec, on_depart: Callable[[Packet, float, bool], None]):
@@ -369,37 +375,19 @@ class Loop:
         self.env.run(until=clock)
         return self.finish(time.perf_counter() - w0)
 
-    def _lean_clock(self):
-        """The clock of a lean loop: synchronous sensing and the last actuator instant only."""
-        env, act = self.env, self._act
-        if self.spec.arrivals == "periodic" and self.spec.phase == "synchronous":
-            for m in range(0, self.steps + 1, self.ratio):
-                yield event_at(env, act.plant_at[m], events.PLANT)
-                j = m // self.ratio
-                rnd = self._new_round(j, j * self.period, m)
-                for i in range(self.ks):
-                    self._sample(rnd, i, m * self.dt)
-        yield event_at(env, act.at[self.steps], events.ACTUATOR)
-
-    def _ticker(self):
-        """A lean loop's progress reports (every 20 steps; they change nothing)."""
-        for m in range(0, self.steps + 1, 20):
-            yield event_at(self.env, self._act.plant_at[m], events.ACTUATOR)
-            self.progress(m * self.dt)
-
     def start(self) -> simpy.Process:
         """Start the loop's processes in its environment; the plant clock's process."""
         env = self.env
         if self.spec.arrivals == "poisson":
             PoissonSource(env, self.spec.rng("arrivals"), self.period, self.duration,
-                          self._poisson)
+                          self._poisson if self._lean is None else self._lean.poisson)
         elif self.spec.phase == "staggered":
             for i in range(self.ks):
                 env.process(self._staggered(i))
-        if self.lean:
+        if self._lean is not None:
             if self.progress is not None:
-                env.process(self._ticker())
-            return env.process(self._lean_clock())
+                env.process(self._lean.ticker())
+            return env.process(self._lean.clock())
         return env.process(self._clock())
 
     def finish(self, wall_seconds: float) -> RunResult:

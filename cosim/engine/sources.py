@@ -12,6 +12,7 @@ scalar draws), so they are the very same floats.
 from __future__ import annotations
 
 from collections.abc import Callable
+from heapq import heappush
 
 import numpy as np
 import simpy
@@ -41,25 +42,26 @@ class PoissonSource:
         self._i = 0
         self._j = 0
         self._t = 0.0
+        #: the one arrival event, reused (one is pending at a time)
+        self._wake = Wake(env, self._fire)
+        self._callbacks = self._wake.callbacks
         schedule_at(env, Wake(env, self._next), URGENT, env.now)
 
-    def _gap(self) -> float:
+    def _next(self, _ev: Event | None = None) -> None:
+        """Schedule the next arrival (or none past the duration)."""
         i = self._i
         if i == len(self._gaps):
             self._gaps = self.rng.exponential(self.period, BATCH).tolist()
             i = 0
         self._i = i + 1
-        return self._gaps[i]
-
-    def _next(self, _ev: Event | None = None) -> None:
-        """Schedule the next arrival (or none past the duration)."""
-        t = self._t + self._gap()
-        self._t = t
+        self._t = t = self._t + self._gaps[i]
         if t > self.duration:
             return
         env = self.env
         now = env.now
-        schedule_at(env, Wake(env, self._fire), NORMAL, now + (t - now))  # as a timeout does
+        ev = self._wake
+        ev.callbacks = self._callbacks
+        heappush(env._queue, (now + (t - now), NORMAL, next(env._eid), ev))  # as a timeout does
 
     def _fire(self, _ev: Event) -> None:
         j = self._j

@@ -71,65 +71,61 @@ class FixedFrameLink(FrameLink):
         packet.deadline = now + self._rel_deadline
         self.arrived += 1
         self.arrived_bits += packet.bits
-        tf = self._tf
-        # the first frame start at or after now (FrameLink._first_start_at_or_after, te = 0)
-        if now <= 0.0:
-            ka = 0
-        else:
-            ka = math.ceil(now / tf)
-            while ka > 0 and (ka - 1) * tf >= now:
-                ka -= 1
-            while ka * tf < now:
-                ka += 1
-        packet._ka = ka
         self._q.append(packet)
         if self._head is None:
             self._plan(packet)
             t = self._tdep if self._tdep <= self._hdrop else self._hdrop
-            if t < INF:
+            if t < self._timer_at:
                 self._schedule(t)
         return packet
 
     def _plan(self, p: Packet) -> None:
-        """Make ``p`` the head: its drop time (FrameLink._drop_time) and its departure."""
-        dl = p.deadline
-        if dl < INF:
-            tf = self._tf
-            k = int(dl / tf)
-            while (k + 1) * tf <= dl:
-                k += 1
-            while k >= 0 and k * tf > dl:
-                k -= 1
-            if p._ka > k:
-                k = p._ka
-            self._hkd = k
-            self._hdrop = p._td = k * tf
-        else:
-            self._hdrop = INF
-        self._plan_head(p)
+        """Make ``p`` the head: the frame that completes it, its departure and, if that is
+        after its deadline, its drop time (FrameLink's ``_plan_head`` and ``_drop_time``).
 
-    def _plan_head(self, p: Packet) -> None:
-        """FrameLink._plan_head on the fixed grid (frame k starts at k T_f)."""
+        Frame k starts at k T_f. ``p``'s first frame (the first start at or after its
+        enqueueing, ``_ka``) is never computed in full where a comparison settles it.
+        """
         self._head = p
-        kc = self._kc
-        if p._ka <= kc and self._left > 0.0:  # queued at the start of frame kc: its leftover
+        tf, kc, t0, bits = self._tf, self._kc, p.t_enqueue, p.bits
+        if kc * tf >= t0:  # queued at the start of frame kc (kc = -1: never)
             left = self._left
-            if p.bits <= left + BIT_TOL:
-                kf, hleft = kc, left - p.bits
+            if left <= 0.0:
+                kf, hleft = self._find(kc + 1, bits, self.bandwidth)
+            elif bits <= left + BIT_TOL:  # it takes frame kc's leftover
+                kf, hleft = kc, left - bits
                 if hleft < 0.0:
                     hleft = 0.0
             else:
-                kf, hleft = self._find(kc + 1, p.bits - left, self.bandwidth)
-        else:
-            kf, hleft = self._find(kc + 1 if p._ka <= kc else p._ka, p.bits, self.bandwidth)
+                kf, hleft = self._find(kc + 1, bits - left, self.bandwidth)
+        else:  # served from its first frame, kc + 1 or later
+            ks = kc + 1
+            if ks * tf < t0:
+                ks = math.ceil(t0 / tf)
+                while ks > 0 and (ks - 1) * tf >= t0:
+                    ks -= 1
+                while ks * tf < t0:
+                    ks += 1
+            kf, hleft = self._find(ks, bits, self.bandwidth)
         self._kf = kf
         self._hleft = hleft
-        self._tdep = INF if kf == NEVER else (kf + 1) * self._tf
+        self._tdep = tdep = INF if kf == NEVER else (kf + 1) * tf
+        dl = p.deadline
+        if tdep <= dl:  # departs by its deadline, so before any drop
+            self._hdrop = INF
+            return
+        k = int(dl / tf)  # the frame holding the deadline ...
+        while (k + 1) * tf <= dl:
+            k += 1
+        while k >= 0 and k * tf > dl:
+            k -= 1
+        if k * tf < t0:  # ... or p's first frame, the next one, if that starts before p
+            k += 1
+        self._hkd = k
+        self._hdrop = p._td = k * tf
 
     def _schedule(self, t: float) -> None:
-        """Queue the wake-up at exactly ``t`` [s] unless it is pending (``Link._wake_at``)."""
-        if t >= self._timer_at:
-            return
+        """Queue the wake-up at exactly ``t`` [s] (none is pending; ``Link._wake_at``)."""
         ev = self._wake
         ev.callbacks = self._callbacks
         self._timer_at = t
@@ -175,4 +171,6 @@ class FixedFrameLink(FrameLink):
             cb = self.on_depart
             if cb is not None:
                 cb(p, t, dropped)
-        self._schedule(td if td < tx else tx)
+        t = td if td < tx else tx
+        if t < self._timer_at:
+            self._schedule(t)

@@ -1,0 +1,109 @@
+"""The lean open-loop path of the SimPy loop: its arrivals, departures and clock in few calls.
+
+Units: time in s, data in bit.
+
+An open-loop loop without a log (:class:`~cosim.engine.loop.Loop` with ``lean``)
+does what docs/model.md sections 3.3 to 3.9 say of every loop, but nobody reads
+its samples (the plant rests, every command is zero) and nothing is logged. So
+its sensors put packets without a sample, a round whose uplink packets are all
+resolved releases the zero command sequence at once (or is lost, if no sample
+arrived: section 3.9), and a delivered command goes to the
+:class:`~cosim.engine.actuator.LazyActuator`. :class:`LeanPath` is that
+bookkeeping, with the loop's lists bound once: the same records, in the same
+order, as the loop's general callbacks (``Loop._uplink_depart``,
+``Loop._downlink_depart``), which :mod:`tests.test_lean` checks against the
+per-step clock.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from cosim import events
+from cosim.engine.actuator import event_at
+from cosim.network.packet import Packet
+from cosim.round import Round
+
+
+class LeanPath:
+    """The lean callbacks of ``loop`` (a lean :class:`~cosim.engine.loop.Loop`): its Poisson
+    arrivals (:meth:`poisson`), its links' departures and its clock processes."""
+
+    def __init__(self, loop: Any) -> None:
+        self.loop = loop
+        self.act = loop._act
+        self.rounds = loop.rounds
+        self.ks = loop.ks
+        self.dt = loop.dt
+        self.beta = loop.spec.beta
+        self.command_bits = loop.spec.command_bits
+        self.zeros = loop._zeros
+        self.uplink = loop.uplink
+        self.downlink = loop.downlink
+        up, dn = "uplink", "downlink"
+        self._up = (loop.delays[up].append, loop.departures[up].append,
+                    loop.departed_bits[up].append)
+        self._dn = (loop.delays[dn].append, loop.departures[dn].append,
+                    loop.departed_bits[dn].append)
+
+    def poisson(self, j: int, t: float) -> None:
+        """The j-th Poisson arrival, at ``t`` [s]: round j and its one uplink packet."""
+        rnd = Round(j, t, int(math.floor(t / self.dt + 1e-9)), self.ks, self.loop)
+        self.rounds[j] = rnd
+        self.uplink.put(Packet(self.beta, (rnd, 0, None)))
+
+    def uplink_depart(self, p: Packet, t: float, dropped: bool) -> None:
+        """An uplink packet left at ``t`` [s]; its round, once resolved, is released or lost."""
+        rnd: Round = p.meta[0]
+        if dropped:
+            rnd.any_drop = True
+        else:
+            rnd.samples.append(None)
+            delay, depart, bits = self._up
+            delay(t - p.t_enqueue)
+            depart(t)
+            bits(p.bits)
+        rnd.resolved += 1
+        if rnd.resolved == rnd.expected:
+            rnd.t_ready = t
+            if rnd.samples:  # release the zero commands (Loop.send_command)
+                rnd.u_sequence = self.zeros
+                rnd.command = c = Packet(self.command_bits, rnd)
+                self.downlink.put(c)
+            else:
+                self.loop.lose(rnd, "no samples")
+
+    def downlink_depart(self, p: Packet, t: float, dropped: bool) -> None:
+        """A command packet left at ``t`` [s]: its round is lost, or its command delivered."""
+        rnd: Round = p.meta
+        if dropped:
+            rnd.any_drop = True
+            self.loop.lose(rnd, "downlink drop")
+            return
+        delay, depart, bits = self._dn
+        delay(t - p.t_enqueue)
+        depart(t)
+        bits(p.bits)
+        rnd.t_delivered = t
+        self.act.delivered(rnd, t)
+
+    def clock(self):
+        """The lean clock process: synchronous sensing and the last actuator instant only."""
+        loop, act = self.loop, self.act
+        env, spec = loop.env, loop.spec
+        if spec.arrivals == "periodic" and spec.phase == "synchronous":
+            for m in range(0, loop.steps + 1, loop.ratio):
+                yield event_at(env, act.plant_at[m], events.PLANT)
+                j = m // loop.ratio
+                rnd = loop._new_round(j, j * loop.period, m)
+                for i in range(self.ks):
+                    loop._sample(rnd, i, m * loop.dt)
+        yield event_at(env, act.at[loop.steps], events.ACTUATOR)
+
+    def ticker(self):
+        """The lean loop's progress reports (every 20 steps; they change nothing)."""
+        loop = self.loop
+        for m in range(0, loop.steps + 1, 20):
+            yield event_at(loop.env, self.act.plant_at[m], events.ACTUATOR)
+            loop.progress(m * loop.dt)
