@@ -114,33 +114,26 @@ class LazyActuator:
         self._last = (0, 0)  # the last round's (first usable step, closing step)
         self._tail: list[Round] = []  # delivered rounds closing at the end of the run
 
-    def first_step_at_or_after(self, t: float) -> int:
-        """The first step m whose actuator instant ``a_m >= t`` (``steps + 1`` if none)."""
-        at, last = self.at, self.steps
-        m = math.ceil((t - self.lag) / self.dt) if t > 0.0 else 0
-        m = min(max(m, 0), last + 1)
-        while m > 0 and at[m - 1] >= t:
-            m -= 1
-        while m <= last and at[m] < t:
-            m += 1
-        return m
-
     def delivered(self, rnd: Round, t: float) -> None:
         """Round ``rnd``'s command arrived at ``t`` [s]: note the steps where it matters.
 
         Its changes come at steps whose instants are at or after ``t``, so the
         change steps before ``t`` may be evaluated before or after this call.
         """
-        m1 = self.first_step_at_or_after(t)
-        last = self.steps
+        at, last = self.at, self.steps
+        c = math.ceil((t - self.lag) / self.dt)
+        m1 = min(max(c if t > 0.0 else 0, 0), last + 1)  # the first step m with a_m >= t
+        while m1 > 0 and at[m1 - 1] >= t:
+            m1 -= 1
+        while m1 <= last and at[m1] < t:
+            m1 += 1
         if m1 > last:
             self._tail.append(rnd)  # the actuator never sees it: it closes at the end of the run
             return
         expiry = rnd.m + self.horizon
         lo, hi = (m1 if m1 > rnd.m else rnd.m), expiry
-        if self.fresh:
-            m0 = math.ceil((t - self.lag) / self.dt)
-            lo, hi = max(lo, m0), min(hi, m0 + self.ratio)
+        if self.fresh:  # m0 = c
+            lo, hi = max(lo, c), min(hi, c + self.ratio)
         close = m1 if m1 > expiry else expiry  # it is usable before it closes, not after
         if lo < self._last[0] or close < self._last[1]:
             raise ValueError("rounds must be delivered in order (their change steps "

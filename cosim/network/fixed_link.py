@@ -64,7 +64,7 @@ class FixedFrameLink(FrameLink):
 
     def put(self, packet: Packet) -> Packet:
         """Enqueue ``packet`` now (its arrival): sets seq, t_enqueue and deadline; returns it."""
-        now = self.env.now
+        now = self.env._now
         packet.seq = self._seq
         self._seq += 1
         packet.t_enqueue = now
@@ -132,9 +132,10 @@ class FixedFrameLink(FrameLink):
         heappush(self._queue, (t, self._priority, next(self._eid), ev))
 
     def _on_wake(self, _ev: Any) -> None:
+        """The link's events now: departures of the heads due (in FIFO order), then drops."""
         self._timer_at = INF
-        now = self.env.now
-        q = self._q
+        now = self.env._now
+        q, cb = self._q, self.on_depart
         while True:
             p = self._head
             if p is None:
@@ -143,17 +144,20 @@ class FixedFrameLink(FrameLink):
             if td <= tx:
                 if td > now:
                     break
-                q.popleft()
                 self._kc = self._kf
                 self._left = self._hleft
                 t, dropped = td, False
+                self.delivered += 1
+                self.delivered_bits += p.bits
             else:
                 if tx > now:
                     break
-                q.popleft()
                 self._kc = self._hkd - 1  # frames before the drop went to p
                 self._left = 0.0
                 t, dropped = tx, True
+                self.dropped += 1
+                self.dropped_bits += p.bits
+            q.popleft()
             if q:
                 self._plan(q[0])
             else:
@@ -162,13 +166,6 @@ class FixedFrameLink(FrameLink):
             p.t_depart = t
             p.dropped = dropped
             p._gone = True
-            if dropped:
-                self.dropped += 1
-                self.dropped_bits += p.bits
-            else:
-                self.delivered += 1
-                self.delivered_bits += p.bits
-            cb = self.on_depart
             if cb is not None:
                 cb(p, t, dropped)
         t = td if td < tx else tx
