@@ -35,6 +35,16 @@ CASES = {
         "run.duration=6", "sensing.ks=1", 'sensing.arrivals="poisson"', "sensing.period=0.01",
         "plant.dt=0.002", "network.downlink.bandwidth=40e3", "network.downlink.deadline=0.01"],
     "limits": ["run.duration=4", "control.u_min=0.5", "control.u_max=2.0"],
+    # both links drop, on one frame grid: rounds lost on both links at the same instants
+    "poisson-both-drop-one-grid": [
+        "run.duration=6", "sensing.ks=1", 'sensing.arrivals="poisson"', "sensing.period=0.001",
+        "plant.dt=0.001", "network.uplink.bandwidth=1.5e6", "network.downlink.bandwidth=1.5e6",
+        "network.uplink.deadline=0.0004", "network.downlink.deadline=0.0002",
+        "network.downlink.snr=3"],
+    "sync-both-drop-one-grid": [
+        "run.duration=4", "network.uplink.bandwidth=120e3", "network.downlink.bandwidth=120e3",
+        "network.uplink.deadline=0.02", "network.downlink.deadline=0.004",
+        "network.downlink.snr=1"],
 }
 
 
