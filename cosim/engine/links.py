@@ -18,6 +18,7 @@ from typing import Any
 
 import simpy
 
+from cosim.network.fixed_link import FixedFrameLink
 from cosim.network.ideal import IdealLink
 from cosim.network.link import make_link
 from cosim.network.packet import Packet
@@ -30,7 +31,8 @@ def build_link(env: simpy.Environment, ls: LinkSpec, on_depart: OnDepart,
                scheduler: str = "fifo", fixed: bool = False) -> Any:
     """The SimPy link of ``ls`` (ideal, frame or verification server); ``scheduler`` is
     the order of its queue ("fifo" or "edf"); ``fixed``: its bandwidth and deadline will
-    never change (open loop)."""
+    never change (open loop), so a FIFO frame link is a
+    :class:`~cosim.network.fixed_link.FixedFrameLink` (FrameLink's events, cheaper)."""
     if ls.ideal:
         return IdealLink(env, ls.name, on_depart=on_depart)
     return make_link(
@@ -39,7 +41,7 @@ def build_link(env: simpy.Environment, ls: LinkSpec, on_depart: OnDepart,
         snr=ls.snr, error_prob=ls.error_prob, fading=ls.fading, nakagami_m=ls.nakagami_m,
         rate_model=ls.rate_model, mu=ls.mu, rate=ls.rate, fading_seed=ls.fading_seed,
         error_seed=ls.error_seed, service_seed=ls.service_seed, scheduler=scheduler,
-        fixed=fixed)
+        fifo_frame_link=FixedFrameLink if fixed else None)
 
 
 def _uplink_dispatch(p: Packet, t: float, dropped: bool) -> None:

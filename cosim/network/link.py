@@ -393,7 +393,7 @@ def make_link(
     block_size: int = DEFAULT_BLOCK,
     priority: int = URGENT,
     scheduler: str = "fifo",
-    fixed: bool = False,
+    fifo_frame_link: type[FrameLink] | None = None,
 ) -> Link:
     """Build the link for a scenario's per-link ``service``.
 
@@ -402,16 +402,13 @@ def make_link(
     ``error_seed`` for fbl). ``"exponential"`` (``mu``, ``service_seed``) and
     ``"deterministic"`` (``rate``): a :class:`ServerLink`. ``scheduler`` is
     the order of the waiting packets: ``"fifo"`` (those classes) or ``"edf"``
-    (:class:`EdfFrameLink`, :class:`EdfServerLink`). ``fixed``: the bandwidth and
-    deadline will never change, so a FIFO frame link is a
-    :class:`~cosim.network.fixed_link.FixedFrameLink` (the same departures, cheaper).
+    (:class:`EdfFrameLink`, :class:`EdfServerLink`). ``fifo_frame_link``: the class of a
+    FIFO frame link (a :class:`FrameLink` subclass; None: FrameLink itself).
     """
-    from cosim.network.fixed_link import FixedFrameLink  # it subclasses FrameLink
-
     if scheduler not in SCHEDULERS:
         raise ValueError(f"scheduler must be one of {SCHEDULERS}, got {scheduler!r}")
     edf = scheduler == "edf"
-    frame_link = EdfFrameLink if edf else (FixedFrameLink if fixed else FrameLink)
+    frame_link = EdfFrameLink if edf else (fifo_frame_link or FrameLink)
     if isinstance(service, FrameService):
         return frame_link(env, name, frames=service, bandwidth=bandwidth, deadline=deadline,
                           on_depart=on_depart, priority=priority)
