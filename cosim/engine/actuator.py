@@ -38,6 +38,10 @@ from simpy.events import Event
 from cosim.network.packet import Wake, schedule_at
 from cosim.round import Round
 
+CLOSE_BATCH = 64
+"""Rounds: :meth:`LazyActuator.delivered` evaluates the change steps due once more than
+this many wait to close (when it does so changes no result, only how long rounds live)."""
+
 
 def event_at(env: simpy.Environment, t: float, priority: int) -> Event:
     """An event that fires at exactly ``t`` [s] (>= now), with SimPy ``priority``."""
@@ -141,6 +145,8 @@ class LazyActuator:
         self._last = (lo, close)
         if close <= last:
             self._closes.append((close, rnd))
+            if len(self._closes) > CLOSE_BATCH:  # close what is due, to free it
+                self.catch_up(t)
         else:
             self._tail.append(rnd)
         if lo < hi and lo <= last:

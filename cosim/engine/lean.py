@@ -69,8 +69,9 @@ class LeanPath:
             rnd.t_ready = t
             if rnd.samples:  # release the zero commands (Loop.send_command)
                 rnd.u_sequence = self.zeros
-                rnd.command = c = Packet(self.command_bits, rnd)
-                self.downlink.put(c)
+                # rnd.command is left None: no one reads it here, and without the cycle
+                # (round -> packet -> round) a closed round is freed at once
+                self.downlink.put(Packet(self.command_bits, rnd))
             else:
                 self.loop.lose(rnd, "no samples")
 
