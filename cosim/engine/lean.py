@@ -49,7 +49,7 @@ class LeanPath:
 
     def poisson(self, j: int, t: float) -> None:
         """The j-th Poisson arrival, at ``t`` [s]: round j and its one uplink packet."""
-        rnd = Round(j, t, int(math.floor(t / self.dt + 1e-9)), self.ks, self.loop)
+        rnd = Round(j, t, math.floor(t / self.dt + 1e-9), self.ks, self.loop)
         self.rounds[j] = rnd
         self.uplink.put(Packet(self.beta, (rnd, 0, None)))
 
@@ -91,15 +91,15 @@ class LeanPath:
 
     def clock(self):
         """The lean clock process: synchronous sensing and the last actuator instant only."""
-        loop, act = self.loop, self.act
+        loop, act, put, beta = self.loop, self.act, self.uplink.put, self.beta
         env, spec = loop.env, loop.spec
         if spec.arrivals == "periodic" and spec.phase == "synchronous":
             for m in range(0, loop.steps + 1, loop.ratio):
                 yield event_at(env, act.plant_at[m], events.PLANT)
                 j = m // loop.ratio
                 rnd = loop._new_round(j, j * loop.period, m)
-                for i in range(self.ks):
-                    loop._sample(rnd, i, m * loop.dt)
+                for i in range(self.ks):  # Loop._sample without a sample
+                    put(Packet(beta, (rnd, i, None)))
         yield event_at(env, act.at[loop.steps], events.ACTUATOR)
 
     def ticker(self):

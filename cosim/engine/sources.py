@@ -58,7 +58,7 @@ class PoissonSource:
         if t > self.duration:
             return
         env = self.env
-        now = env.now
+        now = env._now
         ev = self._wake
         ev.callbacks = self._callbacks
         heappush(env._queue, (now + (t - now), NORMAL, next(env._eid), ev))  # as a timeout does
