@@ -63,8 +63,10 @@ class Loop:
     An open-loop loop without a log runs lean (``lean``, None: then; False:
     never): the plant rests and every command is zero, so sensor noise is not
     drawn and the actuator is evaluated only at the steps where its choice can
-    change (:class:`~cosim.engine.actuator.LazyActuator`); the results are the
-    same as with the per-step clock.
+    change (:class:`~cosim.engine.actuator.LazyActuator`), its FIFO frame links are
+    :class:`~cosim.network.fixed_link.FixedFrameLink` and its callbacks those of
+    :class:`~cosim.engine.lean.LeanPath` (docs/model.md section 3.9); the results are
+    the same as with the per-step clock.
     """
 
     def __init__(self, spec: LoopSpec, *, log: Any = None,
