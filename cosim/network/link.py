@@ -393,6 +393,7 @@ def make_link(
     block_size: int = DEFAULT_BLOCK,
     priority: int = URGENT,
     scheduler: str = "fifo",
+    fifo_frame_link: type[FrameLink] | None = None,
 ) -> Link:
     """Build the link for a scenario's per-link ``service``.
 
@@ -401,12 +402,13 @@ def make_link(
     ``error_seed`` for fbl). ``"exponential"`` (``mu``, ``service_seed``) and
     ``"deterministic"`` (``rate``): a :class:`ServerLink`. ``scheduler`` is
     the order of the waiting packets: ``"fifo"`` (those classes) or ``"edf"``
-    (:class:`EdfFrameLink`, :class:`EdfServerLink`).
+    (:class:`EdfFrameLink`, :class:`EdfServerLink`). ``fifo_frame_link``: the class of a
+    FIFO frame link (a :class:`FrameLink` subclass; None: FrameLink itself).
     """
     if scheduler not in SCHEDULERS:
         raise ValueError(f"scheduler must be one of {SCHEDULERS}, got {scheduler!r}")
     edf = scheduler == "edf"
-    frame_link = EdfFrameLink if edf else FrameLink
+    frame_link = EdfFrameLink if edf else (fifo_frame_link or FrameLink)
     if isinstance(service, FrameService):
         return frame_link(env, name, frames=service, bandwidth=bandwidth, deadline=deadline,
                           on_depart=on_depart, priority=priority)
