@@ -10,6 +10,7 @@ from scipy.special import gammainc
 from cosim.network.counter import (
     CounterStream,
     exponential,
+    joint_words_at,
     philox4x64,
     stream_words,
     uniforms_of,
@@ -41,6 +42,24 @@ def test_vectorised_philox_is_numpys(seed):
     assert [int(w) for w in stream_words(ks[order], key)] == [expect[i] for i in order]
     start = np.random.Generator(np.random.Philox(key=key)).random(1000)  # the stream itself
     assert np.array_equal(uniforms_of(stream_words(np.arange(1000), key)), start)
+
+
+def test_several_keys_share_one_pass():
+    keys = np.stack([np.random.SeedSequence(s).generate_state(2, np.uint64) for s in (1, 2, 3)])
+    ctr = np.random.default_rng(6).integers(0, 2**62, 9000).astype(np.uint64)  # 3 passes
+    blocks = philox4x64(ctr, keys)
+    assert blocks.shape == (3, 4, 9000)
+    for key, got in zip(keys, blocks, strict=True):
+        for i in (0, 4095, 4096, 8999):
+            ref = np.random.Philox(key=key, counter=int(ctr[i]) - 1).random_raw(4)
+            assert got[:, i].tolist() == ref.tolist()
+    streams = [CounterStream(np.random.SeedSequence(s)) for s in (4, 5)]
+    whole = [st.words(0, 30_000) for st in streams]
+    rng = np.random.default_rng(7)
+    for idx in (np.sort(rng.choice(30_000, 3000, replace=False)),  # many runs: one pass
+                np.arange(10, 20_000), rng.permutation(30_000)[:50]):  # numpy's; unsorted
+        got = joint_words_at(streams, idx)
+        assert all(np.array_equal(g, w[idx]) for g, w in zip(got, whole, strict=True))
 
 
 def test_range_and_random_access_agree():

@@ -32,12 +32,12 @@ for beyond the rest of their block of four.
 from __future__ import annotations
 
 import ctypes
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
 __all__ = ["DEFAULT_BLOCK", "CounterStream", "Transform", "as_seed_sequence", "philox4x64",
-           "stream_words", "uniforms_of", "exponential", "identity"]
+           "joint_words_at", "stream_words", "uniforms_of", "exponential", "identity"]
 
 DEFAULT_BLOCK = 4096
 """Kept for signatures: the streams have no blocks any more (the argument is ignored)."""
@@ -53,10 +53,13 @@ _LO32 = np.uint64(0xFFFFFFFF)
 _S32 = np.uint64(32)
 _S11 = np.uint64(11)
 _TO_UNIT = 1.0 / 9007199254740992.0  # 2**-53
-_CHUNK = 8192  # indices per vectorised pass (keeps the temporaries in cache)
+_CHUNK = 4096  # counters per vectorised pass (the scratch arrays stay in cache)
 READ_AHEAD = 256
 """Indices drawn at once by :meth:`CounterStream.value`."""
-_RUN_COST, _CALL_COST = 40, 6000  # in units of ~25 ns: see CounterStream.words_at
+_CONVERT_MAX = 16384
+"""Words up to which a range's uniforms are converted in numpy (one pass each, faster than
+``Generator.random``'s per-word conversion while the arrays stay in cache; same floats)."""
+_RUN_COST, _CALL_COST = 40, 6000  # in units of ~25 ns: see joint_words_at
 
 
 def as_seed_sequence(
@@ -85,53 +88,86 @@ def exponential(u: np.ndarray) -> np.ndarray:
     return u
 
 
-def _mulhilo(x: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
-    """High and low 64-bit words of ``x * m`` (x uint64 array, m a 64-bit constant)."""
-    ml, mh = np.uint64(m & 0xFFFFFFFF), np.uint64(m >> 32)
-    xl = x & _LO32
-    xh = x >> _S32
-    t = xl * ml
-    u = xh * ml
-    u += t >> _S32
-    w = xl * mh
-    w += u & _LO32
-    hi = xh * mh
-    hi += u >> _S32
-    hi += w >> _S32
-    return hi, x * np.uint64(m)
+def _mulhilo(x: np.ndarray, mul: tuple[np.ndarray, np.ndarray, np.ndarray], hi: np.ndarray,
+             lo: np.ndarray, t1: np.ndarray, t2: np.ndarray, t3: np.ndarray) -> None:
+    """``hi``, ``lo`` <- high and low 64-bit words of ``x * m``; ``x`` is overwritten.
+
+    ``mul = (m, m & 0xFFFFFFFF, m >> 32)`` (uint64, broadcasting against ``x``);
+    ``t1, t2, t3``: scratch of ``x``'s shape. 64-bit products split in 32-bit
+    halves (no partial sum overflows), 15 passes, no allocation.
+    """
+    m, ml, mh = mul
+    np.multiply(x, m, out=lo)
+    np.bitwise_and(x, _LO32, out=t1)  # xl
+    np.right_shift(x, _S32, out=t2)  # xh
+    np.multiply(t1, ml, out=t3)
+    np.right_shift(t3, _S32, out=t3)
+    np.multiply(t2, ml, out=x)
+    x += t3  # u = xh ml + (xl ml >> 32)
+    np.multiply(t1, mh, out=t1)
+    np.bitwise_and(x, _LO32, out=t3)
+    t1 += t3  # w = xl mh + (u & LO)
+    np.right_shift(x, _S32, out=x)
+    np.right_shift(t1, _S32, out=t1)
+    x += t1
+    np.multiply(t2, mh, out=t2)
+    np.add(x, t2, out=hi)  # xh mh + (u >> 32) + (w >> 32)
+
+
+def _parts(m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    return m, m & _LO32, m >> _S32
+
+
+_MUL0 = _parts(np.array(_M0, dtype=np.uint64))
+_MUL1 = _parts(np.array(_M1, dtype=np.uint64))
+_MUL = _parts(np.array([_M0, _M1], dtype=np.uint64).reshape(2, 1, 1))  # rows c0, c2
 
 
 def philox4x64(ctr: np.ndarray, key: np.ndarray) -> np.ndarray:
     """Philox4x64-10 at counters ``(c, 0, 0, 0)``, c in ``ctr``: a (4, n) uint64 array of words.
 
-    ``key``: two uint64 words. Vectorised in numpy (64-bit products split in
-    32-bit halves); numpy's Philox computes the same blocks.
+    ``key``: two uint64 words, or an (s, 2) array of s keys (then an (s, 4, n)
+    array: the s streams share the passes over the counters). Vectorised in
+    numpy (64-bit products split in 32-bit halves); numpy's Philox computes
+    the same blocks. The state is kept as rows ``(c0, c2)`` (the words
+    multiplied) and ``(c3, c1)``, so a round is one :func:`_mulhilo` of both
+    rows and two XORs; the first two rounds, where ``c1 = c3 = 0`` and then
+    ``c0`` is the key, are done on what is not constant only.
     """
     cs = np.asarray(ctr, dtype=np.uint64).ravel()
-    out = np.empty((4, cs.size), dtype=np.uint64)
-    k0, k1 = int(key[0]), int(key[1])
-    keys = [(np.uint64((k0 + r * _W0) & _MASK64), np.uint64((k1 + r * _W1) & _MASK64))
-            for r in range(_ROUNDS)]
-    for s in range(0, cs.size, _CHUNK):
-        c0 = cs[s:s + _CHUNK]
-        # Round 1 with c1 = c2 = c3 = 0: only c0 * M0 is non-zero.
-        hi0, lo0 = _mulhilo(c0, _M0)
-        c0 = np.full(c0.size, keys[0][0], dtype=np.uint64)
-        c1 = np.zeros(c0.size, dtype=np.uint64)
-        c2 = hi0 ^ keys[0][1]
-        c3 = lo0
-        for r in range(1, _ROUNDS):
-            kr0, kr1 = keys[r]
-            hi0, lo0 = _mulhilo(c0, _M0)
-            hi1, lo1 = _mulhilo(c2, _M1)
-            hi1 ^= c1
-            hi1 ^= kr0
-            hi0 ^= c3
-            hi0 ^= kr1
-            c0, c1, c2, c3 = hi1, lo1, hi0, lo0
-        e = s + c0.size
-        out[0, s:e], out[1, s:e], out[2, s:e], out[3, s:e] = c0, c1, c2, c3
-    return out
+    keys = np.asarray(key, dtype=np.uint64)
+    single = keys.ndim == 1
+    kl = [(int(a), int(b)) for a, b in keys.reshape(-1, 2)]
+    s, n = len(kl), cs.size
+    out = np.empty((s, 4, n), dtype=np.uint64)
+    # Round keys, by round: rows (k0, k1), one column per stream.
+    rk = np.array([[[(a + r * _W0) & _MASK64 for a, _ in kl], [(b + r * _W1) & _MASK64
+                    for _, b in kl]] for r in range(_ROUNDS)], dtype=np.uint64)[..., None]
+    # Round 2 multiplies c0 = k0 (round 1's key) by M0: a constant per stream.
+    prod = [a * _M0 for a, _ in kl]
+    c3_2 = np.array([p & _MASK64 for p in prod], dtype=np.uint64)[:, None]
+    x2 = np.array([p >> 64 for p in prod], dtype=np.uint64)[:, None] ^ rk[1, 1]
+    parts = -(-n // _CHUNK)
+    for st, e in zip(range(parts), range(1, parts + 1), strict=True):
+        st, e = st * n // parts, e * n // parts  # equal chunks: contiguous scratch, no tail
+        x, h, lo, cc, t1, t2, t3 = (np.empty((2, s, e - st), dtype=np.uint64) for _ in range(7))
+        # Round 1 on (ctr, 0, 0, 0): c0 = k0, c1 = 0, c2 = hi(ctr M0) ^ k1, c3 = lo(ctr M0).
+        x[0, 0] = cs[st:e]
+        _mulhilo(x[0, 0], _MUL0, h[0, 0], lo[0, 0], t1[0, 0], t2[0, 0], t3[0, 0])
+        # Round 2: c0 = hi(c2 M1) ^ k0, c1 = lo(c2 M1), c2 = c3 ^ hi(k0 M0) ^ k1, c3 = lo(k0 M0).
+        np.bitwise_xor(h[0, 0], rk[0, 1], out=x[1])
+        _mulhilo(x[1], _MUL1, h[1], cc[1], t1[1], t2[1], t3[1])
+        np.bitwise_xor(h[1], rk[1, 0], out=x[0])
+        np.bitwise_xor(lo[0, 0], x2, out=x[1])
+        cc[0] = c3_2
+        for r in range(2, _ROUNDS):
+            _mulhilo(x, _MUL, h, lo, t1, t2, t3)
+            h ^= cc
+            np.bitwise_xor(h[::-1], rk[r], out=x)  # c0 = hi1 ^ c1 ^ k0, c2 = hi0 ^ c3 ^ k1
+            cc, lo = lo, cc  # (c3, c1) = (lo0, lo1)
+        out[:, 0, st:e], out[:, 1, st:e] = x[0], cc[1]
+        out[:, 2, st:e], out[:, 3, st:e] = x[1], cc[0]
+    return out[0] if single else out
 
 
 def stream_words(idx: np.ndarray, key: np.ndarray) -> np.ndarray:
@@ -139,10 +175,11 @@ def stream_words(idx: np.ndarray, key: np.ndarray) -> np.ndarray:
 
     Word ``k mod 4`` of :func:`philox4x64` at counter ``k // 4 + 1``; a block
     shared by neighbouring indices is computed once when ``idx`` is sorted.
+    ``key`` may be an (s, 2) array of s keys: then an (s, n) array, one row per key.
     """
     ks = np.asarray(idx, dtype=np.uint64).ravel()
     if ks.size == 0:
-        return np.empty(0, dtype=np.uint64)
+        return np.empty(np.asarray(key).shape[:-1] + (0,), dtype=np.uint64)
     ctr = (ks >> np.uint64(2)) + np.uint64(1)
     lane = (ks & np.uint64(3)).astype(np.intp)
     if ks.size > 1 and bool((ctr[1:] >= ctr[:-1]).all()):
@@ -150,8 +187,8 @@ def stream_words(idx: np.ndarray, key: np.ndarray) -> np.ndarray:
         new[0] = True
         np.not_equal(ctr[1:], ctr[:-1], out=new[1:])
         blocks = philox4x64(ctr[new], key)
-        return blocks[lane, np.cumsum(new) - 1]
-    return philox4x64(ctr, key)[lane, np.arange(ks.size)]
+        return blocks[..., lane, np.cumsum(new) - 1]
+    return philox4x64(ctr, key)[..., lane, np.arange(ks.size)]
 
 
 def uniforms_of(words: np.ndarray) -> np.ndarray:
@@ -247,8 +284,11 @@ class CounterStream:
                 self._state["state"]["counter"][0] = b
                 self._bitgen.state = self._state
         self._next = b + (m >> 2)
-        out = self._bitgen.random_raw(m) if raw else self._gen.random(m)
-        return out[r:r + n]
+        if raw:
+            return self._bitgen.random_raw(m)[r:r + n]
+        if m > _CONVERT_MAX:
+            return self._gen.random(m)[r:r + n]
+        return uniforms_of(self._bitgen.random_raw(m)[r:r + n])
 
     def uniforms(self, k0: int, k1: int) -> np.ndarray:
         """Uniforms ``u_k`` of indices ``[k0, k1)`` (numpy's ``random()`` on the same words).
@@ -282,22 +322,7 @@ class CounterStream:
 
     def words_at(self, indices: np.ndarray) -> np.ndarray:
         """64-bit words of the given indices (any order, repeats allowed)."""
-        idx = np.asarray(indices, dtype=np.int64).ravel()
-        if idx.size == 0:
-            return np.empty(0, dtype=np.uint64)
-        if int(idx.min()) < 0:
-            raise ValueError("indices must be >= 0")
-        brk = np.flatnonzero(idx[1:] != idx[:-1] + 1) + 1
-        # Cost model (measured): numpy's Philox ~1 us per run + 4 ns per index; the
-        # vectorised Philox ~150 us per call + 30 ns per index in runs.
-        if _RUN_COST * (brk.size + 1) < idx.size + _CALL_COST:  # few runs: numpy's Philox
-            starts = [0, *brk.tolist()]
-            ends = [*brk.tolist(), idx.size]
-            out = np.empty(idx.size, dtype=np.uint64)
-            for s, e in zip(starts, ends, strict=True):
-                out[s:e] = self._range(int(idx[s]), e - s, True)
-            return out
-        return stream_words(idx, self._key)
+        return joint_words_at((self,), indices)[0]
 
     def values(self, k0: int, k1: int) -> np.ndarray:
         """Values of indices ``[k0, k1)`` as a new float64 array."""
@@ -321,3 +346,30 @@ class CounterStream:
         Identical to reading them one by one with :meth:`value`.
         """
         return self._transform(self.uniforms_at(indices))
+
+
+def joint_words_at(streams: Sequence[CounterStream], indices: np.ndarray) -> np.ndarray:
+    """64-bit words of several streams at the same indices: an (s, n) uint64 array.
+
+    Row i is ``streams[i].words_at(indices)`` (any order, repeats allowed).
+    Few runs of consecutive indices are drawn run by run by numpy's Philox,
+    otherwise all streams at once by :func:`stream_words` (one pass over the
+    counters for every key).
+    """
+    idx = np.asarray(indices, dtype=np.int64).ravel()
+    out = np.empty((len(streams), idx.size), dtype=np.uint64)
+    if idx.size == 0:
+        return out
+    if int(idx.min()) < 0:
+        raise ValueError("indices must be >= 0")
+    brk = np.flatnonzero(idx[1:] != idx[:-1] + 1) + 1
+    # Cost model (measured, per stream): numpy's Philox ~1 us per run + 4 ns per
+    # index; the vectorised Philox ~150 us per call (shared) + 30 ns per index.
+    if _RUN_COST * (brk.size + 1) < idx.size + _CALL_COST // len(streams):
+        starts = [0, *brk.tolist()]
+        ends = [*brk.tolist(), idx.size]
+        for row, st in zip(out, streams, strict=True):
+            for s, e in zip(starts, ends, strict=True):
+                row[s:e] = st._range(int(idx[s]), e - s, True)
+        return out
+    return stream_words(idx, np.stack([st.key for st in streams]))

@@ -160,6 +160,10 @@ _FEW_RANGES = 16
 """FrameBits.ranges: up to this many ranges are drawn one by one, as contiguous frames."""
 
 
+_PIECE = 8192
+"""FrameBits.ranges: frames drawn per call of a long range (bounds the temporaries' size)."""
+
+
 class FrameBits:
     """Bits served by chosen frames of a :class:`FrameService` at one bandwidth [Hz].
 
@@ -191,25 +195,28 @@ class FrameBits:
         out = np.empty(int(off[-1]))
         bits, w = self.frames.bits, self.bandwidth
         for a, b, o in zip(lo.tolist(), hi.tolist(), off.tolist(), strict=False):
-            if b > a:
-                out[o:o + b - a] = bits(a, b, w)
+            for k in range(a, b, _PIECE):  # pieces: the temporaries stay small (in cache)
+                e = min(k + _PIECE, b)
+                out[o + k - a:o + e - a] = bits(k, e, w)
         return out
 
 
 # -- the clamp scan ------------------------------------------------------------------------------
 
 
-def clamp_scan(alpha: np.ndarray, beta: np.ndarray, x0: float = -INF) -> np.ndarray:
+def clamp_scan(alpha: np.ndarray, beta: np.ndarray, x0: float = -INF, *,
+               overwrite: bool = False) -> np.ndarray:
     """``x_p = min(max(x_{p-1}, alpha_p), beta_p)`` for all p, with ``x_{-1} = x0``.
 
     Exact (only min and max): a single running maximum when no upper barrier
-    binds, otherwise a Hillis-Steele scan of clamp compositions.
+    binds, otherwise a Hillis-Steele scan of clamp compositions. ``overwrite``:
+    ``alpha`` and ``beta`` (float64 arrays) may be used as the scan's scratch.
     """
     n = alpha.size
     if n == 0:
         return np.empty(0)
-    a = alpha.astype(float, copy=True)
-    b = beta.astype(float, copy=True)
+    a = alpha if overwrite else alpha.astype(float, copy=True)
+    b = beta if overwrite else beta.astype(float, copy=True)
     v = min(max(x0, a[0]), b[0])
     a[0] = b[0] = v  # a constant map: every prefix composition is then constant
     x = np.maximum.accumulate(a)
@@ -473,7 +480,7 @@ class FrameQueue:
             v[0] = min(max(p0 - (csum[0] - pb[0]), alpha[0]), beta[0])
         alpha[fp] = v
         beta[fp] = v
-        x = clamp_scan(alpha, beta)
+        x = clamp_scan(alpha, beta, overwrite=True)
         y = np.empty(npk)
         y[1:] = x[:-1] + csum[:-1]  # the state after the previous packet
         y[fp] = -INF

@@ -35,7 +35,14 @@ from scipy import integrate
 from scipy.special import gammaincinv
 
 from cosim.names import FADINGS, RATE_MODELS
-from cosim.network.counter import DEFAULT_BLOCK, CounterStream, as_seed_sequence, exponential
+from cosim.network.counter import (
+    DEFAULT_BLOCK,
+    CounterStream,
+    as_seed_sequence,
+    exponential,
+    joint_words_at,
+    uniforms_of,
+)
 from cosim.theory.fbl import LOG2E, paper_rate, qinv, shannon_rate
 
 BIT_TOL = 1e-6
@@ -251,8 +258,12 @@ class FrameService:
             return np.full(fr.size, self.paper_frame_bits(bandwidth))
         if fr.size == 0:
             return np.empty(0)
-        ug = None if self._gain is None else self._gain.uniforms_at(fr)
-        ue = None if self._err is None else self._err.uniforms_at(fr)
+        streams = [st for st in (self._gain, self._err) if st is not None]
+        if not streams:
+            return self._bits_of(None, None, fr.size)
+        u = uniforms_of(joint_words_at(streams, fr))  # one row per stream, contiguous
+        ug = None if self._gain is None else u[0]
+        ue = None if self._err is None else u[-1]
         return self._bits_of(ug, ue, fr.size)
 
     def nominal_bits(self, bandwidth: float | None = None) -> float:
