@@ -289,6 +289,24 @@ def test_clamp_scan_is_the_sequential_recursion():
         assert np.array_equal(clamp_scan(alpha, beta, x0), np.array(want))
 
 
+def test_clamp_scan_in_place_and_guessed_search_are_exact():
+    rng = np.random.default_rng(3)
+    alpha = rng.normal(size=500).cumsum()
+    beta = alpha + rng.exponential(2.0, 500) - 1.0
+    want = clamp_scan(alpha, beta, 0.5)
+    assert np.array_equal(clamp_scan(alpha.copy(), beta.copy(), 0.5, overwrite=True), want)
+    # _search is numpy's searchsorted whatever its guesses (good, bad, ties, NaN, -inf)
+    c = np.concatenate(([0.0], np.cumsum(rng.choice([0.0, 1.0, 2.5], 2000))))
+    x = np.sort(rng.uniform(-1.0, c[-1] + 1.0, 3000))
+    x[::5] = c[rng.integers(0, c.size, x[::5].size)]  # ties with frame boundaries
+    x[7], x[11] = np.nan, -np.inf
+    good = np.minimum(np.searchsorted(c, x, "left"), c.size - 1)
+    for guess in (good, np.minimum(good + rng.integers(-2, 3, x.size), c.size - 1).clip(0),
+                  rng.integers(0, c.size, x.size)):
+        got = lindley._search(c, x, guess.copy())
+        assert np.array_equal(got, np.searchsorted(c, x, "left"))
+
+
 def test_frame_grid_is_the_links_grid():
     env = simpy.Environment()
     svc = FrameService(20.0, 200, 1e-3, fading="awgn", error_seed=1)

@@ -188,7 +188,7 @@ def _closing_order(spec: LoopSpec, tally: _Tally) -> ClosedRounds:
                         any_drop=drop[order], t_applied=np.full(order.size, math.nan))
 
 
-def run_vector(spec: LoopSpec, *, chunk_packets: int = 1 << 17) -> RunResult:
+def run_vector(spec: LoopSpec, *, chunk_packets: int = 1 << 15) -> RunResult:
     """Simulate open-loop ``spec``; ValueError (naming the key) if it is not one.
 
     ``wall_seconds`` is the simulation itself, without set-up.
@@ -226,7 +226,7 @@ def run_vector(spec: LoopSpec, *, chunk_packets: int = 1 << 17) -> RunResult:
 
 
 def link_outcomes(spec: LoopSpec, *,
-                  chunk_packets: int = 1 << 17) -> dict[str, dict[str, np.ndarray]]:
+                  chunk_packets: int = 1 << 15) -> dict[str, dict[str, np.ndarray]]:
     """Per-packet outcomes of both links, indexed by the link's packet seq (for tests).
 
     ``result[link]`` has ``t_enqueue`` and ``t_depart`` [s] (departure or drop

@@ -25,8 +25,9 @@ Two evaluators give the same words (tests check both against numpy's Philox
 and the known-answer vector): numpy's own Philox for contiguous index ranges
 (C speed, repositioned in about 0.1 us), and :func:`philox4x64`,
 Philox4x64-10 written vectorised in numpy uint64 arithmetic, for arbitrary
-index sets (:func:`stream_words`). Nothing is drawn for indices never asked
-for beyond the rest of their block of four.
+index sets (:func:`stream_words`; :func:`joint_words_at` draws several streams
+at the same indices in one pass over their counters). Nothing is drawn for
+indices never asked for beyond the rest of their block of four.
 """
 
 from __future__ import annotations
@@ -59,7 +60,7 @@ READ_AHEAD = 256
 _CONVERT_MAX = 16384
 """Words up to which a range's uniforms are converted in numpy (one pass each, faster than
 ``Generator.random``'s per-word conversion while the arrays stay in cache; same floats)."""
-_RUN_COST, _CALL_COST = 40, 6000  # in units of ~25 ns: see joint_words_at
+_RUN_COST, _CALL_COST = 40, 6000  # in units of ~35 ns: see joint_words_at
 
 
 def as_seed_sequence(
@@ -363,8 +364,9 @@ def joint_words_at(streams: Sequence[CounterStream], indices: np.ndarray) -> np.
     if int(idx.min()) < 0:
         raise ValueError("indices must be >= 0")
     brk = np.flatnonzero(idx[1:] != idx[:-1] + 1) + 1
-    # Cost model (measured, per stream): numpy's Philox ~1 us per run + 4 ns per
-    # index; the vectorised Philox ~150 us per call (shared) + 30 ns per index.
+    # Cost model (measured, per stream): numpy's Philox ~1.3 us per run + 5 ns per
+    # index; the vectorised Philox ~200 us per call (shared by the streams) + 35-60 ns
+    # per index (150-200 ns per block of four).
     if _RUN_COST * (brk.size + 1) < idx.size + _CALL_COST // len(streams):
         starts = [0, *brk.tolist()]
         ends = [*brk.tolist(), idx.size]

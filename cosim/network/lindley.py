@@ -160,6 +160,9 @@ _FEW_RANGES = 16
 """FrameBits.ranges: up to this many ranges are drawn one by one, as contiguous frames."""
 
 
+_SAMPLE = 256
+"""_search: packets whose guesses are checked before trusting the others."""
+
 _PIECE = 8192
 """FrameBits.ranges: frames drawn per call of a long range (bounds the temporaries' size)."""
 
@@ -199,6 +202,26 @@ class FrameBits:
                 e = min(k + _PIECE, b)
                 out[o + k - a:o + e - a] = bits(k, e, w)
         return out
+
+
+def _search(c: np.ndarray, x: np.ndarray, guess: np.ndarray) -> np.ndarray:
+    """``numpy.searchsorted(c, x, "left")`` for ``c`` non-decreasing, tried at ``guess`` first.
+
+    Where ``c[guess - 1] < x <= c[guess]`` the answer is ``guess`` (checked, so
+    exact whatever the guess); the others are searched. The guesses are used
+    only if most of a sample of them holds (packets ending in their first
+    frame, on a lightly loaded link); otherwise everything is searched.
+    """
+    head = slice(0, _SAMPLE)
+    if not (x[head] <= c[guess[head]]).mean() > 0.5:
+        return np.searchsorted(c, x, "left")
+    hit = x <= c[guess]
+    hit &= c[guess - 1] < x
+    miss = ~hit
+    idx = guess
+    if miss.any():
+        idx[miss] = np.searchsorted(c, x[miss], "left")
+    return idx
 
 
 # -- the clamp scan ------------------------------------------------------------------------------
@@ -369,7 +392,8 @@ class FrameQueue:
                         status, wres, wE, wnext)
             nc = cs.size
             unres = status == _UNRESOLVED
-            cu = np.concatenate(([0], np.cumsum(unres)))
+            cu = np.zeros(unres.size + 1, dtype=np.int64)
+            np.cumsum(unres, out=cu[1:])
             has_u = cu[ce] > cu[cs]
             active = np.zeros(nc, dtype=bool)
             merge = np.zeros(nc, dtype=bool)  # merge[c]: cluster c joins cluster c - 1
@@ -467,7 +491,8 @@ class FrameQueue:
         known = pkd <= hic
         any_known = bool(known.any())
         csum = np.cumsum(pb)
-        alpha = a - (csum - pb)
+        alpha = csum - pb
+        np.subtract(a, alpha, out=alpha)  # a - (csum - pb)
         if any_known:
             delta = np.where(known, fcum[base + np.minimum(pkd, hic)], INF)
             beta = delta - csum
@@ -482,12 +507,12 @@ class FrameQueue:
         beta[fp] = v
         x = clamp_scan(alpha, beta, overwrite=True)
         y = np.empty(npk)
-        y[1:] = x[:-1] + csum[:-1]  # the state after the previous packet
+        np.add(x[:-1], csum[:-1], out=y[1:])  # the state after the previous packet
         y[fp] = -INF
         y[0] = start0
         np.maximum(y, a, out=y)
         e = y + pb
-        etol = e - BIT_TOL
+        etol = np.subtract(e, BIT_TOL, out=y)
         end = fcum[base + hic]
         if any_known:
             ok = np.where(known, etol <= delta, etol <= end)
@@ -499,10 +524,16 @@ class FrameQueue:
             cu = np.cumsum(unres)
             before = (cu - unres)[fp]
             unres = (cu - (before[cid] if act.size > 1 else before[0])) > 0
-        idx = np.searchsorted(fcum, etol, "left")
+        guess = base + pka  # ... a packet ending in its first frame ka: fcum[base + ka + 1]
+        guess += 1
+        idx = _search(fcum, etol, np.minimum(guess, nf, out=guess))
         np.minimum(idx, nf, out=idx)
+        if whole:
+            np.take(fcum, idx, out=wnext[:npk])
+        else:
+            wnext[pc] = fcum[idx]
         st = np.full(npk, _DELIVERED, dtype=np.int8)
-        res = idx - base  # delivered: the end of frame kf = idx - 1 - base
+        res = np.subtract(idx, base, out=idx)  # delivered: the end of frame kf = idx - 1 - base
         if any_known:
             dropped = ~ok
             st[dropped] = _DROPPED
@@ -512,4 +543,3 @@ class FrameQueue:
         status[pc] = st
         wres[pc] = res
         wE[pc] = e
-        wnext[pc] = fcum[idx]
