@@ -524,7 +524,7 @@ class FrameQueue:
             cu = np.cumsum(unres)
             before = (cu - unres)[fp]
             unres = (cu - (before[cid] if act.size > 1 else before[0])) > 0
-        guess = base + pka  # ... a packet ending in its first frame ka: fcum[base + ka + 1]
+        guess = base + pka  # a packet ending in its arrival frame ka ends at boundary ka + 1
         guess += 1
         idx = _search(fcum, etol, np.minimum(guess, nf, out=guess))
         np.minimum(idx, nf, out=idx)
