@@ -74,26 +74,48 @@ def user_run(sc, out: Path | None) -> tuple[float, float, int, int]:
     return wall, cpu, n, sum(res.summary()["packets"].values())
 
 
+def full_path_run(sc, seed: int = 1) -> tuple[float, float]:
+    """(wall and CPU seconds) of the loop without a log on the path a logged run takes.
+
+    An open-loop run without a log takes the lean path (docs/model.md section
+    3.9); ``lean=False`` keeps the per-step clock and the general links, so
+    that "log on" minus this is what writing the messages costs.
+    """
+    gc.collect()
+    loop = Loop(loop_spec(sc, seed), lean=False)
+    t0, c0 = time.perf_counter(), time.process_time()
+    loop.run()
+    return time.perf_counter() - t0, time.process_time() - c0
+
+
 def log_cost(label: str, sc, tmp: Path, repeat: int) -> None:
     """Print the wall with and without the log and the cost per message (and packet).
 
-    The CPU time (this process, all its threads) is printed beside the wall time:
-    on a loaded machine it is the steadier figure; the wall includes the fsyncs.
+    The cost per message is "log on" minus the same path without a log
+    (:func:`full_path_run`); for an open loop, the saving of the lean path that
+    ``cosim run --no-log`` takes is printed apart. The CPU time (this process,
+    all its threads) is printed beside the wall time: on a loaded machine it is
+    the steadier figure; the wall includes the fsyncs.
     """
     off = np.full(2, np.inf)
+    full = np.full(2, np.inf)
     on = np.full(2, np.inf)
     n_msg = pk = 0
     for _ in range(repeat):
         w, c, _, pk = user_run(sc, None)
         off = np.minimum(off, (w, c))
+        full = np.minimum(full, full_path_run(sc))
         w, c, n_msg, _ = user_run(sc, tmp / "user.mcap")
         on = np.minimum(on, (w, c))
-    us = 1e6 * (on - off) / n_msg
-    per_pk = f", {1e6 * (on[0] - off[0]) / pk:.1f} us per packet" if pk else ""
-    print(f"{label}: wall no log {off[0]:.3f} s, log {on[0]:.3f} s ({n_msg} messages): "
+    us = 1e6 * (on - full) / n_msg
+    per_pk = f", {1e6 * (on[0] - full[0]) / pk:.1f} us per packet" if pk else ""
+    print(f"{label}: wall no log {full[0]:.3f} s, log {on[0]:.3f} s ({n_msg} messages): "
           f"logging costs {us[0]:.2f} us per message{per_pk} "
-          f"({(on[0] / off[0] - 1) * 100:.0f} % of the run); CPU {us[1]:.2f} us per message "
+          f"({(on[0] / full[0] - 1) * 100:.0f} % of the run); CPU {us[1]:.2f} us per message "
           "(bar <= 4, goal <= 2)")
+    if off[1] < 0.95 * full[1]:
+        print(f"  `cosim run --no-log` takes the lean path: wall {off[0]:.3f} s, "
+              f"CPU {full[1] / off[1]:.2f}x less than the same run on the logged path")
 
 
 def main(argv: list[str] | None = None) -> None:
