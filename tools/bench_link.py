@@ -16,19 +16,24 @@ heavy 0.85) and each frame duration T_f = 2 ms and 0.13 ms:
    process per customer) at the same load,
 
 and prints packets per wall-clock second (both links' packets over the run's
-wall time, best of ``--repeat``), the ratio to the M/M/1's customers per
+wall time, best of ``--repeat``; with ``--cpu``, per CPU second of the process,
+``time.process_time()``, steadier than wall time on a shared machine since the
+run is single-threaded: set ``OPENBLAS_NUM_THREADS=1`` so that idle BLAS threads
+add nothing), the ratio to the M/M/1's customers per
 second, the cost per packet [us] and, per load, the ratio "T_f 0.13 ms ÷
 T_f 2 ms" of packets per second (cost per packet at T_f = 2 ms over cost per
 packet at T_f = 0.13 ms: 1 when idle frames cost nothing). Each case simulates about ``--packets``
 uplink packets.
 
     PYTHONPATH=. python tools/bench_link.py --packets 20000 --repeat 5
+    OPENBLAS_NUM_THREADS=1 PYTHONPATH=. python tools/bench_link.py --repeat 5 --cpu
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Callable
 
 import numpy as np
 import simpy
@@ -60,16 +65,18 @@ def build(load: float, tf: float, packets: int, seed: int) -> scenario.Scenario:
     return scenario.load("scenarios/paper-table1.toml", sets)
 
 
-def run_cosim(sc: scenario.Scenario) -> tuple[float, int]:
-    """Wall seconds of one ``cosim run`` (no log) and the packets of both links."""
-    t0 = time.perf_counter()
+def run_cosim(sc: scenario.Scenario, clock: Callable[[], float]) -> tuple[float, int]:
+    """Seconds (wall, or CPU with ``--cpu``) of one ``cosim run`` (no log) and the packets
+    of both links."""
+    t0 = clock()
     summary = run_scenario(sc)
-    wall = time.perf_counter() - t0
+    wall = clock() - t0
     return wall, int(summary["packets"]["uplink"] + summary["packets"]["downlink"])
 
 
-def run_mm1(packets: int, load: float, seed: int) -> float:
-    """Wall seconds of env.run() for a textbook SimPy M/M/1 (mu = 1) with ``packets`` customers."""
+def run_mm1(packets: int, load: float, seed: int, clock: Callable[[], float]) -> float:
+    """Seconds (wall, or CPU with ``--cpu``) of env.run() for a textbook SimPy M/M/1 (mu = 1)
+    with ``packets`` customers."""
     rng = np.random.default_rng(seed)
     gaps = rng.exponential(1.0 / load, packets).tolist()
     services = rng.exponential(1.0, packets).tolist()
@@ -91,9 +98,9 @@ def run_mm1(packets: int, load: float, seed: int) -> float:
             env.process(customer(s))
 
     env.process(source())
-    t0 = time.perf_counter()
+    t0 = clock()
     env.run()
-    wall = time.perf_counter() - t0
+    wall = clock() - t0
     assert acc[0] == packets
     return wall
 
@@ -108,21 +115,25 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--lookahead", type=int, default=4096,
                     help="FrameService.lookahead: frames drawn past each search window "
                          "(0: only the frames that serve bits; results do not depend on it)")
+    ap.add_argument("--cpu", action="store_true",
+                    help="time with time.process_time() (CPU seconds) instead of perf_counter")
     args = ap.parse_args(argv)
     FrameService.lookahead = args.lookahead
+    clock = time.process_time if args.cpu else time.perf_counter
+    unit = "cpu s" if args.cpu else "wall s"
 
     print(f"packets={args.packets} repeat={args.repeat} (best of) n={N} snr={SNR} e={ERR} "
-          f"lookahead={args.lookahead}")
-    print(f"{'case':30s} {'wall s':>8s} {'packets':>8s} {'packets/s':>11s} {'us/pkt':>8s} "
+          f"lookahead={args.lookahead} timing={'cpu' if args.cpu else 'wall'}")
+    print(f"{'case':30s} {unit:>8s} {'packets':>8s} {'packets/s':>11s} {'us/pkt':>8s} "
           f"{'vs M/M/1':>9s}")
     for load in args.loads:
-        mm1 = min(run_mm1(args.packets, load, args.seed + r) for r in range(args.repeat))
+        mm1 = min(run_mm1(args.packets, load, args.seed + r, clock) for r in range(args.repeat))
         mm1_rate = args.packets / mm1
         cost: dict[str, float] = {}
         rows = []
         for label, tf in FRAMES:
             sc = build(load, tf, args.packets, args.seed)
-            runs = [run_cosim(sc) for _ in range(args.repeat)]
+            runs = [run_cosim(sc, clock) for _ in range(args.repeat)]
             wall, pk = min(runs)
             cost[label] = wall / pk
             rows.append((f"cosim run {label}", wall, pk))
