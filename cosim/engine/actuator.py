@@ -28,6 +28,7 @@ per-step clock. The step instants are the clock's own floats
 from __future__ import annotations
 
 import math
+from bisect import bisect_left, bisect_right
 from collections import deque
 from collections.abc import Callable
 
@@ -113,9 +114,14 @@ class LazyActuator:
         self.fresh = fresh
         self.plant_at, at = step_instants(steps, dt, lag)
         self.at = at.tolist()  # a_m [s], Python floats for cheap comparisons
-        self._starts: deque[tuple[int, Round]] = deque()  # (first usable step, round)
+        self._at_end = self.at + [math.inf]  # the same, and a_{steps+1} = inf (a sentinel)
         self._closes: deque[tuple[int, Round]] = deque()  # (closing step, round)
-        self._last = (0, 0)  # the last round's (first usable step, closing step)
+        self._lo = 0  # the last round's first usable step ...
+        self._close = 0  # ... and its closing step
+        #: the last round with a usable step, and its first one: picked there unless a later
+        #: round starts at the same step (its t_applied is set once that is known)
+        self._start: Round | None = None
+        self._start_m = 0
         self._tail: list[Round] = []  # delivered rounds closing at the end of the run
 
     def delivered(self, rnd: Round, t: float) -> None:
@@ -124,57 +130,68 @@ class LazyActuator:
         Its changes come at steps whose instants are at or after ``t``, so the
         change steps before ``t`` may be evaluated before or after this call.
         """
-        at, last = self.at, self.steps
+        at, last = self._at_end, self.steps
         c = math.ceil((t - self.lag) / self.dt)
-        m1 = min(max(c if t > 0.0 else 0, 0), last + 1)  # the first step m with a_m >= t
+        m1 = c if t > 0.0 else 0  # the first step m with a_m >= t (last + 1: none)
+        if m1 < 0:
+            m1 = 0
+        elif m1 > last:
+            m1 = last + 1
         while m1 > 0 and at[m1 - 1] >= t:
             m1 -= 1
-        while m1 <= last and at[m1] < t:
+        while at[m1] < t:
             m1 += 1
         if m1 > last:
             self._tail.append(rnd)  # the actuator never sees it: it closes at the end of the run
             return
-        expiry = rnd.m + self.horizon
-        lo, hi = (m1 if m1 > rnd.m else rnd.m), expiry
+        m = rnd.m
+        expiry = m + self.horizon
+        lo = m1 if m1 > m else m
+        hi = expiry
         if self.fresh:  # m0 = c
-            lo, hi = max(lo, c), min(hi, c + self.ratio)
+            if c > lo:
+                lo = c
+            if c + self.ratio < hi:
+                hi = c + self.ratio
         close = m1 if m1 > expiry else expiry  # it is usable before it closes, not after
-        if lo < self._last[0] or close < self._last[1]:
+        if lo < self._lo or close < self._close:
             raise ValueError("rounds must be delivered in order (their change steps "
                              "non-decreasing)")
-        self._last = (lo, close)
+        self._lo = lo
+        self._close = close
         if close <= last:
-            self._closes.append((close, rnd))
-            if len(self._closes) > CLOSE_BATCH:  # close what is due, to free it
+            closes = self._closes
+            closes.append((close, rnd))
+            if len(closes) > CLOSE_BATCH:  # close what is due, to free it
                 self.catch_up(t)
         else:
             self._tail.append(rnd)
         if lo < hi and lo <= last:
-            self._starts.append((lo, rnd))
+            prev = self._start
+            if prev is not None and self._start_m < lo:  # prev is picked at its first step
+                prev.t_applied = at[self._start_m]
+            self._start = rnd
+            self._start_m = lo
 
     def catch_up(self, t: float, inclusive: bool = False) -> None:
         """Evaluate the change steps whose instant is before ``t`` [s] (or at it: ``inclusive``):
-        the closings of each step in delivery order, then its pick."""
-        at, starts, closes, close = self.at, self._starts, self._closes, self.close
-        while closes or starts:
-            mc = closes[0][0] if closes else None
-            ms = starts[0][0] if starts else None
-            if ms is None or (mc is not None and mc <= ms):
-                a = at[mc]
-                if a > t or (a == t and not inclusive):
-                    return
-                while closes and closes[0][0] == mc:
-                    close(closes.popleft()[1])
-            else:
-                a = at[ms]
-                if a > t or (a == t and not inclusive):
-                    return
-                rnd = starts.popleft()[1]
-                while starts and starts[0][0] == ms:  # a later round starts at the same step
-                    rnd = starts.popleft()[1]
-                rnd.t_applied = a
+        the closings of each step in delivery order, and the picks.
+
+        A round is picked (if at all) at its first usable step, which comes before its
+        closing step, and nothing else reads its ``t_applied``: so the picks due are made
+        first, then the closings due, in step order.
+        """
+        at = self.at
+        due = bisect_right(at, t) if inclusive else bisect_left(at, t)  # the steps m < due
+        start = self._start
+        if start is not None and self._start_m < due:  # no later round starts there now
+            start.t_applied = at[self._start_m]
+            self._start = None
+        closes, close = self._closes, self.close
+        while closes and closes[0][0] < due:
+            close(closes.popleft()[1])
 
     def finish(self) -> list[Round]:
         """Evaluate every change step left; the delivered rounds still open, in delivery order."""
-        self.catch_up(math.inf)
+        self.catch_up(math.inf, inclusive=True)
         return [r for r in self._tail if not r.done]

@@ -28,6 +28,7 @@ from cosim.engine.links import shared_links
 from cosim.engine.loop import Loop
 from cosim.engine.pacing import Pacer
 from cosim.engine.result import CellResult
+from cosim.engine.stepper import run_until
 from cosim.spec import LoopSpec
 
 
@@ -63,7 +64,11 @@ class Cell:
         clocks = [lp.start() for lp in self.loops]
         pacer = None if self.realtime is None else Pacer(self.env, self.realtime)
         w0 = time.perf_counter()
-        self.env.run(until=clocks[0] if len(clocks) == 1 else self.env.all_of(clocks))
+        until = clocks[0] if len(clocks) == 1 else self.env.all_of(clocks)
+        if all(lp.lean for lp in self.loops):  # SimPy's loop inlined: the same events
+            run_until(self.env, until)
+        else:
+            self.env.run(until=until)
         if pacer is not None:  # the last instant, too, no earlier than its wall time
             pacer.wait_until(self.env.now)
         wall = time.perf_counter() - w0

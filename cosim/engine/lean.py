@@ -17,7 +17,7 @@ per-step clock.
 
 from __future__ import annotations
 
-import math
+from math import floor
 from typing import Any
 
 from cosim import events
@@ -28,7 +28,8 @@ from cosim.round import Round
 
 class LeanPath:
     """The lean callbacks of ``loop`` (a lean :class:`~cosim.engine.loop.Loop`): its Poisson
-    arrivals (:meth:`poisson`), its links' departures and its clock processes."""
+    arrivals (:meth:`poisson`), its links' departures, its rounds' closing (:meth:`close`,
+    the actuator's too) and its clock processes."""
 
     def __init__(self, loop: Any) -> None:
         self.loop = loop
@@ -41,15 +42,24 @@ class LeanPath:
         self.zeros = loop._zeros
         self.uplink = loop.uplink
         self.downlink = loop.downlink
+        self._delivered = self.act.delivered
         up, dn = "uplink", "downlink"
-        self._up = (loop.delays[up].append, loop.departures[up].append,
-                    loop.departed_bits[up].append)
-        self._dn = (loop.delays[dn].append, loop.departures[dn].append,
-                    loop.departed_bits[dn].append)
+        self._up_delay = loop.delays[up].append
+        self._up_depart = loop.departures[up].append
+        self._up_bits = loop.departed_bits[up].append
+        self._dn_delay = loop.delays[dn].append
+        self._dn_depart = loop.departures[dn].append
+        self._dn_bits = loop.departed_bits[dn].append
+        self._c_time = loop.cycle_times.append
+        self._c_lost = loop.cycle_lost.append
+        self._c_drop = loop.cycle_any_drop.append
+        self._c_round = loop.cycle_rounds.append
+        self._c_applied = loop.cycle_applied.append
+        self._forget = loop.rounds.pop
 
     def poisson(self, j: int, t: float) -> None:
         """The j-th Poisson arrival, at ``t`` [s]: round j and its one uplink packet."""
-        rnd = Round(j, t, math.floor(t / self.dt + 1e-9), self.ks, self.loop)
+        rnd = Round(j, t, floor(t / self.dt + 1e-9), self.ks, self.loop)
         self.rounds[j] = rnd
         self.uplink.put(Packet(self.beta, (rnd, 0, None)))
 
@@ -60,12 +70,12 @@ class LeanPath:
             rnd.any_drop = True
         else:
             rnd.samples.append(None)
-            delay, depart, bits = self._up
-            delay(t - p.t_enqueue)
-            depart(t)
-            bits(p.bits)
-        rnd.resolved += 1
-        if rnd.resolved == rnd.expected:
+            self._up_delay(t - p.t_enqueue)
+            self._up_depart(t)
+            self._up_bits(p.bits)
+        resolved = rnd.resolved + 1
+        rnd.resolved = resolved
+        if resolved == rnd.expected:
             rnd.t_ready = t
             if rnd.samples:  # release the zero commands (Loop.send_command)
                 rnd.u_sequence = self.zeros
@@ -73,22 +83,39 @@ class LeanPath:
                 # (round -> packet -> round) a closed round is freed at once
                 self.downlink.put(Packet(self.command_bits, rnd))
             else:
-                self.loop.lose(rnd, "no samples")
+                self.lose(rnd)
 
     def downlink_depart(self, p: Packet, t: float, dropped: bool) -> None:
         """A command packet left at ``t`` [s]: its round is lost, or its command delivered."""
         rnd: Round = p.meta
         if dropped:
             rnd.any_drop = True
-            self.loop.lose(rnd, "downlink drop")
+            self.lose(rnd)
             return
-        delay, depart, bits = self._dn
-        delay(t - p.t_enqueue)
-        depart(t)
-        bits(p.bits)
+        self._dn_delay(t - p.t_enqueue)
+        self._dn_depart(t)
+        self._dn_bits(p.bits)
         rnd.t_delivered = t
-        self.act.delivered(rnd, t)
+        self._delivered(rnd, t)
 
+    def lose(self, rnd: Round) -> None:
+        """Round ``rnd``'s command will never be delivered (``Loop.lose``)."""
+        rnd.lost = True
+        self.act.catch_up(self.loop.env._now)
+        self.close(rnd)
+
+    def close(self, rnd: Round) -> None:
+        """Record round ``rnd``'s fate and forget it (``Loop._close_round`` without a log)."""
+        if rnd.done:
+            return
+        rnd.done = True
+        lost = rnd.lost
+        self._c_time(None if lost else rnd.t_delivered - rnd.t_sense)
+        self._c_lost(lost)
+        self._c_drop(rnd.any_drop)
+        self._c_round(rnd.j)
+        self._c_applied(rnd.t_applied)
+        self._forget(rnd.j, None)
     def clock(self):
         """The lean clock process: synchronous sensing and the last actuator instant only."""
         loop, act, put, beta = self.loop, self.act, self.uplink.put, self.beta

@@ -25,6 +25,7 @@ from cosim.engine.lean import LeanPath
 from cosim.engine.links import LinkShare, build_link
 from cosim.engine.result import ClosedRounds, LinkCounts, RunResult
 from cosim.engine.sources import PoissonSource
+from cosim.engine.stepper import run_until
 from cosim.log.loop_log import LoopLog
 from cosim.names import LINKS
 from cosim.network.packet import Packet
@@ -148,6 +149,7 @@ class Loop:
         if self._lean is not None:
             self.uplink.on_depart = self._lean.uplink_depart
             self.downlink.on_depart = self._lean.downlink_depart
+            self._act.close = self._lean.close
 
     # -- construction -----------------------------------------------------------------------
     def _make_link(self, ls: LinkSpec, on_depart: Callable[[Packet, float, bool], None]):
@@ -374,7 +376,10 @@ class Loop:
         """Simulate ``run.duration`` seconds and return the result."""
         clock = self.start()
         w0 = time.perf_counter()
-        self.env.run(until=clock)
+        if self.lean:
+            run_until(self.env, clock)
+        else:
+            self.env.run(until=clock)
         return self.finish(time.perf_counter() - w0)
 
     def start(self) -> simpy.Process:
@@ -399,8 +404,9 @@ class Loop:
             self.delivered_rounds = self._act.finish()
             zero: Any = 0.0 if self.inputs == 1 else np.zeros(self.inputs)
             u = self._clip(zero)
-            self.trajectory = [self.x.tolist()] * (self.steps + 1)
-            self.commands = [u] * (self.steps + 1)
+            # the resting plant and the constant command, as arrays (no list of rows to convert)
+            self.trajectory = np.repeat(self.x[None], self.steps + 1, axis=0)
+            self.commands = np.repeat(np.asarray(u, dtype=float)[None], self.steps + 1, axis=0)
         for rnd in list(self.delivered_rounds):
             self._close_round(rnd)
         self.delivered_rounds = []

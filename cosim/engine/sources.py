@@ -6,13 +6,15 @@ while ``t <= duration``, each at SimPy time ``now + (t - now)`` with normal
 priority, exactly the times and the event order of a process that waits
 ``t - now`` for each arrival. The gaps are drawn in batches from the same
 generator (numpy draws ``exponential(scale, size)`` as ``size`` successive
-scalar draws), so they are the very same floats.
+scalar draws), so they are the very same floats, and so are the times
+(``itertools.accumulate`` adds them one by one, as ``t += gap`` does).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from heapq import heappush
+from itertools import accumulate
 
 import numpy as np
 import simpy
@@ -38,33 +40,42 @@ class PoissonSource:
         self.period = period
         self.duration = duration
         self.arrive = arrive
-        self._gaps: list[float] = []
-        self._i = 0
+        self._times: Iterator[float] = iter(())  # the arrival times of the batch drawn
         self._j = 0
-        self._t = 0.0
+        self._t = 0.0  # the time of the next arrival (0 before the first draw)
+        self._queue = env._queue
+        self._eid = env._eid
         #: the one arrival event, reused (one is pending at a time)
         self._wake = Wake(env, self._fire)
         self._callbacks = self._wake.callbacks
         schedule_at(env, Wake(env, self._next), URGENT, env.now)
 
+    def _draw(self) -> float:
+        """The first arrival time of a fresh batch of gaps (``t += gap`` from the last one)."""
+        self._times = times = accumulate(self.rng.exponential(self.period, BATCH).tolist(),
+                                         initial=self._t)
+        next(times)  # the last time itself
+        return next(times)
+
     def _next(self, _ev: Event | None = None) -> None:
-        """Schedule the next arrival (or none past the duration)."""
-        i = self._i
-        if i == len(self._gaps):
-            self._gaps = self.rng.exponential(self.period, BATCH).tolist()
-            i = 0
-        self._i = i + 1
-        self._t = t = self._t + self._gaps[i]
-        if t > self.duration:
-            return
-        env = self.env
-        now = env._now
-        ev = self._wake
-        ev.callbacks = self._callbacks
-        heappush(env._queue, (now + (t - now), NORMAL, next(env._eid), ev))  # as a timeout does
+        """Schedule the first arrival (or none past the duration)."""
+        self._t = t = self._draw()
+        if t <= self.duration:
+            now = self.env._now
+            heappush(self._queue, (now + (t - now), NORMAL, next(self._eid), self._wake))
 
     def _fire(self, _ev: Event) -> None:
+        """The arrival now, and the next one scheduled (or none past the duration)."""
         j = self._j
         self._j = j + 1
         self.arrive(j, self._t)
-        self._next()
+        t = next(self._times, None)
+        if t is None:
+            t = self._draw()
+        self._t = t
+        if t > self.duration:
+            return
+        now = self.env._now
+        ev = self._wake
+        ev.callbacks = self._callbacks
+        heappush(self._queue, (now + (t - now), NORMAL, next(self._eid), ev))  # as a timeout

@@ -50,7 +50,8 @@ class FixedFrameLink(FrameLink):
         self._callbacks = self._wake.callbacks
         self._queue = env._queue
         self._eid = env._eid
-        self._hdrop = INF  # the head's drop time (inf: none)
+        self._tnext = INF  # the time of the head's next event: its departure or its drop
+        self._hdrops = False  # whether that event is its drop
         self._hkd = 0  # the frame starting at the head's drop time
 
     def set_bandwidth(self, bandwidth: float) -> None:
@@ -73,15 +74,18 @@ class FixedFrameLink(FrameLink):
         self.arrived_bits += packet.bits
         self._q.append(packet)
         if self._head is None:
-            self._plan(packet)
-            t = self._tdep if self._tdep <= self._hdrop else self._hdrop
-            if t < self._timer_at:
-                self._schedule(t)
+            t = self._plan(packet)
+            if t < self._timer_at:  # queue the wake-up at t (``Link._wake_at``)
+                ev = self._wake
+                ev.callbacks = self._callbacks
+                self._timer_at = t
+                heappush(self._queue, (t, self._priority, next(self._eid), ev))
         return packet
 
-    def _plan(self, p: Packet) -> None:
+    def _plan(self, p: Packet) -> float:
         """Make ``p`` the head: the frame that completes it, its departure and, if that is
-        after its deadline, its drop time (FrameLink's ``_plan_head`` and ``_drop_time``).
+        after its deadline, its drop time (FrameLink's ``_plan_head`` and ``_drop_time``);
+        returns the time of its next event [s] (inf: none).
 
         Frame k starts at k T_f. ``p``'s first frame (the first start at or after its
         enqueueing, ``_ka``) is never computed in full where a comparison settles it.
@@ -109,11 +113,12 @@ class FixedFrameLink(FrameLink):
             kf, hleft = self._find(ks, bits, self.bandwidth)
         self._kf = kf
         self._hleft = hleft
-        self._tdep = tdep = INF if kf == NEVER else (kf + 1) * tf
+        tdep = INF if kf == NEVER else (kf + 1) * tf
         dl = p.deadline
         if tdep <= dl:  # departs by its deadline, so before any drop
-            self._hdrop = INF
-            return
+            self._hdrops = False
+            self._tnext = tdep
+            return tdep
         k = int(dl / tf)  # the frame holding the deadline ...
         while (k + 1) * tf <= dl:
             k += 1
@@ -122,14 +127,14 @@ class FixedFrameLink(FrameLink):
         if k * tf < t0:  # ... or p's first frame, the next one, if that starts before p
             k += 1
         self._hkd = k
-        self._hdrop = p._td = k * tf
-
-    def _schedule(self, t: float) -> None:
-        """Queue the wake-up at exactly ``t`` [s] (none is pending; ``Link._wake_at``)."""
-        ev = self._wake
-        ev.callbacks = self._callbacks
-        self._timer_at = t
-        heappush(self._queue, (t, self._priority, next(self._eid), ev))
+        p._td = tx = k * tf
+        if tdep <= tx:
+            self._hdrops = False
+            self._tnext = tdep
+            return tdep
+        self._hdrops = True
+        self._tnext = tx
+        return tx
 
     def _on_wake(self, _ev: Any) -> None:
         """The link's events now: departures of the heads due (in FIFO order), then drops."""
@@ -140,34 +145,33 @@ class FixedFrameLink(FrameLink):
             p = self._head
             if p is None:
                 return
-            td, tx = self._tdep, self._hdrop
-            if td <= tx:
-                if td > now:
-                    break
-                self._kc = self._kf
-                self._left = self._hleft
-                t, dropped = td, False
-                self.delivered += 1
-                self.delivered_bits += p.bits
-            else:
-                if tx > now:
-                    break
+            t = self._tnext
+            if t > now:
+                break
+            if self._hdrops:
                 self._kc = self._hkd - 1  # frames before the drop went to p
                 self._left = 0.0
-                t, dropped = tx, True
+                dropped = True
                 self.dropped += 1
                 self.dropped_bits += p.bits
+            else:
+                self._kc = self._kf
+                self._left = self._hleft
+                dropped = False
+                self.delivered += 1
+                self.delivered_bits += p.bits
             q.popleft()
             if q:
                 self._plan(q[0])
             else:
                 self._head = None
-                self._tdep = INF
             p.t_depart = t
             p.dropped = dropped
             p._gone = True
             if cb is not None:
                 cb(p, t, dropped)
-        t = td if td < tx else tx
-        if t < self._timer_at:
-            self._schedule(t)
+        if t < self._timer_at:  # queue the wake-up at t (``Link._wake_at``)
+            ev = self._wake
+            ev.callbacks = self._callbacks
+            self._timer_at = t
+            heappush(self._queue, (t, self._priority, next(self._eid), ev))
