@@ -16,9 +16,11 @@ such *change steps* the pick is the same, so evaluating the rule at the change
 steps alone gives the very same closings and ``t_applied`` as evaluating it at
 every step.
 
-:class:`LazyActuator` keeps the change steps in step order (two queues: the rounds'
-first usable steps and their closing steps) and evaluates them each before the
-first round lost later than its instant (the loop calls
+:class:`LazyActuator` keeps the closing steps in step order (one queue) and,
+of the first usable steps, only the last round's: it is that round's pick
+unless the next round starts at the same step, which the next delivery, or
+the clock passing that step, settles. It evaluates the closings before the
+first round lost later than their instant (the loop calls
 :meth:`LazyActuator.catch_up` before it closes a lost round, and at the end), so
 closings interleave with the rounds lost at link events exactly as under the
 per-step clock. The step instants are the clock's own floats
@@ -99,8 +101,8 @@ class LazyActuator:
     at a step is the last one whose usable interval has started, if it has not
     ended (an earlier one ends no later); a round is picked, and its
     ``t_applied`` set, at its first usable step unless a later round starts at
-    that very step. The change steps reduce to two queues in step order, the
-    starts and the closings (:meth:`delivered` refuses a round out of that order).
+    that very step. The change steps reduce to the closings, a queue in step order,
+    and the last start (:meth:`delivered` refuses a round out of that order).
     """
 
     def __init__(self, close: Callable[[Round], object], *, steps: int, dt: float,
