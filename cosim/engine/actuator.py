@@ -33,6 +33,7 @@ import math
 from bisect import bisect_left, bisect_right
 from collections import deque
 from collections.abc import Callable
+from math import ceil
 
 import numpy as np
 import simpy
@@ -133,12 +134,9 @@ class LazyActuator:
         change steps before ``t`` may be evaluated before or after this call.
         """
         at, last = self._at_end, self.steps
-        c = math.ceil((t - self.lag) / self.dt)
-        m1 = c if t > 0.0 else 0  # the first step m with a_m >= t (last + 1: none)
-        if m1 < 0:
-            m1 = 0
-        elif m1 > last:
-            m1 = last + 1
+        c = ceil((t - self.lag) / self.dt)
+        # the first step m with a_m >= t (last + 1: none), from c on
+        m1 = (c if c <= last else last + 1) if t > 0.0 and c > 0 else 0
         while m1 > 0 and at[m1 - 1] >= t:
             m1 -= 1
         while at[m1] < t:

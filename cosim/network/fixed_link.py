@@ -66,8 +66,8 @@ class FixedFrameLink(FrameLink):
     def put(self, packet: Packet) -> Packet:
         """Enqueue ``packet`` now (its arrival): sets seq, t_enqueue and deadline; returns it."""
         now = self.env._now
-        packet.seq = self._seq
-        self._seq += 1
+        packet.seq = seq = self._seq
+        self._seq = seq + 1
         packet.t_enqueue = now
         packet.deadline = now + self._rel_deadline
         self.arrived += 1
