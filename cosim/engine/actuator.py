@@ -16,9 +16,11 @@ such *change steps* the pick is the same, so evaluating the rule at the change
 steps alone gives the very same closings and ``t_applied`` as evaluating it at
 every step.
 
-:class:`LazyActuator` keeps the change steps in step order (two queues: the rounds'
-first usable steps and their closing steps) and evaluates them each before the
-first round lost later than its instant (the loop calls
+:class:`LazyActuator` keeps the closing steps in step order (one queue) and,
+of the first usable steps, only the last round's: it is that round's pick
+unless the next round starts at the same step, which the next delivery, or
+the clock passing that step, settles. It evaluates the closings before the
+first round lost later than their instant (the loop calls
 :meth:`LazyActuator.catch_up` before it closes a lost round, and at the end), so
 closings interleave with the rounds lost at link events exactly as under the
 per-step clock. The step instants are the clock's own floats
@@ -28,8 +30,10 @@ per-step clock. The step instants are the clock's own floats
 from __future__ import annotations
 
 import math
+from bisect import bisect_left, bisect_right
 from collections import deque
 from collections.abc import Callable
+from math import ceil
 
 import numpy as np
 import simpy
@@ -98,8 +102,8 @@ class LazyActuator:
     at a step is the last one whose usable interval has started, if it has not
     ended (an earlier one ends no later); a round is picked, and its
     ``t_applied`` set, at its first usable step unless a later round starts at
-    that very step. The change steps reduce to two queues in step order, the
-    starts and the closings (:meth:`delivered` refuses a round out of that order).
+    that very step. The change steps reduce to the closings, a queue in step order,
+    and the last start (:meth:`delivered` refuses a round out of that order).
     """
 
     def __init__(self, close: Callable[[Round], object], *, steps: int, dt: float,
@@ -113,9 +117,14 @@ class LazyActuator:
         self.fresh = fresh
         self.plant_at, at = step_instants(steps, dt, lag)
         self.at = at.tolist()  # a_m [s], Python floats for cheap comparisons
-        self._starts: deque[tuple[int, Round]] = deque()  # (first usable step, round)
+        self._at_end = self.at + [math.inf]  # the same, and a_{steps+1} = inf (a sentinel)
         self._closes: deque[tuple[int, Round]] = deque()  # (closing step, round)
-        self._last = (0, 0)  # the last round's (first usable step, closing step)
+        self._lo = 0  # the last round's first usable step ...
+        self._close = 0  # ... and its closing step
+        #: the last round with a usable step, and its first one: picked there unless a later
+        #: round starts at the same step (its t_applied is set once that is known)
+        self._start: Round | None = None
+        self._start_m = 0
         self._tail: list[Round] = []  # delivered rounds closing at the end of the run
 
     def delivered(self, rnd: Round, t: float) -> None:
@@ -124,57 +133,65 @@ class LazyActuator:
         Its changes come at steps whose instants are at or after ``t``, so the
         change steps before ``t`` may be evaluated before or after this call.
         """
-        at, last = self.at, self.steps
-        c = math.ceil((t - self.lag) / self.dt)
-        m1 = min(max(c if t > 0.0 else 0, 0), last + 1)  # the first step m with a_m >= t
+        at, last = self._at_end, self.steps
+        c = ceil((t - self.lag) / self.dt)
+        # the first step m with a_m >= t (last + 1: none), from c on
+        m1 = (c if c <= last else last + 1) if t > 0.0 and c > 0 else 0
         while m1 > 0 and at[m1 - 1] >= t:
             m1 -= 1
-        while m1 <= last and at[m1] < t:
+        while at[m1] < t:
             m1 += 1
         if m1 > last:
             self._tail.append(rnd)  # the actuator never sees it: it closes at the end of the run
             return
-        expiry = rnd.m + self.horizon
-        lo, hi = (m1 if m1 > rnd.m else rnd.m), expiry
+        m = rnd.m
+        expiry = m + self.horizon
+        lo = m1 if m1 > m else m
+        hi = expiry
         if self.fresh:  # m0 = c
-            lo, hi = max(lo, c), min(hi, c + self.ratio)
+            if c > lo:
+                lo = c
+            if c + self.ratio < hi:
+                hi = c + self.ratio
         close = m1 if m1 > expiry else expiry  # it is usable before it closes, not after
-        if lo < self._last[0] or close < self._last[1]:
+        if lo < self._lo or close < self._close:
             raise ValueError("rounds must be delivered in order (their change steps "
                              "non-decreasing)")
-        self._last = (lo, close)
+        self._lo = lo
+        self._close = close
         if close <= last:
-            self._closes.append((close, rnd))
-            if len(self._closes) > CLOSE_BATCH:  # close what is due, to free it
+            closes = self._closes
+            closes.append((close, rnd))
+            if len(closes) > CLOSE_BATCH:  # close what is due, to free it
                 self.catch_up(t)
         else:
             self._tail.append(rnd)
         if lo < hi and lo <= last:
-            self._starts.append((lo, rnd))
+            prev = self._start
+            if prev is not None and self._start_m < lo:  # prev is picked at its first step
+                prev.t_applied = at[self._start_m]
+            self._start = rnd
+            self._start_m = lo
 
     def catch_up(self, t: float, inclusive: bool = False) -> None:
         """Evaluate the change steps whose instant is before ``t`` [s] (or at it: ``inclusive``):
-        the closings of each step in delivery order, then its pick."""
-        at, starts, closes, close = self.at, self._starts, self._closes, self.close
-        while closes or starts:
-            mc = closes[0][0] if closes else None
-            ms = starts[0][0] if starts else None
-            if ms is None or (mc is not None and mc <= ms):
-                a = at[mc]
-                if a > t or (a == t and not inclusive):
-                    return
-                while closes and closes[0][0] == mc:
-                    close(closes.popleft()[1])
-            else:
-                a = at[ms]
-                if a > t or (a == t and not inclusive):
-                    return
-                rnd = starts.popleft()[1]
-                while starts and starts[0][0] == ms:  # a later round starts at the same step
-                    rnd = starts.popleft()[1]
-                rnd.t_applied = a
+        the closings of each step in delivery order, and the picks.
+
+        A round is picked (if at all) at its first usable step, which comes before its
+        closing step, and nothing else reads its ``t_applied``: so the picks due are made
+        first, then the closings due, in step order.
+        """
+        at = self.at
+        due = bisect_right(at, t) if inclusive else bisect_left(at, t)  # the steps m < due
+        start = self._start
+        if start is not None and self._start_m < due:  # no later round starts there now
+            start.t_applied = at[self._start_m]
+            self._start = None
+        closes, close = self._closes, self.close
+        while closes and closes[0][0] < due:
+            close(closes.popleft()[1])
 
     def finish(self) -> list[Round]:
         """Evaluate every change step left; the delivered rounds still open, in delivery order."""
-        self.catch_up(math.inf)
+        self.catch_up(math.inf, inclusive=True)
         return [r for r in self._tail if not r.done]
