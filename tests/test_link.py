@@ -627,3 +627,23 @@ def test_property_random_arrivals(gaps, sizes, deadline, on_grid, changes, chang
     if not changes:  # single grid: departures at frame ends, drops at frame starts
         tf = n / w0
         assert all(p.t_depart == round(p.t_depart / tf) * tf for p in rec.packets)
+
+
+def test_mean_bits_kept_per_parameters_not_per_link():
+    """E[S] is integrated once per parameter set: a second link with the same parameters gets
+    the very same float, a link with another SNR or fading law its own (not a stale one), and
+    each equals the quadrature done afresh (and, for AWGN, the closed form n r(snr) (1 - e))."""
+    def svc(snr, fading="rayleigh", m=1.0):
+        return FrameService(snr, 200, 1e-3, fading=fading, nakagami_m=m, rate_model="fbl",
+                            fading_seed=1, error_seed=2)
+
+    from cosim.theory.fbl import fbl_rate
+
+    a, b, c, d = svc(20.0), svc(20.0), svc(10.0), svc(20.0, "nakagami", 2.0)
+    ea, eb, ec, ed = a.mean_bits(), b.mean_bits(), c.mean_bits(), d.mean_bits()
+    assert ea == eb == a._integrate_mean_bits(1.0 - 1e-3)
+    assert ec == c._integrate_mean_bits(1.0 - 1e-3) and ec < ea
+    assert ed == d._integrate_mean_bits(1.0 - 1e-3) and ed != ea
+    awgn = svc(20.0, "awgn")
+    assert awgn.mean_bits() == pytest.approx(200 * float(fbl_rate(20.0, 200, 1e-3)) * (1 - 1e-3),
+                                             rel=1e-12)

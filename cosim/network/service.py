@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 from bisect import bisect_left
+from typing import Any
 
 import numpy as np
 from scipy import integrate
@@ -371,12 +372,28 @@ class FrameService:
         return ok * float(self._bits_of(grid, None, 64).mean())
 
     def mean_bits(self, bandwidth: float | None = None) -> float:
-        """Expected bits per frame E[S] (numerical integration over the gain law)."""
+        """Expected bits per frame E[S] (numerical integration over the gain law).
+
+        A pure function of the link's parameters, so the integral (about 16 ms) is
+        kept per process for the next link with the same ones (each replication of
+        a Monte Carlo worker, each run of a benchmark): the same float either way.
+        """
         if self.rate_model == "paper":
             return self.paper_frame_bits(bandwidth)
         ok = (1.0 - self.error_prob) if self.rate_model == "fbl" else 1.0
         if self.fading == "awgn":
             return ok * self._awgn_bits
+        key = (self.rate_model, self.fading, self.nakagami_m, self.snr, self._n,
+               self.error_prob)
+        val = _MEAN_BITS.get(key)
+        if val is None:
+            if len(_MEAN_BITS) >= 1024:
+                _MEAN_BITS.clear()
+            val = _MEAN_BITS[key] = self._integrate_mean_bits(ok)
+        return val
+
+    def _integrate_mean_bits(self, ok: float) -> float:
+        """:meth:`mean_bits` of a fading link, integrated (quad over the gain's pdf)."""
         if self.fading == "rayleigh":
             pdf = lambda g: math.exp(-g)  # noqa: E731
         else:
@@ -386,6 +403,10 @@ class FrameService:
         f = lambda g: self._n * float(self._rate(np.array([self.snr * g]))[0]) * pdf(g)  # noqa: E731
         val, _ = integrate.quad(f, 0.0, np.inf, limit=200)
         return ok * val
+
+
+_MEAN_BITS: dict[tuple[Any, ...], float] = {}
+"""E[S] of fading links already integrated in this process, by their parameters."""
 
 
 def _length(k0: int, k1: int) -> int:
