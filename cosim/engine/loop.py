@@ -243,8 +243,6 @@ class Loop:
     def lose(self, rnd: Round, reason: str) -> None:
         """Round ``rnd``'s command will never be delivered (no samples, dropped, stale)."""
         rnd.lost = True
-        if self._act is not None:
-            self._act.catch_up(self.env.now)
         self._close_round(rnd)
 
     def _release_open_loop(self, rnd: Round) -> None:
@@ -271,9 +269,6 @@ class Loop:
         self.departures["downlink"].append(t)
         self.departed_bits["downlink"].append(p.bits)
         rnd.t_delivered = t
-        if self._act is not None:
-            self._act.delivered(rnd, t)
-            return
         self.delivered_rounds.append(rnd)
 
     def _close_round(self, rnd: Round) -> None:

@@ -27,8 +27,8 @@ same place). One wake-up is pending at a time: the link reuses one event.
 
 from __future__ import annotations
 
-import math
 from heapq import heappush
+from math import ceil
 from typing import Any
 
 import simpy
@@ -104,8 +104,8 @@ class FixedFrameLink(FrameLink):
                 kf, hleft = self._find(kc + 1, bits - left, self.bandwidth)
         else:  # served from its first frame, kc + 1 or later
             ks = kc + 1
-            if ks * tf < t0:
-                ks = math.ceil(t0 / tf)
+            if ks * tf < t0:  # FrameLink._first_start_at_or_after(t0) at te = ke = 0, inlined
+                ks = ceil(t0 / tf)  # (a call per arrival at an idle link costs 3 % of a round)
                 while ks > 0 and (ks - 1) * tf >= t0:
                     ks -= 1
                 while ks * tf < t0:
@@ -119,15 +119,9 @@ class FixedFrameLink(FrameLink):
             self._hdrops = False
             self._tnext = tdep
             return tdep
-        k = int(dl / tf)  # the frame holding the deadline ...
-        while (k + 1) * tf <= dl:
-            k += 1
-        while k >= 0 and k * tf > dl:
-            k -= 1
-        if k * tf < t0:  # ... or p's first frame, the next one, if that starts before p
-            k += 1
-        self._hkd = k
-        p._td = tx = k * tf
+        p._ka = self._first_start_at_or_after(t0)  # FrameLink's drop rule, from here on
+        p._td = tx = self._drop_time(p)
+        self._hkd = self.frame_at(tx)
         if tdep <= tx:
             self._hdrops = False
             self._tnext = tdep
