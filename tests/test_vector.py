@@ -22,16 +22,12 @@ from cosim import scenario
 from cosim.engine import vector
 from cosim.engine.loop import Loop
 from cosim.network import lindley
-from cosim.network.lindley import (
-    FrameBits,
-    FrameQueue,
-    clamp_scan,
-    drop_frames,
-    first_frames,
-    last_boundary,
-)
+from cosim.network.frame_bits import FrameBits
+from cosim.network.frame_grid import drop_frames, first_frames, last_boundary
+from cosim.network.lindley import FrameQueue
 from cosim.network.link import FrameLink
 from cosim.network.packet import Packet
+from cosim.network.scan import clamp_scan
 from cosim.network.server import ServerLink
 from cosim.network.server_queue import ServerQueue
 from cosim.network.service import FrameService

@@ -1,14 +1,15 @@
 """Vectorised FIFO bit queue with deadlines served by frames: the frame-level Lindley recursion.
 
 Units: time in s, data in bit, bandwidth in Hz, frame indices are integers.
-This is the numpy counterpart of :class:`cosim.network.link.FrameLink` for a
-fixed bandwidth and a fixed relative deadline ``D`` (open-loop mode); it
-reproduces the same per-packet outcomes from the same frame bits
-(:class:`~cosim.network.service.FrameService` drawn by frame index) without a
+This is the numpy counterpart of :class:`cosim.network.link.FrameLink` (docs/model.md
+section 3.4) for a fixed bandwidth and a fixed relative deadline ``D`` (open-loop
+mode, section 3.9); it reproduces the same per-packet outcomes from the same frame
+bits (:class:`~cosim.network.service.FrameService` drawn by frame index) without a
 per-packet Python loop. The verification servers' counterpart is
-:class:`cosim.network.server_queue.ServerQueue`. The module is one concept,
-the frame-level recursion and the frame-grid arithmetic it rests on, hence
-its length.
+:class:`cosim.network.server_queue.ServerQueue`. The module is one concept, the
+frame-level recursion (:class:`FrameQueue`); it rests on the link's frame grid
+(:mod:`cosim.network.frame_grid`), the frame bits drawn where needed
+(:mod:`cosim.network.frame_bits`) and the clamp scan (:mod:`cosim.network.scan`).
 
 Frame link: the algorithm
 -------------------------
@@ -38,13 +39,8 @@ a Lindley recursion between two moving barriers. With the cumulative packet
 bits ``C_p`` (exact: packet sizes are integers in practice) and ``x_p = P_p -
 C_p`` it reads ``x_p = clamp(x_{p-1}, alpha_p, beta_p) = min(max(x_{p-1},
 alpha_p), beta_p)``, ``alpha_p = A_p - C_{p-1}``, ``beta_p = Delta_p - C_p``.
-Clamps compose into clamps, ``clamp(clamp(x, a1, b1), a2, b2) = clamp(x,
-max(a1, a2), min(max(b1, a2), b2))``, an associative operation on pairs, so
-all prefixes come from a parallel (Hillis-Steele) scan in ``log2(n)`` numpy
-passes. Only ``max`` and ``min`` are involved: the scan is exactly the
-sequential recursion. Without deadlines (``beta = inf``) it is one
-``numpy.maximum.accumulate`` (the classic ``W_k = max_j`` form), and when no
-barrier binds the same single pass is used (checked, not assumed).
+All prefixes come from one :func:`~cosim.network.scan.clamp_scan`, which is
+exactly the sequential recursion (only ``max`` and ``min``; see its docstring).
 Decisions are then re-derived from the scanned ``P`` with the link's own
 rules above. The clamp differs from those rules only when a packet ends
 within ``BIT_TOL`` (1e-6 bit) of a frame boundary or of its deadline
@@ -83,125 +79,21 @@ import math
 
 import numpy as np
 
+from cosim.network.frame_bits import FrameBits
+from cosim.network.frame_grid import drop_frames, first_frames, last_boundary
+from cosim.network.scan import clamp_scan
 from cosim.network.service import BIT_TOL, FrameService, check_deadline
 
 INF = math.inf
 
-__all__ = [
-    "FrameBits",
-    "FrameQueue",
-    "clamp_scan",
-    "drop_frames",
-    "first_frames",
-    "last_boundary",
-]
+__all__ = ["FrameQueue"]
 
 
-# -- the frame grid (the same float expressions as FrameLink with one epoch from t = 0) --------
-
-
-def first_frames(t: np.ndarray, tf: float) -> np.ndarray:
-    """Index of the first frame start ``k * tf`` at or after each time ``t`` [s] (int64)."""
-    t = np.asarray(t, dtype=float)
-    with np.errstate(invalid="ignore"):
-        k = np.ceil(t / tf)
-    k = np.where(t > 0.0, k, 0.0).astype(np.int64)
-    while True:
-        m = (k > 0) & ((k - 1) * tf >= t)
-        if not m.any():
-            break
-        k[m] -= 1
-    while True:
-        m = k * tf < t
-        if not m.any():
-            break
-        k[m] += 1
-    return k
-
-
-def drop_frames(deadline: np.ndarray, ka: np.ndarray, tf: float, beyond: int) -> np.ndarray:
-    """Drop frame of each packet: the frame containing its ``deadline`` [s], or ``ka`` if later.
-
-    Deadlines past the start of frame ``beyond`` (and infinite ones) give ``beyond``.
-    """
-    dl = np.asarray(deadline, dtype=float)
-    far = ~(dl < (beyond + 2.0) * tf)
-    k = np.trunc(np.where(far, 0.0, dl) / tf).astype(np.int64)
-    while True:
-        m = ~far & ((k + 1) * tf <= dl)
-        if not m.any():
-            break
-        k[m] += 1
-    while True:
-        m = ~far & (k >= 0) & (k * tf > dl)
-        if not m.any():
-            break
-        k[m] -= 1
-    k = np.maximum(k, ka)
-    return np.where(far, beyond, np.minimum(k, beyond))
-
-
-def last_boundary(t_end: float, tf: float) -> int:
-    """Largest ``k`` with ``k * tf <= t_end`` (frame boundaries at which events still count)."""
-    if not math.isfinite(t_end) or t_end < 0:
-        raise ValueError(f"the end of the run must be a finite time >= 0 s, got {t_end!r}")
-    k = int(t_end / tf)
-    while (k + 1) * tf <= t_end:
-        k += 1
-    while k > 0 and k * tf > t_end:
-        k -= 1
-    return k
-
-
-# -- frame bits at chosen frames -------------------------------------------------------------------
-
-
-_FEW_RANGES = 16
-"""FrameBits.ranges: up to this many ranges are drawn one by one, as contiguous frames."""
+# -- the finishing frames: a guessed search ------------------------------------------------------
 
 
 _SAMPLE = 256
 """_search: packets whose guesses are checked before trusting the others."""
-
-_PIECE = 8192
-"""FrameBits.ranges: frames drawn per call of a long range (bounds the temporaries' size)."""
-
-
-class FrameBits:
-    """Bits served by chosen frames of a :class:`FrameService` at one bandwidth [Hz].
-
-    A view of :meth:`FrameService.bits_at` (so bit for bit its :meth:`bits`):
-    only the frames asked for are drawn (counter-based, random access), so
-    idle frames cost nothing.
-    """
-
-    def __init__(self, frames: FrameService, bandwidth: float) -> None:
-        self.frames = frames
-        self.bandwidth = float(bandwidth)
-        self.serves = frames.serves(self.bandwidth)
-        self.typical = frames.nominal_bits(self.bandwidth)  # bits of a frame at g = 1
-        self.mean = frames.rough_mean_bits(self.bandwidth)  # about E[S], bits per frame
-
-    def at(self, fr: np.ndarray) -> np.ndarray:
-        """Bits of frames ``fr`` (int64 array; cheapest non-decreasing)."""
-        return self.frames.bits_at(fr, self.bandwidth)
-
-    def ranges(self, lo: np.ndarray, hi: np.ndarray, off: np.ndarray) -> np.ndarray:
-        """Bits of the frames of ranges ``[lo_i, hi_i)`` laid end to end (range i from ``off[i]``).
-
-        A few ranges are drawn one by one as contiguous frames (:meth:`FrameService.bits`,
-        no index array); many short ones in one random-access draw (:meth:`at`).
-        """
-        if lo.size > _FEW_RANGES:
-            fr = np.repeat(lo - off[:-1], hi - lo) + np.arange(int(off[-1]), dtype=np.int64)
-            return self.at(fr)
-        out = np.empty(int(off[-1]))
-        bits, w = self.frames.bits, self.bandwidth
-        for a, b, o in zip(lo.tolist(), hi.tolist(), off.tolist(), strict=False):
-            for k in range(a, b, _PIECE):  # pieces: the temporaries stay small (in cache)
-                e = min(k + _PIECE, b)
-                out[o + k - a:o + e - a] = bits(k, e, w)
-        return out
 
 
 def _search(c: np.ndarray, x: np.ndarray, guess: np.ndarray) -> np.ndarray:
@@ -222,37 +114,6 @@ def _search(c: np.ndarray, x: np.ndarray, guess: np.ndarray) -> np.ndarray:
     if miss.any():
         idx[miss] = np.searchsorted(c, x[miss], "left")
     return idx
-
-
-# -- the clamp scan ------------------------------------------------------------------------------
-
-
-def clamp_scan(alpha: np.ndarray, beta: np.ndarray, x0: float = -INF, *,
-               overwrite: bool = False) -> np.ndarray:
-    """``x_p = min(max(x_{p-1}, alpha_p), beta_p)`` for all p, with ``x_{-1} = x0``.
-
-    Exact (only min and max): a single running maximum when no upper barrier
-    binds, otherwise a Hillis-Steele scan of clamp compositions. ``overwrite``:
-    ``alpha`` and ``beta`` (float64 arrays) may be used as the scan's scratch.
-    """
-    n = alpha.size
-    if n == 0:
-        return np.empty(0)
-    a = alpha if overwrite else alpha.astype(float, copy=True)
-    b = beta if overwrite else beta.astype(float, copy=True)
-    v = min(max(x0, a[0]), b[0])
-    a[0] = b[0] = v  # a constant map: every prefix composition is then constant
-    x = np.maximum.accumulate(a)
-    if bool(np.all(x <= b)):
-        return x  # no barrier binds (and constants never have to reset a running max)
-    s = 1
-    while s < n:
-        na = np.maximum(a[:-s], a[s:])
-        nb = np.minimum(np.maximum(b[:-s], a[s:]), b[s:])
-        a[s:] = na
-        b[s:] = nb
-        s *= 2
-    return b
 
 
 # -- the frame link --------------------------------------------------------------------------------
