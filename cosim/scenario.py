@@ -6,9 +6,11 @@ so a file lists only what it changes. ``load(path, overrides)`` returns a
 serialises to JSON (``to_json``) with infinity written as the string "inf".
 Any problem raises :class:`ScenarioError` whose message starts with the
 dotted key at fault. One concept, the scenario schema and its validation
-(docs/model.md section 4); the validation of one value is in
-:mod:`cosim.scenario_values`, the plant's dimensions, LTI matrices, input
-limits and DARE check in :mod:`cosim.scenario_plant`. :meth:`Scenario.canonical`
+(docs/model.md section 4); the key table (kinds, defaults, units) is in
+:mod:`cosim.scenario_keys`, the ``[[loops]]`` entries in :mod:`cosim.scenario_loops`,
+the validation of one value in :mod:`cosim.scenario_values`, the plant's
+dimensions, LTI matrices, input limits and DARE check in
+:mod:`cosim.scenario_plant`. :meth:`Scenario.canonical`
 (what is hashed and logged) leaves out the plant-model keys at their defaults,
 so an AGV scenario hashes and logs as before they existed.
 """
@@ -25,168 +27,19 @@ from typing import Any
 
 from cosim import scenario_domain as domain
 from cosim.errors import ScenarioError
-from cosim.fmt import literal as _fmt
-from cosim.names import FADINGS, RATE_MODELS, SCHEDULERS, SERVICES
+from cosim.scenario_keys import DEFAULTS as _DEFAULTS
+from cosim.scenario_keys import KEYS, SCHEMA, shown
+from cosim.scenario_keys import keys as keys
+from cosim.scenario_loops import LOOP_SECTIONS as LOOP_SECTIONS
+from cosim.scenario_loops import MAX_LOOPS as MAX_LOOPS
+from cosim.scenario_loops import check_loops as _check_loops
+from cosim.scenario_loops import loop_flat as _loop_flat
+from cosim.scenario_loops import loop_key as _loop_key
+from cosim.scenario_loops import loop_names, n_loops
+from cosim.scenario_loops import raw_loops as _raw_loops
+from cosim.scenario_loops import set_flat as _set_flat
 from cosim.scenario_plant import lti_checks, plant_dims
-from cosim.scenario_values import MATRIX_DOC, Key
-from cosim.scenario_values import ge0 as _ge0
-from cosim.scenario_values import ge1 as _ge1
-from cosim.scenario_values import gt0 as _gt0
-from cosim.scenario_values import prob_open as _prob_open
 from cosim.scenario_values import value as _value
-
-
-def _link_keys(snr: float, e: float, theta: float) -> dict[str, Key]:
-    return {
-        "snr": Key("float", snr, "linear", "mean SNR (linear; Table I)", check=_gt0),
-        "snr_db": Key("float", None, "dB", "mean SNR in dB (instead of snr, never both)",
-                      optional=True),
-        "decoding_error": Key("float", e, "1", "decoding error probability e per frame",
-                              check=_prob_open),
-        "theta": Key("float", theta, "1/bit", "QoS exponent theta of the design", check=_gt0),
-        "service": Key("choice", "fading", "", "frame service, or a verification model",
-                       choices=SERVICES),
-        "mu": Key("float", None, "packet/s", "exponential service rate (service = exponential)",
-                  check=_gt0, optional=True),
-        "rate": Key("float", None, "bit/s", "constant bit rate (service = deterministic)",
-                    check=_gt0, optional=True),
-        "bandwidth": Key("float", None, "Hz", "fixed bandwidth in open-loop mode "
-                         "(default: the network-stage allocation)", check=_gt0, optional=True),
-        "eps": Key("float", None, "1", "fixed loss target in open-loop mode (sets D_max)",
-                   check=_prob_open, optional=True),
-        "deadline": Key("float", None, "s", "relative packet deadline overriding D_max "
-                        "(inf: none)", check=_gt0, optional=True, allow_inf=True),
-    }
-
-
-_MATRIX_DOC = MATRIX_DOC
-_LTI = "(plant.model = 'lti'; a list of rows)"
-
-SCHEMA: dict[str, dict[str, Key]] = {
-    "run": {
-        "duration": Key("float", 20.0, "s", "simulated time", check=_gt0),
-        "seed": Key("int", 1, "", "root seed of every random stream", check=_ge0),
-        "mode": Key("choice", "closed-loop", "", "closed loop with P1, or fixed allocation",
-                    choices=("closed-loop", "open-loop")),
-    },
-    "plant": {
-        "x0": Key("vector", [100.0, 0.0, 0.0], "m, m/s, m/s^2 (lti: state units)",
-                  "initial state X_ini (n entries; required for lti)"),
-        "varsigma": Key("float", 0.125, "s", "engine constant (Table I)", check=_gt0),
-        "dt": Key("float", 0.05, "s", "plant step T_d (Table I)", check=_gt0),
-        "discretization": Key("choice", None, "", "Euler as eq. (20), or zero-order hold "
-                              "(default: euler for agv, zoh for lti)", choices=("euler", "zoh"),
-                              optional=True),
-        "model": Key("choice", "agv", "", "the paper's AGV, or any linear plant (lti)",
-                     choices=("agv", "lti")),
-        "A": Key("rmatrix", None, "1/s", "continuous state matrix, n x n " + _LTI, optional=True),
-        "B": Key("rmatrix", None, "state units/(input unit s)", "continuous input matrix, "
-                 "n x m " + _LTI, optional=True),
-        "Ad": Key("rmatrix", None, "1", "discrete state matrix per step T_d, n x n (instead "
-                  "of A, B; no discretisation) " + _LTI, optional=True),
-        "Bd": Key("rmatrix", None, "state units/input unit", "discrete input matrix, n x m "
-                  + _LTI, optional=True),
-    },
-    "sensing": {
-        "ks": Key("int", 10, "", "number of sensors k_s", check=_ge1),
-        "sigma": Key("float", 1.5, "state units", "sensing noise standard deviation (Table I)",
-                     check=_ge0),
-        "period": Key("float", 0.05, "s", "sensing period T_s (Table I)", check=_gt0),
-        "packet_bits": Key("float", 1000.0, "bit", "sensing packet beta (Table I)", check=_gt0),
-        "phase": Key("choice", "synchronous", "", "all sensors at t_j, or spread over T_s",
-                     choices=("synchronous", "staggered")),
-        "arrivals": Key("choice", "periodic", "", "periodic rounds, or Poisson (verification)",
-                        choices=("periodic", "poisson")),
-        "estimator": Key("choice", "ml", "", "fusion: mean of samples, or Kalman",
-                         choices=("ml", "kalman")),
-    },
-    "control": {
-        "horizon": Key("int", 10, "", "commands per packet N (Table I)", check=_ge1),
-        "command_bits": Key("float", 20.0, "bit", "one command gamma (Table I)", check=_gt0),
-        "P": Key("matrix", [1.0, 1.0, 0.1], "", "state weight, " + _MATRIX_DOC
-                 + " (lti: n x n or n entries; default identity)"),
-        "R": Key("matrix1", 0.01, "", "command weight (scalar or [[r]]; m inputs: m x m, "
-                 "its diagonal, or r meaning r I)"),
-        "S": Key("matrix_or_dare", "dare", "", "terminal weight: 'dare' (infinite-horizon "
-                 "LQR cost) or " + _MATRIX_DOC),
-        "lyapunov": Key("matrix_or_dare", "dare", "", "Lyapunov matrix P_L of Theorem 3: "
-                        "'dare' or " + _MATRIX_DOC),
-        "p1": Key("choice", "two-stage", "", "how P1 is solved", choices=("two-stage", "joint")),
-        "solver": Key("choice", "exact", "", "solver of the two-stage control stage: exact "
-                      "(numpy, no IPOPT) or ipopt (the reference; the joint P1 always uses "
-                      "IPOPT)", choices=("exact", "ipopt")),
-        "stability_constraint": Key("bool", True, "", "impose Theorem 3 as a penalised slack"),
-        "slack_penalty": Key("float", 1.0, "J", "weight of the stability slack", check=_ge0),
-        "x_floor": Key("float", 1.0, "state units", "floor of |X_hat| in the minimum-norm gain",
-                       check=_gt0),
-        "actuator": Key("choice", "fresh-only", "", "command selection at the device",
-                        choices=("fresh-only", "buffer")),
-        "compute_delay": Key("float", 0.0, "s", "simulated solve time: a constant, or "
-                             "'measured'", check=_ge0, allow_measured=True),
-        "u_min": Key("bound", -math.inf, "input units (AGV: m/s^2)", "lower limit of every "
-                     "command: a number or one per input (-inf: none)", allow_inf=True),
-        "u_max": Key("bound", math.inf, "input units (AGV: m/s^2)", "upper limit of every "
-                     "command: a number or one per input (inf: none)", allow_inf=True),
-    },
-    "network": {
-        "bandwidth_total": Key("float", 1.5e6, "Hz", "total bandwidth W_0", check=_gt0),
-        "cycle_deadline": Key("float", 0.15, "s", "cycle-time threshold D_0", check=_gt0),
-        "eps_max": Key("float", 0.1, "1", "cap on the loop loss eps_c", check=_prob_open),
-        "blocklength": Key("int", 200, "channel uses", "frame length n (Table I's L)",
-                           check=_ge1),
-        "fading": Key("choice", "rayleigh", "", "block fading of the power gain",
-                      choices=FADINGS),
-        "nakagami_m": Key("float", 1.0, "", "Nakagami shape m in [1/2, 1e4] (fading = "
-                          "nakagami)", check=lambda v: None if v >= 0.5 else "must be >= 0.5"),
-        "rate_model": Key("choice", "fbl", "", "service rate formula",
-                          choices=RATE_MODELS),
-        "departure_model": Key("choice", "chang", "", "downlink arrival model of Theorem 2",
-                               choices=("chang", "paper")),
-        "frame_aware": Key("bool", False, "", "add frame and batch limits to the network stage"),
-        "bound": Key("choice", "effective-capacity", "", "the delay and loss bound the network "
-                     "stage designs with: the paper's exp(-theta C d) (effective-capacity) or "
-                     "the stochastic network calculus bound (snc)",
-                     choices=("effective-capacity", "snc")),
-        "ideal": Key("bool", False, "", "lossless zero-delay network (control oracle)"),
-        "sharing": Key("choice", "fdma", "", "several loops: own links each (FDMA), or one "
-                       "uplink and one downlink for all (shared)", choices=("fdma", "shared")),
-        "scheduler": Key("choice", "fifo", "", "order of a shared link's queue: arrival "
-                         "(fifo), or earliest absolute deadline first, non-preemptive (edf; "
-                         "needs sharing = 'shared')", choices=SCHEDULERS),
-    },
-    "network.uplink": _link_keys(20.0, 1e-3, 1e-3),
-    "network.downlink": _link_keys(30.0, 2e-3, 2e-3),
-    "edge": {
-        "cores": Key("int", None, "cores", "edge-server cores shared by every loop's "
-                     "controller; ready rounds queue FIFO (not set: unlimited)", check=_ge1,
-                     optional=True),
-    },
-    "sweep": {
-        "parameter": Key("str", None, "", "dotted key swept (e.g. 'sensing.ks')", optional=True),
-        "values": Key("list", None, "", "values of the swept key", optional=True),
-        "label": Key("str", None, "", "label of the sweep in figures", optional=True),
-    },
-}
-
-
-def keys() -> Iterable[tuple[str, Key]]:
-    """All (dotted key, spec) pairs of the schema."""
-    for section, fields in SCHEMA.items():
-        for name, spec in fields.items():
-            yield f"{section}.{name}", spec
-
-
-KEYS: dict[str, Key] = dict(keys())
-_DEFAULTS = {k: spec.default for k, spec in KEYS.items()}
-
-
-_KEY_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_.[]")
-
-
-def shown(key: str) -> str:
-    """A key as an error line names it: as is if it is a plain dotted name, else quoted
-    (``repr``: control characters and spaces escaped, so the line stays one line)."""
-    return key if key and set(key) <= _KEY_CHARS else repr(key)
 
 
 def _flatten(raw: dict, prefix: str = "") -> dict[str, Any]:
@@ -377,7 +230,7 @@ def resolve(flat: dict[str, Any], source: str = "") -> Scenario:
             node = node.setdefault(part, {})
         node[name] = v
     if raw_loops is not None:
-        data["loops"] = _check_loops(raw_loops, flat)
+        data["loops"] = _check_loops(raw_loops, flat, resolve)
         data["loops_base"] = {k: v for k, v in flat.items() if v is not None}
     param = values["sweep.parameter"]
     if param is not None and param.startswith("loops."):
@@ -481,129 +334,6 @@ def _resolve_point(given: dict[str, Any], param: str, x: Any) -> None:
             point.pop(p + "snr_db", None)
     point[param] = x
     resolve(point)
-
-
-# --- [[loops]]: several loops, each the top-level plant/sensing/control plus its overrides ------
-
-#: sections a loop entry may override
-LOOP_SECTIONS = ("plant", "sensing", "control")
-#: most loops a scenario may expand to
-MAX_LOOPS = 1000
-_NAME_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_")
-
-
-def n_loops(data: dict[str, Any]) -> int:
-    """How many loops a resolved scenario's data (or its JSON form) runs."""
-    entries = data.get("loops") or []
-    return sum(1 if e.get("count") is None else int(e["count"]) for e in entries) or 1
-
-
-def loop_names(entry: dict[str, Any]) -> list[str]:
-    """The loops an entry stands for: its name, or ``name-0`` .. ``name-(count-1)``."""
-    if entry["count"] is None:
-        return [entry["name"]]
-    return [f"{entry['name']}-{i}" for i in range(entry["count"])]
-
-
-def _raw_loops(v: Any) -> list[dict[str, Any]]:
-    """``[[loops]]`` as given: a list of {name, count, overrides (flat, unchecked)}."""
-    if not isinstance(v, list) or not v or not all(isinstance(e, dict) for e in v):
-        raise ScenarioError("loops: expected an array of tables ([[loops]] entries)")
-    out = []
-    for i, e in enumerate(v):
-        name = e.get("name")
-        if not isinstance(name, str) or not name or not set(name) <= _NAME_CHARS:
-            raise ScenarioError(f"loops[{i}].name: required, letters, digits, - and _ only, "
-                                f"got {_fmt(name)}")
-        body = {k: x for k, x in e.items() if k not in ("name", "count")}
-        ov = {_loop_key(f"loops.{name}.{k}"): x for k, x in _dotted(body).items()}
-        out.append({"name": name, "count": e.get("count"), "overrides": ov})
-    return out
-
-
-def _dotted(node: dict, prefix: str = "") -> dict[str, Any]:
-    """A nested dict as dotted keys (no schema check)."""
-    out: dict[str, Any] = {}
-    for k, x in node.items():
-        if isinstance(x, dict):
-            out.update(_dotted(x, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = x
-    return out
-
-
-def _loop_key(key: str) -> str:
-    """The dotted key a ``loops.<name>.<key>`` override sets (``count`` or a per-loop key)."""
-    parts = key.split(".")
-    if len(parts) < 3:
-        raise ScenarioError(f"{shown(key)}: expected loops.<name>.<section>.<key> or "
-                            "loops.<name>.count")
-    inner = ".".join(parts[2:])
-    if inner == "count":
-        return inner
-    if inner not in KEYS:
-        raise ScenarioError(f"{shown(key)}: unknown key")
-    if inner.split(".")[0] not in LOOP_SECTIONS:
-        raise ScenarioError(f"{key}: a loop may override only the {', '.join(LOOP_SECTIONS)} "
-                            "sections")
-    return inner
-
-
-def _set_flat(flat: dict[str, Any], key: str, value: Any) -> None:
-    """Set dotted ``key`` in flat values: a top-level key, or ``loops.<name>.<key>``."""
-    if not key.startswith("loops."):
-        flat[key] = value
-        return
-    inner = _loop_key(key)
-    name = key.split(".")[1]
-    for e in flat.get("loops") or []:
-        if e["name"] == name:
-            if inner == "count":
-                e["count"] = value
-            else:
-                e["overrides"][inner] = value
-            return
-    raise ScenarioError(f"loops.{name}: no such loop (names: "
-                        f"{', '.join(e['name'] for e in flat.get('loops') or []) or 'none'})")
-
-
-def _loop_flat(top: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
-    """A loop's own values: the top-level values as given (no sweep) and its overrides."""
-    return {**{k: v for k, v in top.items() if not k.startswith("sweep.")}, **overrides}
-
-
-def _check_loops(entries: list[dict[str, Any]], top: dict[str, Any]) -> list[dict[str, Any]]:
-    """Validate the entries against the top-level values; their canonical form."""
-    out, names, scs = [], set(), []
-    for e in entries:
-        name, count = e["name"], e["count"]
-        if count is not None and (isinstance(count, bool) or not isinstance(count, int)
-                                  or not 1 <= count <= MAX_LOOPS):
-            raise ScenarioError(f"loops.{name}.count: must be an integer in 1..{MAX_LOOPS}, "
-                                f"got {_fmt(count)}")
-        try:  # the loop's whole scenario: its values checked with its own plant's shapes
-            resolved = resolve(_loop_flat(top, e["overrides"]))
-        except ScenarioError as exc:
-            key = str(exc).split(":", 1)[0]
-            sep = "." if key in e["overrides"] else ": "
-            raise ScenarioError(f"loops.{name}{sep}{exc}") from None
-        scs.append(resolved)
-        ov = {key: resolved.get(key) for key in e["overrides"]}
-        entry = {"name": name, "count": count, "overrides": ov}
-        for n in loop_names(entry):
-            if n in names:
-                raise ScenarioError(f"loops.{name}: loop name {n!r} is not unique")
-            names.add(n)
-        out.append(entry)
-    if len(names) > MAX_LOOPS:
-        raise ScenarioError(f"loops: {len(names)} loops, at most {MAX_LOOPS}")
-    if len(names) > 1:
-        domain.shared_snc_check(scs, len(names))
-        for e in out:
-            if _loop_flat(top, e["overrides"]).get("control.p1") == "joint":
-                raise ScenarioError(f"loops.{e['name']}.control.p1: 'joint' changes its own "
-                                    "bandwidth, which several loops share: use 'two-stage'")
-    return out
 
 
 Overrides = Iterable[str] | Mapping[str, Any]
