@@ -17,13 +17,25 @@ per-step clock.
 
 from __future__ import annotations
 
-from math import floor
+from math import ceil, floor
 from typing import Any
+
+import numpy as np
 
 from cosim import events
 from cosim.engine.actuator import event_at
+from cosim.network.fixed_link import FixedFrameLink
+from cosim.network.frame_plan import FramePlan
 from cosim.network.packet import Packet
 from cosim.round import Round
+
+PLAN_MIN_GAP = 32.0
+"""Frames: the lean path plans its links' frames (:meth:`LeanPath.plan`) when the mean
+Poisson gap is at least this many frames of either link (inf: never; docs/model.md
+section 3.9)."""
+
+PLAN_LOOKAHEAD = 0
+"""Frames: :attr:`FrameService.lookahead` of a planned link (its searches past the plan)."""
 
 
 class LeanPath:
@@ -56,6 +68,44 @@ class LeanPath:
         self._c_round = loop.cycle_rounds.append
         self._c_applied = loop.cycle_applied.append
         self._forget = loop.rounds.pop
+        #: :meth:`plan` where the lean path plans its links' frames, else None
+        self.on_batch = self.plan if self._set_up_plans() else None
+
+    def _set_up_plans(self) -> bool:
+        """Whether to plan frames: one Poisson sensor on two non-"paper" frame links, whose
+        packets are at least :data:`PLAN_MIN_GAP` frames apart on average; if so, set up."""
+        up, dn, spec = self.uplink, self.downlink, self.loop.spec
+        if not (spec.arrivals == "poisson" and self.ks == 1 and isinstance(up, FixedFrameLink)
+                and isinstance(dn, FixedFrameLink) and not up.frames.bandwidth_dependent
+                and not dn.frames.bandwidth_dependent):
+            return False
+        tf_u, tf_d = up.frame_duration, dn.frame_duration
+        if not self.loop.period >= PLAN_MIN_GAP * max(tf_u, tf_d):
+            return False
+        self._up_plan = FramePlan(up.frames, PLAN_LOOKAHEAD)
+        self._dn_plan = FramePlan(dn.frames, PLAN_LOOKAHEAD)
+        up.search_in(self._up_plan)
+        dn.search_in(self._dn_plan)
+        self._tf_u, self._tf_ud = tf_u, tf_u / tf_d
+        self._w_u = ceil(1.25 * self.beta / up.frames.mean_bits()) + 2
+        self._w_d = ceil(1.25 * self.command_bits / dn.frames.mean_bits()) + 1
+        return True
+
+    def plan(self, times: list[float]) -> None:
+        """Plan the frames that the packets of Poisson arrivals at ``times`` [s] most likely
+        use, one draw per link (docs/model.md section 3.9): on the uplink the frames from
+        each arrival's first frame on, on the downlink those from the frame after each
+        one's predicted uplink departure frame on (as if the uplink were idle there, in
+        arrival order). Hints only: a search outside the plan draws its own frames."""
+        if not times:
+            return
+        s = np.ceil(np.array(times) / self._tf_u).astype(np.int64)
+        up = self._up_plan
+        up.draw(s, s + self._w_u)
+        f = up.idle_finish(s, self.beta)
+        np.maximum.accumulate(np.where(f < 0, s + self._w_u, f), out=f)  # FIFO: in order
+        d = np.ceil((f + 1) * self._tf_ud).astype(np.int64)
+        self._dn_plan.draw(d, d + self._w_d)
 
     def poisson(self, j: int, t: float) -> None:
         """The j-th Poisson arrival, at ``t`` [s]: round j and its one uplink packet."""

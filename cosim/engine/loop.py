@@ -381,8 +381,10 @@ class Loop:
         """Start the loop's processes in its environment; the plant clock's process."""
         env = self.env
         if self.spec.arrivals == "poisson":
+            lean = self._lean
             PoissonSource(env, self.spec.rng("arrivals"), self.period, self.duration,
-                          self._poisson if self._lean is None else self._lean.poisson)
+                          self._poisson if lean is None else lean.poisson,
+                          None if lean is None else lean.on_batch)
         elif self.spec.phase == "staggered":
             for i in range(self.ks):
                 env.process(self._staggered(i))

@@ -12,6 +12,7 @@ scalar draws), so they are the very same floats, and so are the times
 
 from __future__ import annotations
 
+from bisect import bisect_right
 from collections.abc import Callable, Iterator
 from heapq import heappush
 from itertools import accumulate
@@ -30,16 +31,20 @@ class PoissonSource:
     """Calls ``arrive(j, t)`` at the j-th Poisson arrival time ``t`` [s], j = 0, 1, ...
 
     ``period`` is the mean gap [s]; arrivals stop after ``duration`` [s]. Started like a
-    process: its first draw happens at t = 0 in an urgent event.
+    process: its first draw happens at t = 0 in an urgent event. ``on_batch`` (None: none)
+    is called with the arrival times [s] of each batch drawn (those up to ``duration``),
+    before the first of them happens.
     """
 
     def __init__(self, env: simpy.Environment, rng: np.random.Generator, period: float,
-                 duration: float, arrive: Callable[[int, float], None]) -> None:
+                 duration: float, arrive: Callable[[int, float], None],
+                 on_batch: Callable[[list[float]], None] | None = None) -> None:
         self.env = env
         self.rng = rng
         self.period = period
         self.duration = duration
         self.arrive = arrive
+        self.on_batch = on_batch
         self._times: Iterator[float] = iter(())  # the arrival times of the batch drawn
         self._j = 0
         self._t = 0.0  # the time of the next arrival (0 before the first draw)
@@ -52,8 +57,12 @@ class PoissonSource:
 
     def _draw(self) -> float:
         """The first arrival time of a fresh batch of gaps (``t += gap`` from the last one)."""
-        self._times = times = accumulate(self.rng.exponential(self.period, BATCH).tolist(),
-                                         initial=self._t)
+        times = accumulate(self.rng.exponential(self.period, BATCH).tolist(), initial=self._t)
+        if self.on_batch is not None:
+            ts = list(times)
+            self.on_batch(ts[1:bisect_right(ts, self.duration)])
+            times = iter(ts)
+        self._times = times
         next(times)  # the last time itself
         return next(times)
 

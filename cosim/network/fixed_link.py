@@ -33,6 +33,7 @@ from typing import Any
 
 import simpy
 
+from cosim.network.frame_plan import FramePlan
 from cosim.network.link import FrameLink
 from cosim.network.packet import INF, Packet, Wake
 from cosim.network.service import BIT_TOL, NEVER
@@ -62,6 +63,13 @@ class FixedFrameLink(FrameLink):
         """Refused unless unchanged: the relative deadline of this link is fixed (ValueError)."""
         if float(deadline) != self._rel_deadline:
             raise ValueError("a FixedFrameLink's deadline is fixed")
+
+    def search_in(self, plan: FramePlan) -> None:
+        """Find the heads' finishing frames with ``plan`` (the frames' own answers, drawn
+        ahead: docs/model.md section 3.9); ``plan`` must be of this link's frames."""
+        if plan.service is not self.frames:
+            raise ValueError("a plan of another link's frames")
+        self._find = plan.finish
 
     def put(self, packet: Packet) -> Packet:
         """Enqueue ``packet`` now (its arrival): sets seq, t_enqueue and deadline; returns it."""

@@ -1,0 +1,135 @@
+"""Frames drawn ahead at chosen indices, and the search for a packet's finishing frame in them.
+
+Units: data in bit; frames are indices ``k`` of one link's frame grid.
+
+A :class:`FramePlan` holds the bits of chosen frames of one
+:class:`~cosim.network.service.FrameService`, drawn in one call
+(:meth:`~cosim.network.service.FrameService.bits_at`) ahead of the packets that
+will most likely need them (docs/model.md section 3.9): sorted runs of
+consecutive frames, the cumulative bits of all of them in that order, and per
+frame the end of its run. :meth:`FramePlan.finish` answers what
+:meth:`~cosim.network.service.FrameService.finish_frame` answers, from the
+planned bits while the packet's frames are planned and from the service's own
+search past them. Frame bits are a function of the frame index, so a plan
+changes what is drawn when, never a result.
+"""
+
+from __future__ import annotations
+
+from bisect import bisect_left
+
+import numpy as np
+
+from cosim.network.service import BIT_TOL, FrameService
+
+__all__ = ["FramePlan"]
+
+_EMPTY = np.empty(0, dtype=np.int64)
+
+_NEAR = 16
+"""Planned frames: a search looks this far past the cursor before bisecting the rest."""
+
+
+class FramePlan:
+    """Planned frames of ``service`` and the search in them (see the module docstring).
+
+    ``lookahead`` (frames) becomes the service's own :attr:`FrameService.lookahead`
+    (the window past planned frames: small, since a plan serves most searches).
+    The service must not depend on the bandwidth (not ``"paper"``).
+    """
+
+    def __init__(self, service: FrameService, lookahead: int) -> None:
+        if service.bandwidth_dependent:
+            raise ValueError("a FramePlan needs frame bits independent of the bandwidth")
+        self.service = service
+        service.lookahead = lookahead
+        self._search = service.finish_frame
+        self._starts = self._ends = _EMPTY  # the planned runs [start, end) of frames, sorted
+        self._fa = _EMPTY  # planned frames, sorted, unique
+        self._ca = np.empty(0)  # their inclusive cumulative bits
+        self._ea = _EMPTY  # per planned frame, the position one past the end of its run
+        # the same as memoryviews (indexing gives Python numbers) for the search
+        self._fr: memoryview = memoryview(self._fa)
+        self._cum: memoryview = memoryview(self._ca)
+        self._end: memoryview = memoryview(self._ea)
+        self._p = 0  # cursor: position of the first planned frame >= the last search's start
+        #: frames drawn by :meth:`draw`, searches not served from the plan alone (cost figures)
+        self.drawn = self.misses = 0
+
+    def draw(self, starts: np.ndarray, ends: np.ndarray) -> None:
+        """Plan frames ``[starts[i], ends[i])`` for each i (int64 arrays; runs may overlap),
+        keeping the planned runs that reach the last search's start frame or beyond.
+
+        Overlapping and adjacent runs merge; every frame of the new plan is drawn,
+        in one :meth:`FrameService.bits_at` call.
+        """
+        p = self._p
+        if p < self._fa.size:  # runs not yet left behind by the searches
+            keep = self._ends > self._fa[p]
+            starts = np.concatenate((self._starts[keep], starts))
+            ends = np.concatenate((self._ends[keep], ends))
+        if starts.size == 0:
+            self._set(_EMPTY, _EMPTY, _EMPTY, _EMPTY, np.empty(0))
+            return
+        order = np.argsort(starts, kind="stable")
+        s, e = starts[order], np.maximum.accumulate(ends[order])
+        first = np.empty(s.size, dtype=bool)  # a run starting past every earlier run's end
+        first[0] = True
+        np.greater(s[1:], e[:-1], out=first[1:])
+        gi = np.flatnonzero(first)
+        gs = s[gi]
+        ge = e[np.append(gi[1:] - 1, s.size - 1)]
+        length = np.maximum(ge - gs, 0)
+        pos_end = np.cumsum(length)
+        frames = np.arange(int(pos_end[-1]), dtype=np.int64)
+        frames += np.repeat(gs - (pos_end - length), length)
+        self.drawn += frames.size
+        self._set(gs, ge, frames, np.repeat(pos_end, length),
+                  np.cumsum(self.service.bits_at(frames)))
+
+    def _set(self, gs: np.ndarray, ge: np.ndarray, frames: np.ndarray, end: np.ndarray,
+             cum: np.ndarray) -> None:
+        self._starts, self._ends = gs, ge
+        self._fa, self._ea, self._ca = frames, end, cum
+        self._fr, self._end, self._cum = memoryview(frames), memoryview(end), memoryview(cum)
+        self._p = 0
+
+    def finish(self, k_start: int, need: float,
+               bandwidth: float | None = None) -> tuple[int, float]:
+        """:meth:`FrameService.finish_frame`'s ``(k, left)`` for ``need`` bits from frame
+        ``k_start`` on: from the planned bits of ``k_start``'s run, and past its end (or if
+        ``k_start`` is not planned) from the service's search. ``bandwidth`` is passed on."""
+        fr = self._fr
+        n = len(fr)
+        p = self._p
+        if p < n and fr[p] < k_start:  # the heads move on by a few planned frames
+            near = p + _NEAR if p + _NEAR < n else n
+            p = bisect_left(fr, k_start, p, near)
+            if p == near < n:
+                p = bisect_left(fr, k_start, near, n)
+            self._p = p
+        if p == n or fr[p] != k_start:
+            self.misses += 1
+            return self._search(k_start, need, bandwidth)
+        cum = self._cum
+        target = (cum[p - 1] if p else 0.0) + need
+        e = self._end[p]
+        i = bisect_left(cum, target - BIT_TOL, p, e)
+        if i < e:
+            left = cum[i] - target
+            return fr[i], (left if left > 0.0 else 0.0)
+        self.misses += 1
+        return self._search(fr[e - 1] + 1, target - cum[e - 1], bandwidth)
+
+    def idle_finish(self, starts: np.ndarray, need: float) -> np.ndarray:
+        """Per frame of ``starts`` (int64 array), the frame where ``need`` bits served from
+        it on complete, from the planned bits as if the link were idle there: a hint (the
+        queue ahead is ignored); -1 where ``starts[i]`` is not planned or its run ends first."""
+        fa, ca = self._fa, self._ca
+        if fa.size == 0:
+            return np.full(starts.size, -1, dtype=np.int64)
+        p = np.minimum(np.searchsorted(fa, starts), fa.size - 1)
+        base = np.where(p > 0, ca[p - 1], 0.0)
+        i = np.searchsorted(ca, base + (need - BIT_TOL))
+        ok = (fa[p] == starts) & (i < self._ea[p])
+        return np.where(ok, fa[np.minimum(i, fa.size - 1)], -1)
