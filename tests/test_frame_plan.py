@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from cosim import scenario
-from cosim.engine import lean
+from cosim.engine import lean, sources
 from cosim.engine.loop import Loop
 from cosim.network.frame_plan import FramePlan
 from cosim.network.service import BIT_TOL, FrameService
@@ -35,6 +35,10 @@ def _truth(svc: FrameService, k_start: int, need: float) -> tuple[int, float]:
     raise AssertionError("need not met within 4096 frames")
 
 
+def _union(starts: np.ndarray, ends: np.ndarray) -> set[int]:
+    return {k for s, e in zip(starts.tolist(), ends.tolist(), strict=True) for k in range(s, e)}
+
+
 def _runs(rng: np.random.Generator, n: int, k0: int) -> tuple[np.ndarray, np.ndarray]:
     starts = k0 + np.cumsum(rng.integers(0, 12, n))
     return starts, starts + rng.integers(1, 7, n)
@@ -45,9 +49,8 @@ def test_planned_frames_are_the_union_of_the_runs() -> None:
     plan = FramePlan(svc, 0)
     starts, ends = _runs(rng, 300, 50)
     rng.shuffle(order := np.arange(starts.size))  # runs in any order
-    plan.draw(starts[order], ends[order])
-    union = sorted({k for s, e in zip(starts.tolist(), ends.tolist(), strict=True)
-                    for k in range(s, e)})
+    plan.draw(starts[order], ends[order], 0)
+    union = sorted(_union(starts, ends))
     assert plan._fa.tolist() == union
     bits = np.array([svc.bits(k, k + 1)[0] for k in union])
     assert np.allclose(plan._ca, np.cumsum(bits), rtol=0, atol=1e-9)
@@ -65,7 +68,7 @@ def test_finish_matches_the_frames_own_search(error_prob: float) -> None:
     rng = np.random.default_rng(2)
     plan = FramePlan(svc, 0)
     starts, ends = _runs(rng, 400, 10)
-    plan.draw(starts, ends)
+    plan.draw(starts, ends, 0)
     ks = np.sort(rng.integers(0, int(ends[-1]) + 20, 600))  # planned and unplanned starts
     ks[::3] = starts[rng.integers(0, starts.size, ks[::3].size)]  # many run starts
     ks.sort()
@@ -90,11 +93,20 @@ def test_kept_runs_and_idle_hints() -> None:
     rng = np.random.default_rng(3)
     plan = FramePlan(svc, 0)
     starts, ends = _runs(rng, 100, 0)
-    plan.draw(starts, ends)
+    plan.draw(starts, ends, 0)
     k_mid = int(starts[60])
-    assert plan.finish(k_mid, 500.0) == pytest.approx(ref.finish_frame(k_mid, 500.0))
     new_s, new_e = _runs(rng, 100, int(ends[-1]) + 5)
-    plan.draw(new_s, new_e)  # runs from k_mid on stay planned
+    plan.draw(new_s, new_e, k_mid)  # the runs ending after frame k_mid stay planned
+    old = sorted(_union(starts, ends))
+    kept = set()  # maximal runs of consecutive frames of the first plan, ending after k_mid
+    for i, k in enumerate(old):
+        if i + 1 == len(old) or old[i + 1] > k + 1:
+            j = i
+            while j > 0 and old[j - 1] == old[j] - 1:
+                j -= 1
+            if k + 1 > k_mid:
+                kept.update(old[j:i + 1])
+    assert set(plan._fa.tolist()) == kept | _union(new_s, new_e)
     misses, ks = plan.misses, starts[60:].tolist() + new_s.tolist()
     for k in ks:
         assert plan.finish(k, 300.0) == pytest.approx(ref.finish_frame(k, 300.0))
@@ -108,14 +120,12 @@ def test_kept_runs_and_idle_hints() -> None:
     assert (hint >= 0).sum() > 50
 
 
-def _figures(overrides: list[str], plans: bool) -> tuple[dict[str, np.ndarray], Loop]:
-    old = lean.PLAN_MIN_GAP
-    lean.PLAN_MIN_GAP = 0.0 if plans else float("inf")
-    try:
-        loop = Loop(loop_spec(scenario.load("scenarios/paper-table1.toml", overrides)))
-        r = loop.run()
-    finally:
-        lean.PLAN_MIN_GAP = old
+def _figures(overrides: list[str], plans: bool,
+             monkeypatch: pytest.MonkeyPatch) -> tuple[dict[str, np.ndarray], Loop]:
+    monkeypatch.setattr(lean, "PLAN_MIN_GAP", 0.0 if plans else float("inf"))
+    monkeypatch.setattr(sources, "BATCH", 256)  # many batches (the same gaps: see sources)
+    loop = Loop(loop_spec(scenario.load("scenarios/paper-table1.toml", overrides)))
+    r = loop.run()
     rd = r.rounds
     out = {"j": rd.j, "cycle_time": rd.cycle_time, "lost": rd.lost, "any_drop": rd.any_drop,
            "t_applied": rd.t_applied,
@@ -136,20 +146,26 @@ CASES = {
     "heavier-both-deadlines": ["run.duration=2", "sensing.period=0.0004", "plant.dt=0.0004",
                                "network.uplink.deadline=0.002", "network.downlink.deadline=0.0005",
                                "network.downlink.snr=3"],
+    "uplink-drops-all": ["run.duration=8", "sensing.period=0.004", "plant.dt=0.004",
+                         "network.uplink.deadline=1e-6"],
     "slow-downlink": ["run.duration=8", "sensing.period=0.01", "plant.dt=0.01",
                       "network.downlink.bandwidth=0.4e6", "network.uplink.snr=5"],
 }
 
 
 @pytest.mark.parametrize("case", sorted(CASES))
-def test_lean_results_do_not_depend_on_plans(case: str) -> None:
-    (a, on), (b, off) = _figures(SHORT + CASES[case], True), _figures(SHORT + CASES[case], False)
-    assert on._lean.on_batch is not None and off._lean.on_batch is None
-    up, dn = on._lean._up_plan, on._lean._dn_plan
+def test_lean_results_do_not_depend_on_plans(case: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    sets = SHORT + CASES[case]
+    (a, on), (b, off) = _figures(sets, True, monkeypatch), _figures(sets, False, monkeypatch)
+    lp = on._lean
+    assert lp.on_batch is not None and off._lean.on_batch is None
+    up, dn = lp._up_plan, lp._dn_plan
     assert up.misses < a["j"].size / 2 and dn.misses < a["j"].size / 2
+    # runs left behind are dropped: a plan holds about one batch's runs
+    assert up._fa.size <= 2 * 256 * lp._w_u and dn._fa.size <= 2 * 256 * lp._w_d
     assert a.keys() == b.keys()
     for k in a:
         assert np.array_equal(a[k], b[k], equal_nan=True), k
     assert a["j"].size > 300
-    if "deadline" in case:
+    if "deadline" in case or "drops" in case:
         assert a["any_drop"].any()

@@ -86,7 +86,7 @@ class LeanPath:
         self._dn_plan = FramePlan(dn.frames, PLAN_LOOKAHEAD)
         up.search_in(self._up_plan)
         dn.search_in(self._dn_plan)
-        self._tf_u, self._tf_ud = tf_u, tf_u / tf_d
+        self._tf_u, self._tf_d = tf_u, tf_d
         self._w_u = ceil(1.25 * self.beta / up.frames.mean_bits()) + 2
         self._w_d = ceil(1.25 * self.command_bits / dn.frames.mean_bits()) + 1
         return True
@@ -99,13 +99,14 @@ class LeanPath:
         arrival order). Hints only: a search outside the plan draws its own frames."""
         if not times:
             return
-        s = np.ceil(np.array(times) / self._tf_u).astype(np.int64)
+        now, tf_u = self.loop.env._now, self._tf_u
+        s = np.ceil(np.array(times) / tf_u).astype(np.int64)
         up = self._up_plan
-        up.draw(s, s + self._w_u)
+        up.draw(s, s + self._w_u, floor(now / tf_u))
         f = up.idle_finish(s, self.beta)
         np.maximum.accumulate(np.where(f < 0, s + self._w_u, f), out=f)  # FIFO: in order
-        d = np.ceil((f + 1) * self._tf_ud).astype(np.int64)
-        self._dn_plan.draw(d, d + self._w_d)
+        d = np.ceil((f + 1) * (tf_u / self._tf_d)).astype(np.int64)
+        self._dn_plan.draw(d, d + self._w_d, floor(now / self._tf_d))
 
     def poisson(self, j: int, t: float) -> None:
         """The j-th Poisson arrival, at ``t`` [s]: round j and its one uplink packet."""

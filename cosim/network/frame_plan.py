@@ -53,19 +53,19 @@ class FramePlan:
         self._cum: memoryview = memoryview(self._ca)
         self._end: memoryview = memoryview(self._ea)
         self._p = 0  # cursor: position of the first planned frame >= the last search's start
-        #: frames drawn by :meth:`draw`, searches not served from the plan alone (cost figures)
-        self.drawn = self.misses = 0
+        #: searches not served from the plan alone (a cost figure)
+        self.misses = 0
 
-    def draw(self, starts: np.ndarray, ends: np.ndarray) -> None:
+    def draw(self, starts: np.ndarray, ends: np.ndarray, k_now: int) -> None:
         """Plan frames ``[starts[i], ends[i])`` for each i (int64 arrays; runs may overlap),
-        keeping the planned runs that reach the last search's start frame or beyond.
+        keeping the planned runs that end after frame ``k_now`` (the frame running now:
+        no later search starts before it).
 
         Overlapping and adjacent runs merge; every frame of the new plan is drawn,
         in one :meth:`FrameService.bits_at` call.
         """
-        p = self._p
-        if p < self._fa.size:  # runs not yet left behind by the searches
-            keep = self._ends > self._fa[p]
+        keep = self._ends > k_now
+        if keep.any():
             starts = np.concatenate((self._starts[keep], starts))
             ends = np.concatenate((self._ends[keep], ends))
         if starts.size == 0:
@@ -79,11 +79,10 @@ class FramePlan:
         gi = np.flatnonzero(first)
         gs = s[gi]
         ge = e[np.append(gi[1:] - 1, s.size - 1)]
-        length = np.maximum(ge - gs, 0)
+        length = ge - gs
         pos_end = np.cumsum(length)
         frames = np.arange(int(pos_end[-1]), dtype=np.int64)
         frames += np.repeat(gs - (pos_end - length), length)
-        self.drawn += frames.size
         self._set(gs, ge, frames, np.repeat(pos_end, length),
                   np.cumsum(self.service.bits_at(frames)))
 
