@@ -47,26 +47,25 @@ def link_summary(delays: Iterable[float], arrived: int, delivered: int, dropped:
     }
 
 
-def loop_summary(cycle_times: Iterable[float | None], lost: Iterable[bool],
-                 any_drop: Iterable[bool] | None = None) -> dict[str, float | int]:
-    """Round loss rate and cycle-time quantiles over the rounds that were resolved."""
-    ct = np.asarray([c for c in cycle_times if c is not None and math.isfinite(c)], dtype=float)
-    lost_l = list(lost)
-    n = len(lost_l)
-    n_lost = int(sum(bool(x) for x in lost_l))
+def loop_summary(cycle_times: Sequence[float] | np.ndarray, rounds: int, lost: int,
+                 any_drop: int | None = None) -> dict[str, float | int]:
+    """Round loss rate and cycle-time quantiles over the ``rounds`` rounds that were resolved,
+    ``lost`` of them lost and ``any_drop`` (None: not reported) with a dropped packet;
+    ``cycle_times`` [s] of the delivered ones (only the finite ones count)."""
+    ct = np.asarray(cycle_times, dtype=float)
+    ct = ct[np.isfinite(ct)]
     c50, c99 = quantiles(ct, (0.5, 0.99))
     out: dict[str, float | int] = {
-        "rounds": n,
-        "rounds_lost": n_lost,
-        "loss_rate": n_lost / n if n else math.nan,
+        "rounds": rounds,
+        "rounds_lost": lost,
+        "loss_rate": lost / rounds if rounds else math.nan,
         "cycle_time_mean": float(ct.mean()) if ct.size else math.nan,
         "cycle_time_p50": c50,
         "cycle_time_p99": c99,
         "cycle_time_max": float(ct.max()) if ct.size else math.nan,
     }
     if any_drop is not None:
-        ad = list(any_drop)
-        out["round_drop_rate"] = sum(bool(x) for x in ad) / len(ad) if ad else math.nan
+        out["round_drop_rate"] = any_drop / rounds if rounds else math.nan
     return out
 
 

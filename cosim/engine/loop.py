@@ -414,14 +414,13 @@ class Loop:
         counts = {name: LinkCounts(int(link.arrived), int(link.delivered), int(link.dropped),
                                    int(link.queued_packets))
                   for name, link in (("uplink", self.uplink), ("downlink", self.downlink))}
-        ct = np.array([math.nan if c is None else c for c in self.cycle_times], dtype=float)
+        ct = np.array(self.cycle_times, dtype=float)  # None (lost, never applied): NaN
         lost = np.array(self.cycle_lost, dtype=bool)
         any_drop = np.array(self.cycle_any_drop, dtype=bool)
         rounds = ClosedRounds(
             j=np.array(self.cycle_rounds, dtype=np.int64), cycle_time=ct, lost=lost,
             any_drop=any_drop,
-            t_applied=np.array([math.nan if a is None else a for a in self.cycle_applied],
-                               dtype=float))
+            t_applied=np.array(self.cycle_applied, dtype=float))
         ctl = self.controller
         return RunResult(
             self.spec, counts=counts,

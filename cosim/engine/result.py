@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from itertools import chain, repeat
 from typing import Any
 
 import numpy as np
@@ -108,9 +107,7 @@ class RunResult:
                                     c.queued)
                  for name, c in self.counts.items()}
         n, n_lost, n_drop = self.n_rounds, self.n_lost, self.n_any_drop
-        loop = loop_summary(self.cycle_delivered,
-                            chain(repeat(True, n_lost), repeat(False, n - n_lost)),
-                            chain(repeat(True, n_drop), repeat(False, n - n_drop)))
+        loop = loop_summary(self.cycle_delivered, n, n_lost, n_drop)
         loop["rounds_unresolved"] = self.rounds_unresolved  # still in flight at the end
         traj = self.trajectory
         settling = math.nan

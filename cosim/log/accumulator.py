@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import math
 from array import array
-from itertools import chain, repeat
 from typing import Any
 
 import numpy as np
@@ -278,8 +277,7 @@ class Replay:
     def summary(self, allocation: dict[str, Any] | None) -> dict[str, Any]:
         """The figures as one dict (keys of ``cosim run --json`` plus replay's own)."""
         ct = np.frombuffer(self.cycle_times, dtype=float)
-        lost = chain(repeat(True, self.n_lost), repeat(False, self.n_rounds - self.n_lost))
-        loop = loop_summary(ct, lost)
+        loop = loop_summary(ct, self.n_rounds, self.n_lost)
         loop["round_drop_rate"] = (self.n_round_drop / self.n_rounds if self.n_rounds
                                    else math.nan)
         loop["rounds_unresolved"] = max(0, self.n_sensed - self.n_rounds)
