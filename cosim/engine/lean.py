@@ -68,6 +68,8 @@ class LeanPath:
         self._c_round = loop.cycle_rounds.append
         self._c_applied = loop.cycle_applied.append
         self._forget = loop.rounds.pop
+        if self.ks == 1 and isinstance(self.uplink, FixedFrameLink):
+            self.uplink_depart = self._one_depart
         #: :meth:`plan` where the lean path plans its links' frames, else None
         self.on_batch = self.plan if self._set_up_plans() else None
 
@@ -135,6 +137,22 @@ class LeanPath:
                 self.downlink.put(Packet(self.command_bits, rnd))
             else:
                 self.lose(rnd)
+
+    def _one_depart(self, p: Packet, t: float, dropped: bool) -> None:
+        """:meth:`uplink_depart` of one sensor (k_s = 1) on a :class:`FixedFrameLink`: the
+        packet resolves its round, and once gone (the link keeps no reference to it)
+        becomes its command packet. Nothing reads the samples, ``t_ready`` or the commands
+        of a lean round, so they are not set."""
+        rnd: Round = p.meta[0]
+        if dropped:
+            rnd.any_drop = True
+            self.lose(rnd)
+            return
+        self._up_delay(t - p.t_enqueue)
+        self._up_depart(t)
+        self._up_bits(p.bits)
+        p.__init__(self.command_bits, rnd)  # as Packet(command_bits, rnd), without allocating
+        self.downlink.put(p)
 
     def downlink_depart(self, p: Packet, t: float, dropped: bool) -> None:
         """A command packet left at ``t`` [s]: its round is lost, or its command delivered."""
