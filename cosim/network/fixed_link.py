@@ -74,11 +74,10 @@ class FixedFrameLink(FrameLink):
     def put(self, packet: Packet) -> Packet:
         """Enqueue ``packet`` now (its arrival): sets seq, t_enqueue and deadline; returns it."""
         now = self.env._now
-        packet.seq = seq = self._seq
-        self._seq = seq + 1
+        packet.seq = n = self.arrived  # the packets put before it (Link's seq counter)
+        self.arrived = n + 1
         packet.t_enqueue = now
         packet.deadline = now + self._rel_deadline
-        self.arrived += 1
         self.arrived_bits += packet.bits
         self._q.append(packet)
         if self._head is None:
