@@ -334,10 +334,13 @@ class FrameService:
         target = (cum[j - 1] if j else 0.0) + need
         while True:
             x, n = target - BIT_TOL, len(cum)
-            near = j + _NEAR if j + _NEAR < n else n  # most packets finish within a few frames
-            i = bisect_left(cum, x, j, near)
-            if i == near < n:
-                i = bisect_left(cum, x, near, n)
+            if cum[j] >= x:  # about half the packets finish in their first frame
+                i = j
+            else:  # most of the others within a few frames
+                near = j + _NEAR if j + _NEAR < n else n
+                i = bisect_left(cum, x, j + 1, near)
+                if i == near < n:
+                    i = bisect_left(cum, x, near, n)
             if i < n:
                 left = cum[i] - target
                 return self._w0 + i, (left if left > 0.0 else 0.0)
