@@ -185,6 +185,7 @@ class LeanPath:
         self._c_round(rnd.j)
         self._c_applied(rnd.t_applied)
         self._forget(rnd.j, None)
+
     def clock(self):
         """The lean clock process: synchronous sensing and the last actuator instant only."""
         loop, act, put, beta = self.loop, self.act, self.uplink.put, self.beta
