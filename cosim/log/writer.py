@@ -36,6 +36,12 @@ _PACKAGES = ("numpy", "scipy", "simpy", "casadi", "mcap", "foxglove-sdk")
 
 _COMPRESSION = {"zstd": "Zstd", "lz4": "Lz4", "none": None, "": None}
 
+#: zstd level of the chunks. On cosim's JSON messages level 1 writes smaller chunks than
+#: the default level 3 (2.96 against 3.10 MB for the Table I closed loop, 100 s) with about
+#: 3.3k fewer machine instructions per message (callgrind), and its hash table is a few
+#: tens of kB instead of most of a 1 MiB L2 cache that the run around the writer evicts.
+_ZSTD_LEVEL = 1
+
 
 def package_versions() -> dict[str, str]:
     """Versions of python and of the numerical packages; missing ones are omitted."""
@@ -206,6 +212,7 @@ class LogWriter:
             self._ctx = foxglove.Context()
             options = MCAPWriteOptions(
                 compression=None if ctype is None else getattr(MCAPCompression, ctype),
+                compression_level=_ZSTD_LEVEL if ctype == "Zstd" else 0,
                 profile="", chunk_size=int(chunk_size), compression_threads=0,
                 disable_seeking=True)  # whole chunks only: a .part never ends in a stub
             self._mcap = foxglove.open_mcap(self._sink, context=self._ctx,
@@ -264,7 +271,7 @@ class LogWriter:
         if log is None:
             log = self._channel(topic)
         try:
-            data = _dumps(msg, default=_default, option=_ORJSON_OPTIONS)
+            data = _dumps(msg, _default, _ORJSON_OPTIONS)  # positional: no keyword parsing
         except TypeError:  # orjson refused a value: the cleaner and json
             data = _encode_slow(msg)
         ns = round(t * 1e9)
