@@ -48,41 +48,78 @@ class Interrupted(BaseException):
         return f"interrupted (exit status {self.status})"
 
 
+#: the package whose code a signal never cuts: the log writer and what it calls back
+_LOG_PACKAGE = "cosim.log."
+
+
+def _in_log_code(frame: Any) -> bool:
+    """True if ``frame`` or one of its callers runs code of :mod:`cosim.log` (a log write:
+    orjson's fallback, the file object foxglove-sdk's writer calls back, a flush)."""
+    while frame is not None:
+        if frame.f_globals.get("__name__", "").startswith(_LOG_PACKAGE):
+            return True
+        frame = frame.f_back
+    return False
+
+
 class _SignalGuard:
     """SIGINT/SIGTERM -> :class:`Interrupted`, never in the middle of a log write.
 
-    The handler raises at once unless a log write or flush is in progress
-    (``depth > 0``); then the signal is remembered and raised when the write
-    returns. If something swallows the exception, the next log write raises it
-    again. Once ``closing`` is set (the log is being finished), signals are
-    only remembered, so a second Ctrl-C cannot cut the summary and footer.
+    The handler raises at once unless the log's code is running (a frame of
+    :mod:`cosim.log` on the stack) or ``depth > 0`` (the log being opened or
+    flushed); then the signal is remembered, and ``on_signal`` (set by
+    :class:`_GuardedLog`) has the log's next write raise it, after writing its
+    message. The handler calls ``on_signal`` whenever it runs, so if something
+    swallows the exception, the next log write raises it again; a signal still
+    remembered when the simulation ends is raised then (:meth:`check`). Once
+    ``closing`` is set (the log is being finished), signals are only remembered,
+    so a second Ctrl-C cannot cut the summary and footer.
     """
+
+    __slots__ = ("closing", "depth", "on_signal", "signum")
 
     def __init__(self) -> None:
         self.depth = 0
         self.signum: int | None = None
         self.closing = False
+        self.on_signal: Callable[[], None] | None = None
 
-    def handler(self, signum: int, frame: Any) -> None:  # noqa: ARG002
+    def handler(self, signum: int, frame: Any) -> None:
         if self.signum is None:
             self.signum = signum
-        if self.depth == 0 and not self.closing:
+        if self.on_signal is not None:
+            self.on_signal()
+        if self.depth == 0 and not self.closing and not _in_log_code(frame):
             raise Interrupted(128 + self.signum)
 
     def check(self) -> None:
-        """Raise the remembered signal now (called after each write)."""
+        """Raise the remembered signal now (after a write, and when the simulation ends)."""
         if self.signum is not None and self.depth == 0 and not self.closing:
             raise Interrupted(128 + self.signum)
 
 
 class _GuardedLog:
-    """A :class:`cosim.log.LogWriter` whose ``write``/``flush`` a signal cannot cut."""
+    """A :class:`cosim.log.LogWriter` whose ``write``/``flush`` a signal cannot cut.
+
+    Until a signal comes, ``write`` is the writer's own bound method (an instance
+    slot: a logged message costs no call more than the writer's); the guard's
+    handler defers a signal that lands inside the log's code and arms this log
+    (``guard.on_signal``), and from then on ``write`` writes the message and then
+    raises the signal.
+    """
+
+    __slots__ = ("_guard", "_writer", "write")
 
     def __init__(self, writer: Any, guard: _SignalGuard) -> None:
         self._writer = writer
         self._guard = guard
+        self.write: Callable[[str, float, Any], None] = writer.write
+        guard.on_signal = self._arm
 
-    def write(self, topic: str, t: float, msg: Any) -> None:
+    def _arm(self) -> None:
+        self.write = self._write_then_raise
+
+    def _write_then_raise(self, topic: str, t: float, msg: Any) -> None:
         g = self._guard
         g.depth += 1
         try:
@@ -99,9 +136,6 @@ class _GuardedLog:
         finally:
             g.depth -= 1
         g.check()
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._writer, name)
 
 
 def default_log_path(sc: Scenario, seed: int) -> Path:
@@ -213,6 +247,7 @@ def simulate_scenario(
         log: Any = _GuardedLog(sink, guard) if handle_signals and sink is not None else sink
         loop = Cell(loop_specs(sc, seed), log=log, progress=progress, realtime=realtime)
         result = loop.run()
+        guard.check()  # a signal deferred in the last write
         guard.closing = True  # a signal from here on cannot cut the log's summary/footer
         if writer is not None:
             writer.close()

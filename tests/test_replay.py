@@ -363,6 +363,44 @@ def test_signal_finishes_the_log(capsys, tmp_path, sig, times, status):
     assert rep["truncated"] is False and rep["t_last"] > 0
 
 
+def test_signal_inside_a_log_write_waits_for_the_next_write(tmp_path):
+    """A signal whose handler runs inside the log's code (here: under LoopLog.write, in
+    cosim.log) is not raised there: the write completes, the next write writes its message
+    and then raises Interrupted, and every message is in the closed log."""
+    from cosim.log.loop_log import LoopLog
+    from cosim.runner import Interrupted, _GuardedLog, _SignalGuard
+
+    with pytest.raises(Interrupted):  # outside the log's code: at once
+        _SignalGuard().handler(signal.SIGINT, sys._getframe())
+    guard = _SignalGuard()
+    writer = LogWriter(str(tmp_path / "run.mcap"), scenario={}, seed=0, cosim_version="t")
+
+    class Probe:  # the writer, with a signal delivered in the middle of the first write
+        fired = False
+
+        def write(self, topic, t, msg):
+            if not Probe.fired:
+                Probe.fired = True
+                guard.handler(signal.SIGINT, sys._getframe())  # LoopLog.write is a caller
+            writer.write(topic, t, msg)
+
+        def flush(self):
+            writer.flush()
+
+    log = LoopLog(_GuardedLog(Probe(), guard), "a")
+    log.write("/loop/cycle", 0.5, {"t": 0.5})  # the handler ran inside: nothing raised
+    with pytest.raises(Interrupted) as exc:
+        log.write("/loop/cycle", 1.0, {"t": 1.0})
+    assert exc.value.status == 130
+    with pytest.raises(Interrupted):  # swallowed: the next write raises it again
+        log.write("/loop/cycle", 1.5, {"t": 1.5})
+    guard.closing = True
+    writer.close()
+    got = [(topic, m["t"]) for topic, _, m in LogReader(str(tmp_path / "run.mcap")).messages()]
+    assert got == [("/loop/a/loop/cycle", 0.5), ("/loop/a/loop/cycle", 1.0),
+                   ("/loop/a/loop/cycle", 1.5)]
+
+
 def count_intact_messages(part: Path) -> int:
     """Messages in the complete chunks of a cut file, by the official stream reader."""
     n = 0
