@@ -33,10 +33,7 @@ from cosim.round import Round
 from cosim.spec import LinkSpec, LoopSpec, resolve_deadline
 
 INF = math.inf
-
-
-def _none_if_inf(x: float) -> float | None:
-    return None if not math.isfinite(x) else x
+_isfinite = math.isfinite
 
 
 class Loop:
@@ -212,14 +209,16 @@ class Loop:
     # -- links ------------------------------------------------------------------------------
     def _uplink_depart(self, p: Packet, t: float, dropped: bool) -> None:
         rnd, sensor, y = p.meta
-        if self._net_log is not None:
+        log = self._net_log
+        if log is not None:  # the message inline (no call but the write): one per packet
+            te, dl = p.t_enqueue, p.deadline
             msg = {
                 "t": t, "seq": p.seq, "round": rnd.j, "sensor": sensor, "bits": p.bits,
-                "t_enqueue": p.t_enqueue, "t_depart": t, "deadline": _none_if_inf(p.deadline),
-                "delay": t - p.t_enqueue, "dropped": dropped}
+                "t_enqueue": te, "t_depart": t, "deadline": dl if _isfinite(dl) else None,
+                "delay": t - te, "dropped": dropped}
             if self._net_loop is not None:
                 msg["loop"] = self._net_loop
-            self._net_log.write("/net/uplink/packet", t, msg)
+            log.write("/net/uplink/packet", t, msg)
         if dropped:
             rnd.any_drop = True
         else:
@@ -253,14 +252,16 @@ class Loop:
 
     def _downlink_depart(self, p: Packet, t: float, dropped: bool) -> None:
         rnd: Round = p.meta
-        if self._net_log is not None:
+        log = self._net_log
+        if log is not None:
+            te, dl = p.t_enqueue, p.deadline
             msg = {
-                "t": t, "seq": p.seq, "round": rnd.j, "bits": p.bits, "t_enqueue": p.t_enqueue,
-                "t_depart": t, "deadline": _none_if_inf(p.deadline), "delay": t - p.t_enqueue,
+                "t": t, "seq": p.seq, "round": rnd.j, "bits": p.bits, "t_enqueue": te,
+                "t_depart": t, "deadline": dl if _isfinite(dl) else None, "delay": t - te,
                 "dropped": dropped}
             if self._net_loop is not None:
                 msg["loop"] = self._net_loop
-            self._net_log.write("/net/downlink/packet", t, msg)
+            log.write("/net/downlink/packet", t, msg)
         if dropped:
             rnd.any_drop = True
             self.lose(rnd, "downlink drop")
