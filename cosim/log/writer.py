@@ -38,8 +38,8 @@ _COMPRESSION = {"zstd": "Zstd", "lz4": "Lz4", "none": None, "": None}
 
 #: zstd level of the chunks. On cosim's JSON messages level 1 writes smaller chunks than
 #: the default level 3 (2.96 against 3.10 MB for the Table I closed loop, 100 s) with about
-#: 3.3k fewer machine instructions per message (callgrind), and its hash table is a few
-#: tens of kB instead of most of a 1 MiB L2 cache that the run around the writer evicts.
+#: 1.3k fewer machine instructions per message (callgrind), and its tables (32 kB hash,
+#: 512 kB window) leave more of a 1 MiB L2 cache to the run than level 3's (768 kB, 2 MB).
 _ZSTD_LEVEL = 1
 
 
