@@ -163,7 +163,8 @@ class LogWriter:
     :param cosim_version: version of cosim that produced the run (metadata
         ``cosim_version``; the header's library string is foxglove-sdk's).
     :param chunk_size: uncompressed chunk size [byte] at which a chunk is closed.
-    :param compression: ``"zstd"`` (default), ``"lz4"`` or ``"none"``.
+    :param compression: ``"zstd"`` (default; level 1, :data:`_ZSTD_LEVEL`), ``"lz4"`` or
+        ``"none"``.
     :raises IsADirectoryError: ``path`` is a directory; :raises LogBusy:
         another process is writing ``path``; :raises OSError: it cannot be created.
 
