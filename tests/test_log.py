@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 import math
+import platform
 import time
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +27,7 @@ from cosim.log import (
     LogWriter,
     encode_message,
     iter_messages,
+    package_versions,
     read_metadata,
 )
 
@@ -234,6 +237,22 @@ def test_metadata_record(log_path: Path) -> None:
     assert meta["scenario"]["network"]["uplink"]["deadline"] == math.inf  # round-trips
     assert meta["scenario"]["control"]["P"] == [[1.0, 0, 0], [0, 1.0, 0], [0, 0, 0.1]]
     assert LogReader(log_path).raw_metadata == raw
+
+
+def test_versions_are_the_installed_distributions() -> None:
+    """The versions logged (read from imported modules where possible) are the installed
+    distributions' own, as importlib.metadata reads them."""
+    got = package_versions()
+    assert got.pop("python") == platform.python_version()
+    for name in ("numpy", "scipy", "simpy", "casadi", "mcap", "foxglove-sdk"):
+        try:
+            want = version(name)
+        except PackageNotFoundError:
+            assert name not in got
+            continue
+        assert got.pop(name) == want, name
+    assert got == {}
+    assert package_versions() is not package_versions()  # callers get their own dict
 
 
 def test_reader_round_trip_nan_becomes_null(tmp_path: Path) -> None:

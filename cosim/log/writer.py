@@ -13,9 +13,11 @@ to the last flushed (or full) chunk.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import platform
+import sys
 from collections.abc import Callable, Mapping
 from importlib.metadata import PackageNotFoundError
 from importlib.metadata import version as _dist_version
@@ -33,6 +35,7 @@ from .schemas import schema_bytes, schema_name
 __all__ = ["LogWriter", "PART_SUFFIX", "encode_message", "package_versions"]
 
 _PACKAGES = ("numpy", "scipy", "simpy", "casadi", "mcap", "foxglove-sdk")
+_MODULES = {"foxglove-sdk": "foxglove"}  # import name where it differs from the distribution's
 
 _COMPRESSION = {"zstd": "Zstd", "lz4": "Lz4", "none": None, "": None}
 
@@ -43,15 +46,29 @@ _COMPRESSION = {"zstd": "Zstd", "lz4": "Lz4", "none": None, "": None}
 _ZSTD_LEVEL = 1
 
 
-def package_versions() -> dict[str, str]:
-    """Versions of python and of the numerical packages; missing ones are omitted."""
-    out = {"python": platform.python_version()}
+@functools.cache
+def _versions() -> tuple[tuple[str, str], ...]:
+    out = [("python", platform.python_version())]
     for name in _PACKAGES:
-        try:
-            out[name] = _dist_version(name)
-        except PackageNotFoundError:
-            pass
-    return out
+        # An imported module's __version__ is its distribution's version (a test checks
+        # it); reading that instead of the installed metadata saves ~1 ms per package.
+        mod = sys.modules.get(_MODULES.get(name, name))
+        v = getattr(mod, "__version__", None)
+        if not isinstance(v, str):
+            try:
+                v = _dist_version(name)
+            except PackageNotFoundError:
+                continue
+        out.append((name, v))
+    return tuple(out)
+
+
+def package_versions() -> dict[str, str]:
+    """Versions of python and of the numerical packages; missing ones are omitted.
+
+    Read once per process (the packages cannot change under a running process).
+    """
+    return dict(_versions())
 
 
 # --- JSON encoding (hot path) ---------------------------------------------------
