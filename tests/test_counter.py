@@ -54,10 +54,12 @@ def test_several_keys_share_one_pass():
             ref = np.random.Philox(key=key, counter=int(ctr[i]) - 1).random_raw(4)
             assert got[:, i].tolist() == ref.tolist()
     streams = [CounterStream(np.random.SeedSequence(s)) for s in (4, 5)]
-    whole = [st.words(0, 30_000) for st in streams]
+    whole = [st.words(0, 3_000_000) for st in streams]
     rng = np.random.default_rng(7)
-    for idx in (np.sort(rng.choice(30_000, 3000, replace=False)),  # many runs: one pass
-                np.arange(10, 20_000), rng.permutation(30_000)[:50]):  # numpy's; unsorted
+    for idx in (np.sort(rng.choice(3_000_000, 3000, replace=False)),  # sparse: one pass
+                np.sort(rng.choice(30_000, 3000, replace=False)),  # dense: the whole span
+                rng.permutation(30_000)[:3000],  # the same, unsorted
+                np.arange(10, 20_000), rng.permutation(30_000)[:50]):  # numpy's, run by run
         got = joint_words_at(streams, idx)
         assert all(np.array_equal(g, w[idx]) for g, w in zip(got, whole, strict=True))
 

@@ -29,7 +29,7 @@ from cosim.network.frame_plan import FramePlan
 from cosim.network.packet import Packet
 from cosim.round import Round
 
-PLAN_MIN_GAP = 32.0
+PLAN_MIN_GAP = 20.0
 """Frames: the lean path plans its links' frames (:meth:`LeanPath.plan`) when the mean
 Poisson gap is at least this many frames of either link (inf: never; docs/model.md
 section 3.9)."""

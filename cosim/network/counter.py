@@ -61,6 +61,8 @@ _CONVERT_MAX = 16384
 """Words up to which a range's uniforms are converted in numpy (one pass each, faster than
 ``Generator.random``'s per-word conversion while the arrays stay in cache; same floats)."""
 _RUN_COST, _CALL_COST = 40, 6000  # in units of ~35 ns: see joint_words_at
+_SPAN_WORDS = 8
+"""Words numpy's Philox draws in one unit of ~35 ns (:func:`joint_words_at`'s cost model)."""
 
 
 def as_seed_sequence(
@@ -353,21 +355,33 @@ def joint_words_at(streams: Sequence[CounterStream], indices: np.ndarray) -> np.
     """64-bit words of several streams at the same indices: an (s, n) uint64 array.
 
     Row i is ``streams[i].words_at(indices)`` (any order, repeats allowed).
-    Few runs of consecutive indices are drawn run by run by numpy's Philox,
-    otherwise all streams at once by :func:`stream_words` (one pass over the
-    counters for every key).
+    Indices filling much of their span are read from the whole span drawn by
+    numpy's Philox, few runs of consecutive indices are drawn run by run, any
+    other set all streams at once by :func:`stream_words` (one pass over the
+    counters for every key): whichever the cost model below finds cheapest.
     """
     idx = np.asarray(indices, dtype=np.int64).ravel()
     out = np.empty((len(streams), idx.size), dtype=np.uint64)
     if idx.size == 0:
         return out
-    if int(idx.min()) < 0:
+    lo = int(idx.min())
+    if lo < 0:
         raise ValueError("indices must be >= 0")
     brk = np.flatnonzero(idx[1:] != idx[:-1] + 1) + 1
-    # Cost model (measured, per stream): numpy's Philox ~1.3 us per run + 5 ns per
-    # index; the vectorised Philox ~200 us per call (shared by the streams) + 35-60 ns
-    # per index (150-200 ns per block of four).
-    if _RUN_COST * (brk.size + 1) < idx.size + _CALL_COST // len(streams):
+    # Cost model (measured, per stream, in units of ~35 ns): numpy's Philox ~1.3 us per
+    # run + 4.5 ns per index of the run; the vectorised Philox ~200 us per call (shared
+    # by the streams) + 150-200 ns per block of four, about n / 4 + 3 runs / 4 blocks
+    # for n indices in runs of consecutive ones.
+    span = int(idx.max()) - lo + 1
+    runs = brk.size + 1
+    by_run = _RUN_COST * runs
+    vectorised = (5 * idx.size + 15 * runs) // 4 + _CALL_COST // len(streams)
+    if _RUN_COST + span // _SPAN_WORDS < min(by_run, vectorised):  # dense: the whole span
+        off = idx - lo
+        for row, st in zip(out, streams, strict=True):
+            np.take(st._range(lo, span, True), off, out=row)
+        return out
+    if by_run < vectorised:
         starts = [0, *brk.tolist()]
         ends = [*brk.tolist(), idx.size]
         for row, st in zip(out, streams, strict=True):

@@ -29,6 +29,9 @@ _EMPTY = np.empty(0, dtype=np.int64)
 _NEAR = 16
 """Planned frames: a search looks this far past the cursor before bisecting the rest."""
 
+_PAST = 1 << 62
+"""A frame index above every frame: the sentinel ending the search's list of planned frames."""
+
 
 class FramePlan:
     """Planned frames of ``service`` and the search in them (see the module docstring).
@@ -48,10 +51,11 @@ class FramePlan:
         self._fa = _EMPTY  # planned frames, sorted, unique
         self._ca = np.empty(0)  # their inclusive cumulative bits
         self._ea = _EMPTY  # per planned frame, the position one past the end of its run
-        # the same as memoryviews (indexing gives Python numbers) for the search
-        self._fr: memoryview = memoryview(self._fa)
-        self._cum: memoryview = memoryview(self._ca)
-        self._end: memoryview = memoryview(self._ea)
+        # the same as lists (Python numbers, cheaper to index and bisect than the arrays)
+        # for the search; the frames end with a sentinel above every frame
+        self._fr: list[int] = [_PAST]
+        self._cum: list[float] = []
+        self._end: list[int] = []
         self._p = 0  # cursor: position of the first planned frame >= the last search's start
         #: searches not served from the plan alone (a cost figure)
         self.misses = 0
@@ -90,7 +94,8 @@ class FramePlan:
              cum: np.ndarray) -> None:
         self._starts, self._ends = gs, ge
         self._fa, self._ea, self._ca = frames, end, cum
-        self._fr, self._end, self._cum = memoryview(frames), memoryview(end), memoryview(cum)
+        self._fr, self._end, self._cum = frames.tolist(), end.tolist(), cum.tolist()
+        self._fr.append(_PAST)
         self._p = 0
 
     def finish(self, k_start: int, need: float,
@@ -99,26 +104,30 @@ class FramePlan:
         ``k_start`` on: from the planned bits of ``k_start``'s run, and past its end (or if
         ``k_start`` is not planned) from the service's search. ``bandwidth`` is passed on."""
         fr = self._fr
-        n = len(fr)
         p = self._p
-        if p < n and fr[p] < k_start:  # the heads move on by a few planned frames
+        if fr[p] < k_start:  # the heads move on by a few planned frames
+            n = len(fr) - 1
             near = p + _NEAR if p + _NEAR < n else n
-            p = bisect_left(fr, k_start, p, near)
+            p = bisect_left(fr, k_start, p + 1, near)
             if p == near < n:
                 p = bisect_left(fr, k_start, near, n)
             self._p = p
-        if p == n or fr[p] != k_start:
+        if fr[p] != k_start:  # not planned (the sentinel included)
             self.misses += 1
             return self._search(k_start, need, bandwidth)
         cum = self._cum
         target = (cum[p - 1] if p else 0.0) + need
-        e = self._end[p]
-        i = bisect_left(cum, target - BIT_TOL, p, e)
-        if i < e:
-            left = cum[i] - target
-            return fr[i], (left if left > 0.0 else 0.0)
-        self.misses += 1
-        return self._search(fr[e - 1] + 1, target - cum[e - 1], bandwidth)
+        x = target - BIT_TOL
+        if cum[p] >= x:  # it finishes in its first frame
+            i = p
+        else:
+            e = self._end[p]
+            i = bisect_left(cum, x, p + 1, e)
+            if i == e:
+                self.misses += 1
+                return self._search(fr[e - 1] + 1, target - cum[e - 1], bandwidth)
+        left = cum[i] - target
+        return fr[i], (left if left > 0.0 else 0.0)
 
     def idle_finish(self, starts: np.ndarray, need: float) -> np.ndarray:
         """Per frame of ``starts`` (int64 array), the frame where ``need`` bits served from
