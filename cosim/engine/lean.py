@@ -17,7 +17,7 @@ per-step clock.
 
 from __future__ import annotations
 
-from math import ceil, floor
+from math import ceil, floor, nan
 from typing import Any
 
 import numpy as np
@@ -70,6 +70,10 @@ class LeanPath:
         self._forget = loop.rounds.pop
         if self.ks == 1 and isinstance(self.uplink, FixedFrameLink):
             self.uplink_depart = self._one_depart
+        #: whether a departed command packet is free for reuse (a FixedFrameLink keeps no
+        #: reference to a packet gone), and the last one, which :meth:`poisson` reuses
+        self._recycle = isinstance(self.downlink, FixedFrameLink)
+        self._spare: Packet | None = None
         #: :meth:`plan` where the lean path plans its links' frames, else None
         self.on_batch = self.plan if self._set_up_plans() else None
 
@@ -114,7 +118,17 @@ class LeanPath:
         """The j-th Poisson arrival, at ``t`` [s]: round j and its one uplink packet."""
         rnd = Round(j, t, floor(t / self.dt + 1e-9), self.ks, self.loop)
         self.rounds[j] = rnd
-        self.uplink.put(Packet(self.beta, (rnd, 0, None)))
+        p = self._spare
+        if p is None:
+            p = Packet(self.beta, (rnd, 0, None))
+        else:  # as Packet(beta, (rnd, 0, None)), without allocating (put sets the rest)
+            self._spare = None
+            p.bits = self.beta
+            p.meta = (rnd, 0, None)
+            p.t_depart = nan
+            p.dropped = False
+            p._gone = False
+        self.uplink.put(p)
 
     def uplink_depart(self, p: Packet, t: float, dropped: bool) -> None:
         """An uplink packet left at ``t`` [s]; its round, once resolved, is released or lost."""
@@ -151,12 +165,17 @@ class LeanPath:
         self._up_delay(t - p.t_enqueue)
         self._up_depart(t)
         self._up_bits(p.bits)
-        p.__init__(self.command_bits, rnd)  # as Packet(command_bits, rnd), without allocating
+        p.bits = self.command_bits  # as Packet(command_bits, rnd), without allocating: it
+        p.meta = rnd  # left undropped, and put sets the rest
+        p.t_depart = nan
+        p._gone = False
         self.downlink.put(p)
 
     def downlink_depart(self, p: Packet, t: float, dropped: bool) -> None:
         """A command packet left at ``t`` [s]: its round is lost, or its command delivered."""
         rnd: Round = p.meta
+        if self._recycle:
+            self._spare = p
         if dropped:
             rnd.any_drop = True
             self.lose(rnd)
