@@ -106,6 +106,9 @@ class LazyActuator:
     and the last start (:meth:`delivered` refuses a round out of that order).
     """
 
+    __slots__ = ("close", "steps", "dt", "lag", "horizon", "ratio", "fresh", "plant_at", "at",
+                 "_at_end", "_closes", "_lo", "_close", "_start", "_start_m", "_tail")
+
     def __init__(self, close: Callable[[Round], object], *, steps: int, dt: float,
                  lag: float, horizon: int, ratio: int, fresh: bool) -> None:
         self.close = close

@@ -36,6 +36,9 @@ class PoissonSource:
     before the first of them happens.
     """
 
+    __slots__ = ("env", "rng", "period", "duration", "arrive", "on_batch", "_times", "_j", "_t",
+                 "_queue", "_eid", "_wake", "_callbacks")
+
     def __init__(self, env: simpy.Environment, rng: np.random.Generator, period: float,
                  duration: float, arrive: Callable[[int, float], None],
                  on_batch: Callable[[list[float]], None] | None = None) -> None:

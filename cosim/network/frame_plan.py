@@ -41,6 +41,9 @@ class FramePlan:
     The service must not depend on the bandwidth (not ``"paper"``).
     """
 
+    __slots__ = ("service", "_search", "_starts", "_ends", "_fa", "_ca", "_ea", "_fr", "_cum",
+                 "_end", "_p", "misses")
+
     def __init__(self, service: FrameService, lookahead: int) -> None:
         if service.bandwidth_dependent:
             raise ValueError("a FramePlan needs frame bits independent of the bandwidth")
