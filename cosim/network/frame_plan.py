@@ -54,11 +54,12 @@ class FramePlan:
         self._fa = _EMPTY  # planned frames, sorted, unique
         self._ca = np.empty(0)  # their inclusive cumulative bits
         self._ea = _EMPTY  # per planned frame, the position one past the end of its run
-        # the same as lists (Python numbers, cheaper to index and bisect than the arrays)
-        # for the search; the frames end with a sentinel above every frame
+        # for the search: the frames and sums as lists (Python numbers, cheaper to index and
+        # bisect than the arrays), the frames ending with a sentinel above every frame; the
+        # run ends, read by fewer searches than there are planned frames, as a memoryview
         self._fr: list[int] = [_PAST]
         self._cum: list[float] = []
-        self._end: list[int] = []
+        self._end: memoryview = memoryview(self._ea)
         self._p = 0  # cursor: position of the first planned frame >= the last search's start
         #: searches not served from the plan alone (a cost figure)
         self.misses = 0
@@ -97,7 +98,7 @@ class FramePlan:
              cum: np.ndarray) -> None:
         self._starts, self._ends = gs, ge
         self._fa, self._ea, self._ca = frames, end, cum
-        self._fr, self._end, self._cum = frames.tolist(), end.tolist(), cum.tolist()
+        self._fr, self._end, self._cum = frames.tolist(), memoryview(end), cum.tolist()
         self._fr.append(_PAST)
         self._p = 0
 
