@@ -39,3 +39,22 @@ class Round:
         self.lost = False
         self.done = False
         self.loop = loop
+
+
+class BareRound:
+    """Round ``j`` of one sensor on the lean open-loop path (docs/model.md section 3.9), sensed
+    at ``t_sense`` = t_j [s] (plant step ``m``): only what its closing and the actuator read
+    (``t_delivered`` when its command arrived, NaN if never; ``t_applied`` when the actuator
+    first used it), none of a :class:`Round`'s samples, readiness or command."""
+
+    __slots__ = ("j", "t_sense", "m", "any_drop", "t_delivered", "t_applied", "lost", "done")
+
+    def __init__(self, j: int, t_sense: float, m: int) -> None:
+        self.j = j
+        self.t_sense = t_sense
+        self.m = m
+        self.any_drop = False
+        self.t_delivered = math.nan
+        self.t_applied: float | None = None
+        self.lost = False
+        self.done = False

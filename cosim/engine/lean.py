@@ -27,7 +27,7 @@ from cosim.engine.actuator import event_at
 from cosim.network.fixed_link import FixedFrameLink
 from cosim.network.frame_plan import FramePlan
 from cosim.network.packet import Packet
-from cosim.round import Round
+from cosim.round import BareRound, Round
 
 PLAN_MIN_GAP = 20.0
 """Frames: the lean path plans its links' frames (:meth:`LeanPath.plan`) when the mean
@@ -68,7 +68,9 @@ class LeanPath:
         self._c_round = loop.cycle_rounds.append
         self._c_applied = loop.cycle_applied.append
         self._forget = loop.rounds.pop
-        if self.ks == 1 and isinstance(self.uplink, FixedFrameLink):
+        #: one sensor on a FixedFrameLink uplink: Poisson rounds are bare (:meth:`_one_depart`)
+        self._bare = self.ks == 1 and isinstance(self.uplink, FixedFrameLink)
+        if self._bare:
             self.uplink_depart = self._one_depart
         #: whether a departed command packet is free for reuse (a FixedFrameLink keeps no
         #: reference to a packet gone), and the last one, which :meth:`poisson` reuses
@@ -116,7 +118,8 @@ class LeanPath:
 
     def poisson(self, j: int, t: float) -> None:
         """The j-th Poisson arrival, at ``t`` [s]: round j and its one uplink packet."""
-        rnd = Round(j, t, floor(t / self.dt + 1e-9), self.ks, self.loop)
+        m = floor(t / self.dt + 1e-9)
+        rnd = BareRound(j, t, m) if self._bare else Round(j, t, m, self.ks, self.loop)
         self.rounds[j] = rnd
         p = self._spare
         if p is None:
@@ -156,8 +159,8 @@ class LeanPath:
         """:meth:`uplink_depart` of one sensor (k_s = 1) on a :class:`FixedFrameLink`: the
         packet resolves its round, and once gone (the link keeps no reference to it)
         becomes its command packet. Nothing reads the samples, ``t_ready`` or the commands
-        of a lean round, so they are not set."""
-        rnd: Round = p.meta[0]
+        of a lean round, so a Poisson round is a :class:`BareRound`."""
+        rnd: Round | BareRound = p.meta[0]
         if dropped:
             rnd.any_drop = True
             self.lose(rnd)
@@ -173,7 +176,7 @@ class LeanPath:
 
     def downlink_depart(self, p: Packet, t: float, dropped: bool) -> None:
         """A command packet left at ``t`` [s]: its round is lost, or its command delivered."""
-        rnd: Round = p.meta
+        rnd: Round | BareRound = p.meta
         if self._recycle:
             self._spare = p
         if dropped:
@@ -186,13 +189,13 @@ class LeanPath:
         rnd.t_delivered = t
         self._delivered(rnd, t)
 
-    def lose(self, rnd: Round) -> None:
+    def lose(self, rnd: Round | BareRound) -> None:
         """Round ``rnd``'s command will never be delivered (``Loop.lose``)."""
         rnd.lost = True
         self.act.catch_up(self.loop.env._now)
         self.close(rnd)
 
-    def close(self, rnd: Round) -> None:
+    def close(self, rnd: Round | BareRound) -> None:
         """Record round ``rnd``'s fate and forget it (``Loop._close_round`` without a log)."""
         if rnd.done:
             return
