@@ -23,11 +23,13 @@ gammaincinv(m, u) / m`` (Gamma(m, 1/m) by inversion, ``scipy.special``);
 
 Two evaluators give the same words (tests check both against numpy's Philox
 and the known-answer vector): numpy's own Philox for contiguous index ranges
-(C speed, repositioned in about 0.1 us), and :func:`philox4x64`,
+(C speed, repositioned in about 0.1 us; also for index sets filling much of
+their span, read from the whole span), and :func:`philox4x64`,
 Philox4x64-10 written vectorised in numpy uint64 arithmetic, for arbitrary
 index sets (:func:`stream_words`; :func:`joint_words_at` draws several streams
 at the same indices in one pass over their counters). Nothing is drawn for
-indices never asked for beyond the rest of their block of four.
+indices never asked for beyond the rest of their block of four, or of a span
+drawn whole.
 """
 
 from __future__ import annotations
