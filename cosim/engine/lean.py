@@ -17,7 +17,7 @@ per-step clock.
 
 from __future__ import annotations
 
-from math import ceil, floor
+from math import ceil, floor, nan
 from typing import Any
 
 import numpy as np
@@ -27,9 +27,9 @@ from cosim.engine.actuator import event_at
 from cosim.network.fixed_link import FixedFrameLink
 from cosim.network.frame_plan import FramePlan
 from cosim.network.packet import Packet
-from cosim.round import Round
+from cosim.round import BareRound, Round
 
-PLAN_MIN_GAP = 32.0
+PLAN_MIN_GAP = 20.0
 """Frames: the lean path plans its links' frames (:meth:`LeanPath.plan`) when the mean
 Poisson gap is at least this many frames of either link (inf: never; docs/model.md
 section 3.9)."""
@@ -68,8 +68,14 @@ class LeanPath:
         self._c_round = loop.cycle_rounds.append
         self._c_applied = loop.cycle_applied.append
         self._forget = loop.rounds.pop
-        if self.ks == 1 and isinstance(self.uplink, FixedFrameLink):
+        #: one sensor on a FixedFrameLink uplink: Poisson rounds are bare (:meth:`_one_depart`)
+        self._bare = self.ks == 1 and isinstance(self.uplink, FixedFrameLink)
+        if self._bare:
             self.uplink_depart = self._one_depart
+        #: whether a departed command packet is free for reuse (a FixedFrameLink keeps no
+        #: reference to a packet gone), and the last one, which :meth:`poisson` reuses
+        self._recycle = isinstance(self.downlink, FixedFrameLink)
+        self._spare: Packet | None = None
         #: :meth:`plan` where the lean path plans its links' frames, else None
         self.on_batch = self.plan if self._set_up_plans() else None
 
@@ -112,9 +118,20 @@ class LeanPath:
 
     def poisson(self, j: int, t: float) -> None:
         """The j-th Poisson arrival, at ``t`` [s]: round j and its one uplink packet."""
-        rnd = Round(j, t, floor(t / self.dt + 1e-9), self.ks, self.loop)
+        m = floor(t / self.dt + 1e-9)
+        rnd = BareRound(j, t, m) if self._bare else Round(j, t, m, self.ks, self.loop)
         self.rounds[j] = rnd
-        self.uplink.put(Packet(self.beta, (rnd, 0, None)))
+        p = self._spare
+        if p is None:
+            p = Packet(self.beta, (rnd, 0, None))
+        else:  # as Packet(beta, (rnd, 0, None)), without allocating (put sets the rest)
+            self._spare = None
+            p.bits = self.beta
+            p.meta = (rnd, 0, None)
+            p.t_depart = nan
+            p.dropped = False
+            p._gone = False
+        self.uplink.put(p)
 
     def uplink_depart(self, p: Packet, t: float, dropped: bool) -> None:
         """An uplink packet left at ``t`` [s]; its round, once resolved, is released or lost."""
@@ -142,8 +159,8 @@ class LeanPath:
         """:meth:`uplink_depart` of one sensor (k_s = 1) on a :class:`FixedFrameLink`: the
         packet resolves its round, and once gone (the link keeps no reference to it)
         becomes its command packet. Nothing reads the samples, ``t_ready`` or the commands
-        of a lean round, so they are not set."""
-        rnd: Round = p.meta[0]
+        of a lean round, so a Poisson round is a :class:`BareRound`."""
+        rnd: Round | BareRound = p.meta[0]
         if dropped:
             rnd.any_drop = True
             self.lose(rnd)
@@ -151,12 +168,17 @@ class LeanPath:
         self._up_delay(t - p.t_enqueue)
         self._up_depart(t)
         self._up_bits(p.bits)
-        p.__init__(self.command_bits, rnd)  # as Packet(command_bits, rnd), without allocating
+        p.bits = self.command_bits  # as Packet(command_bits, rnd), without allocating: it
+        p.meta = rnd  # left undropped, and put sets the rest
+        p.t_depart = nan
+        p._gone = False
         self.downlink.put(p)
 
     def downlink_depart(self, p: Packet, t: float, dropped: bool) -> None:
         """A command packet left at ``t`` [s]: its round is lost, or its command delivered."""
-        rnd: Round = p.meta
+        rnd: Round | BareRound = p.meta
+        if self._recycle:
+            self._spare = p
         if dropped:
             rnd.any_drop = True
             self.lose(rnd)
@@ -167,13 +189,13 @@ class LeanPath:
         rnd.t_delivered = t
         self._delivered(rnd, t)
 
-    def lose(self, rnd: Round) -> None:
+    def lose(self, rnd: Round | BareRound) -> None:
         """Round ``rnd``'s command will never be delivered (``Loop.lose``)."""
         rnd.lost = True
         self.act.catch_up(self.loop.env._now)
         self.close(rnd)
 
-    def close(self, rnd: Round) -> None:
+    def close(self, rnd: Round | BareRound) -> None:
         """Record round ``rnd``'s fate and forget it (``Loop._close_round`` without a log)."""
         if rnd.done:
             return
