@@ -65,15 +65,17 @@ def _in_log_code(frame: Any) -> bool:
 class _SignalGuard:
     """SIGINT/SIGTERM -> :class:`Interrupted`, never in the middle of a log write.
 
-    The handler raises at once unless the log's code is running (a frame of
-    :mod:`cosim.log` on the stack) or ``depth > 0`` (the log being opened or
-    flushed); then the signal is remembered, and ``on_signal`` (set by
-    :class:`_GuardedLog`) has the log's next write raise it, after writing its
-    message. The handler calls ``on_signal`` whenever it runs, so if something
-    swallows the exception, the next log write raises it again; a signal still
-    remembered when the simulation ends is raised then (:meth:`check`). Once
-    ``closing`` is set (the log is being finished), signals are only remembered,
-    so a second Ctrl-C cannot cut the summary and footer.
+    The handler raises at once unless a guarded log's code is running (``on_signal``
+    set by :class:`_GuardedLog`, and a frame of :mod:`cosim.log` on the stack) or
+    ``depth > 0`` (the log being opened or flushed); then the signal is remembered,
+    and ``on_signal`` has the log's next write raise it, after writing its message.
+    Without a guarded log (``--no-log``) nothing would raise it later, so cosim.log
+    code (a module being imported) does not hold it. The handler calls ``on_signal``
+    whenever it runs, so if something swallows the exception, the next log write
+    raises it again; a signal still remembered when the simulation ends is raised
+    then (:meth:`check`). Once ``closing`` is set (the log is being finished),
+    signals are only remembered, so a second Ctrl-C cannot cut the summary and
+    footer.
     """
 
     __slots__ = ("closing", "depth", "on_signal", "signum")
@@ -87,9 +89,10 @@ class _SignalGuard:
     def handler(self, signum: int, frame: Any) -> None:
         if self.signum is None:
             self.signum = signum
-        if self.on_signal is not None:
+        armed = self.on_signal is not None  # a guarded log's next write will raise it
+        if armed:
             self.on_signal()
-        if self.depth == 0 and not self.closing and not _in_log_code(frame):
+        if self.depth == 0 and not self.closing and not (armed and _in_log_code(frame)):
             raise Interrupted(128 + self.signum)
 
     def check(self) -> None:

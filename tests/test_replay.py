@@ -372,6 +372,12 @@ def test_signal_inside_a_log_write_waits_for_the_next_write(tmp_path):
 
     with pytest.raises(Interrupted):  # outside the log's code: at once
         _SignalGuard().handler(signal.SIGINT, sys._getframe())
+    # cosim.log code running without a guarded log (a --no-log run importing a module):
+    # no later write would raise the signal, so it is raised at once
+    in_log: dict = {"__name__": "cosim.log.schemas", "sys": sys}
+    exec("def here():\n    return sys._getframe()\n", in_log)
+    with pytest.raises(Interrupted):
+        _SignalGuard().handler(signal.SIGINT, in_log["here"]())
     guard = _SignalGuard()
     writer = LogWriter(str(tmp_path / "run.mcap"), scenario={}, seed=0, cosim_version="t")
 
