@@ -64,6 +64,29 @@ def test_several_keys_share_one_pass():
         assert all(np.array_equal(g, w[idx]) for g, w in zip(got, whole, strict=True))
 
 
+def test_dense_draws_stay_within_their_span_limit():
+    """Indices dense enough for a whole-span draw (the cost model's: one in 40 of the span,
+    isolated), but over a span past _SPAN_MAX, are drawn without the span (memory bounded by
+    the indices: about 15 MB here against 38 MB drawn whole), and stay numpy's words."""
+    import tracemalloc
+
+    from cosim.network.counter import _SPAN_MAX
+
+    streams = [CounterStream(np.random.SeedSequence(s)) for s in (8, 9)]
+    span = 2 * _SPAN_MAX
+    idx = np.sort(np.random.default_rng(10).choice(span, 115_000, replace=False))
+    tracemalloc.start()
+    try:
+        got = joint_words_at(streams, idx)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 0.75 * span * 8  # a whole-span draw holds span words of 8 bytes
+    for g, st in zip(got, streams, strict=True):
+        for i in (0, 1, 57_000, 114_999):
+            assert int(g[i]) == int(st.words(int(idx[i]), int(idx[i]) + 1)[0])
+
+
 def test_range_and_random_access_agree():
     s = CounterStream(np.random.SeedSequence(3), exponential)
     whole = s.values(0, 20_000)

@@ -65,6 +65,10 @@ _CONVERT_MAX = 16384
 _RUN_COST, _CALL_COST = 40, 6000  # in units of ~35 ns: see joint_words_at
 _SPAN_WORDS = 8
 """Words numpy's Philox draws in one unit of ~35 ns (:func:`joint_words_at`'s cost model)."""
+_SPAN_MAX = 1 << 21
+"""Longest span :func:`joint_words_at` draws whole (16 MiB of words per stream): beyond it
+the index set is drawn by run or vectorised, whatever the cost model says, so that memory
+stays bounded by the indices asked for."""
 
 
 def as_seed_sequence(
@@ -241,8 +245,10 @@ class CounterStream:
 
     See the module docstring for the exact construction. Any set of indices
     can be read (:meth:`at`, :meth:`values`, :meth:`value`); a value depends
-    only on its index, never on the order or grouping of the reads, and only
-    the indices read are drawn.
+    only on its index, never on the order or grouping of the reads. Only the
+    indices read are transformed; their words are drawn alone, or within their
+    whole span where they fill much of it and it is at most ``_SPAN_MAX`` long
+    (:func:`joint_words_at`).
     """
 
     __slots__ = ("_key", "_transform", "_bitgen", "_gen", "_state", "_next", "_ctr", "_v0",
@@ -378,8 +384,8 @@ def joint_words_at(streams: Sequence[CounterStream], indices: np.ndarray) -> np.
     runs = brk.size + 1
     by_run = _RUN_COST * runs
     vectorised = (5 * idx.size + 15 * runs) // 4 + _CALL_COST // len(streams)
-    if _RUN_COST + span // _SPAN_WORDS < min(by_run, vectorised):  # dense: the whole span
-        off = idx - lo
+    if span <= _SPAN_MAX and _RUN_COST + span // _SPAN_WORDS < min(by_run, vectorised):
+        off = idx - lo  # dense: read from the whole span
         for row, st in zip(out, streams, strict=True):
             np.take(st._range(lo, span, True), off, out=row)
         return out

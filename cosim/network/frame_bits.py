@@ -29,8 +29,9 @@ class FrameBits:
     """Bits served by chosen frames of a :class:`FrameService` at one bandwidth [Hz].
 
     A view of :meth:`FrameService.bits_at` (so bit for bit its :meth:`bits`):
-    only the frames asked for are drawn (counter-based, random access), so
-    idle frames cost nothing.
+    only the frames asked for are evaluated (counter-based, random access; their
+    words may come from their whole span where they fill much of it), so idle
+    frames between far-apart packets cost nothing.
     """
 
     def __init__(self, frames: FrameService, bandwidth: float) -> None:

@@ -250,7 +250,8 @@ class FrameService:
     def bits_at(self, frames: np.ndarray, bandwidth: float | None = None) -> np.ndarray:
         """Bits served by the given frames (any order, repeats allowed), as :meth:`bits` gives them.
 
-        Only those frames are drawn (runs of consecutive frames are cheapest).
+        Only those frames are evaluated (runs of consecutive frames are cheapest; the
+        words of a dense set come from its whole span, :func:`joint_words_at`).
         """
         fr = np.asarray(frames, dtype=np.int64).ravel()
         if fr.size and int(fr.min()) < 0:
