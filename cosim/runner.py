@@ -49,14 +49,15 @@ class Interrupted(BaseException):
 
 
 #: the package whose code a signal never cuts: the log writer and what it calls back
-_LOG_PACKAGE = "cosim.log."
+_LOG_PACKAGE = "cosim.log"
 
 
 def _in_log_code(frame: Any) -> bool:
     """True if ``frame`` or one of its callers runs code of :mod:`cosim.log` (a log write:
     orjson's fallback, the file object foxglove-sdk's writer calls back, a flush)."""
     while frame is not None:
-        if frame.f_globals.get("__name__", "").startswith(_LOG_PACKAGE):
+        name = frame.f_globals.get("__name__", "")
+        if name == _LOG_PACKAGE or name.startswith(_LOG_PACKAGE + "."):
             return True
         frame = frame.f_back
     return False
@@ -108,16 +109,20 @@ class _GuardedLog:
     slot: a logged message costs no call more than the writer's); the guard's
     handler defers a signal that lands inside the log's code and arms this log
     (``guard.on_signal``), and from then on ``write`` writes the message and then
-    raises the signal.
+    raises the signal. ``armed`` (a paced run: the next message may be wall seconds
+    away) has every write raise a signal it held as soon as it returns, at a call
+    per message.
     """
 
     __slots__ = ("_guard", "_writer", "write")
 
-    def __init__(self, writer: Any, guard: _SignalGuard) -> None:
+    def __init__(self, writer: Any, guard: _SignalGuard, *, armed: bool = False) -> None:
         self._writer = writer
         self._guard = guard
         self.write: Callable[[str, float, Any], None] = writer.write
         guard.on_signal = self._arm
+        if armed:
+            self._arm()
 
     def _arm(self) -> None:
         self.write = self._write_then_raise
@@ -247,13 +252,16 @@ def simulate_scenario(
                 guard.depth -= 1
             guard.check()
         sink: Any = writer if live is None else live if writer is None else TeeLog(writer, live)
-        log: Any = _GuardedLog(sink, guard) if handle_signals and sink is not None else sink
+        log: Any = (_GuardedLog(sink, guard, armed=realtime is not None)
+                    if handle_signals and sink is not None else sink)
         loop = Cell(loop_specs(sc, seed), log=log, progress=progress, realtime=realtime)
         result = loop.run()
         guard.check()  # a signal deferred in the last write
         guard.closing = True  # a signal from here on cannot cut the log's summary/footer
         if writer is not None:
             writer.close()
+        if guard.signum is not None:  # one came while the log was closed: say so
+            raise Interrupted(128 + guard.signum)
     except (Interrupted, KeyboardInterrupt) as exc:
         guard.closing = True
         # a KeyboardInterrupt from a solve the signal cut (cosim.control.p1): its signal

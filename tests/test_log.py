@@ -242,6 +242,13 @@ def test_metadata_record(log_path: Path) -> None:
 def test_versions_are_the_installed_distributions() -> None:
     """The versions logged (read from imported modules where possible) are the installed
     distributions' own, as importlib.metadata reads them."""
+    import importlib
+
+    from cosim.log.writer import _versions
+
+    for module in ("numpy", "scipy", "simpy", "casadi", "mcap", "foxglove"):
+        importlib.import_module(module)  # so that their __version__ is what is read
+    _versions.cache_clear()  # read again, now that every module is imported
     got = package_versions()
     assert got.pop("python") == platform.python_version()
     for name in ("numpy", "scipy", "simpy", "casadi", "mcap", "foxglove-sdk"):

@@ -400,11 +400,59 @@ def test_signal_inside_a_log_write_waits_for_the_next_write(tmp_path):
     assert exc.value.status == 130
     with pytest.raises(Interrupted):  # swallowed: the next write raises it again
         log.write("/loop/cycle", 1.5, {"t": 1.5})
+    with pytest.raises(Interrupted):  # armed, but outside the log's code: at once
+        guard.handler(signal.SIGINT, sys._getframe())
     guard.closing = True
     writer.close()
     got = [(topic, m["t"]) for topic, _, m in LogReader(str(tmp_path / "run.mcap")).messages()]
     assert got == [("/loop/a/loop/cycle", 0.5), ("/loop/a/loop/cycle", 1.0),
                    ("/loop/a/loop/cycle", 1.5)]
+
+
+def test_paced_log_raises_a_signal_when_its_write_returns(tmp_path):
+    """A paced run (--realtime) may be wall seconds from its next message: there a signal
+    held inside a write is raised as soon as that write returns, after its message."""
+    from cosim.runner import Interrupted, _GuardedLog, _SignalGuard
+
+    guard = _SignalGuard()
+    writer = LogWriter(str(tmp_path / "run.mcap"), scenario={}, seed=0, cosim_version="t")
+
+    class Probe:  # the writer, with a signal delivered in the middle of the write
+        def write(self, topic, t, msg):
+            guard.handler(signal.SIGINT, sys._getframe())  # _GuardedLog.write is a caller
+            writer.write(topic, t, msg)
+
+    log = _GuardedLog(Probe(), guard, armed=True)
+    with pytest.raises(Interrupted) as exc:
+        log.write("/loop/cycle", 0.5, {"t": 0.5})
+    assert exc.value.status == 130
+    guard.closing = True
+    writer.close()
+    assert [m["t"] for _, _, m in LogReader(str(tmp_path / "run.mcap")).messages()] == [0.5]
+
+
+def test_signal_while_the_log_closes_is_reported(tmp_path, monkeypatch):
+    """A real SIGINT delivered while the finished run's log is being closed cannot cut the
+    footer; the log is complete, and the run reports the interruption (exit 130)."""
+    from cosim import scenario
+    from cosim.runner import Interrupted, simulate_scenario
+
+    close = LogWriter.close
+
+    def close_with_a_signal(self):
+        os.kill(os.getpid(), signal.SIGINT)  # its handler runs at the next bytecode
+        close(self)
+
+    monkeypatch.setattr(LogWriter, "close", close_with_a_signal)
+    sc = scenario.load(str(ROOT / "scenarios" / "paper-table1.toml"), ["run.duration=0.5"])
+    out = tmp_path / "run.mcap"
+    with pytest.raises(Interrupted) as exc:
+        simulate_scenario(sc, out=out, handle_signals=True)
+    assert exc.value.status == 130
+    reader = LogReader(str(out))
+    assert sum(1 for _ in reader.messages()) > 0 and not parts(out)
+    with open(out, "rb") as f:
+        assert make_reader(f).get_summary() is not None  # the footer and summary are there
 
 
 def count_intact_messages(part: Path) -> int:

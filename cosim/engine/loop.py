@@ -29,7 +29,7 @@ from cosim.engine.stepper import run_until
 from cosim.log.loop_log import LoopLog
 from cosim.names import LINKS
 from cosim.network.packet import Packet
-from cosim.round import Round
+from cosim.round import BareRound, Round
 from cosim.spec import LinkSpec, LoopSpec, resolve_deadline
 
 INF = math.inf
@@ -110,7 +110,7 @@ class Loop:
             self.uplink = LinkShare(links[0], self._uplink_depart)
             self.downlink = LinkShare(links[1], self._downlink_depart)
         self.sensor_rngs = [spec.rng("sensor", i) for i in range(self.ks)]
-        self.rounds: dict[int, Round] = {}
+        self.rounds: dict[int, Round | BareRound] = {}  # bare: the lean path's (round.py)
         self.cycle_times: list[float | None] = []
         self.cycle_lost: list[bool] = []
         self.cycle_any_drop: list[bool] = []
