@@ -73,10 +73,10 @@ class _SignalGuard:
     Without a guarded log (``--no-log``) nothing would raise it later, so cosim.log
     code (a module being imported) does not hold it. The handler calls ``on_signal``
     whenever it runs, so if something swallows the exception, the next log write
-    raises it again; a signal still remembered when the simulation ends is raised
-    then (:meth:`check`). Once ``closing`` is set (the log is being finished),
-    signals are only remembered, so a second Ctrl-C cannot cut the summary and
-    footer.
+    raises it again. Once ``closing`` is set (the log is being finished), signals
+    are only remembered, so a second Ctrl-C cannot cut the summary and footer; a
+    signal still remembered once the log is closed is raised then
+    (:func:`simulate_scenario`).
     """
 
     __slots__ = ("closing", "depth", "on_signal", "signum")
@@ -256,11 +256,10 @@ def simulate_scenario(
                     if handle_signals and sink is not None else sink)
         loop = Cell(loop_specs(sc, seed), log=log, progress=progress, realtime=realtime)
         result = loop.run()
-        guard.check()  # a signal deferred in the last write
         guard.closing = True  # a signal from here on cannot cut the log's summary/footer
         if writer is not None:
             writer.close()
-        if guard.signum is not None:  # one came while the log was closed: say so
+        if guard.signum is not None:  # held in the last write, or while the log closed
             raise Interrupted(128 + guard.signum)
     except (Interrupted, KeyboardInterrupt) as exc:
         guard.closing = True
