@@ -1,12 +1,17 @@
-"""The counter-based streams: Philox4x64-10 in numpy against numpy's Philox, random access."""
+"""The counter-based streams: Philox4x64-10 (compiled, and in numpy) against numpy's Philox,
+random access."""
 
 from __future__ import annotations
+
+import shutil
+import sysconfig
 
 import numpy as np
 import pytest
 from scipy import stats
 from scipy.special import gammainc
 
+from cosim.network import counter
 from cosim.network.counter import (
     CounterStream,
     exponential,
@@ -30,8 +35,41 @@ def test_known_answer():
                                      0xD7E772CEE186176B, 0x7E68B68AEC7BA23B]
 
 
+@pytest.fixture(params=["compiled", "numpy"])
+def evaluator(request, monkeypatch):
+    """Each evaluator of words at arbitrary indices in turn (the compiled one where built)."""
+    if request.param == "numpy":
+        monkeypatch.setattr(counter, "_c_words", None)
+    elif counter._c_words is None:
+        pytest.skip("cosim.network._philox is not built (no C compiler at install)")
+    return request.param
+
+
+def test_the_compiled_evaluator_is_built_where_a_compiler_is():
+    cc = (sysconfig.get_config_var("CC") or "cc").split()[0]
+    if shutil.which(cc) is None:
+        pytest.skip(f"no C compiler ({cc}): the install uses numpy's evaluator")
+    assert counter._c_words is not None, "setup.py did not build cosim.network._philox"
+
+
+def test_the_compiled_evaluator_refuses_bad_buffers():
+    if counter._c_words is None:
+        pytest.skip("cosim.network._philox is not built")
+    idx, key = np.arange(4, dtype=np.uint64), np.zeros(2, dtype=np.uint64)
+    with pytest.raises(TypeError, match="idx"):
+        counter._c_words(idx.astype(np.float64), key, np.empty(4, dtype=np.uint64))
+    with pytest.raises(ValueError, match="contiguous"):  # numpy's own refusal
+        counter._c_words(idx, key, np.empty(8, dtype=np.uint64)[::2])
+    with pytest.raises(BufferError):  # read-only
+        counter._c_words(idx, key, b"\0" * 32)
+    with pytest.raises(ValueError, match="out"):
+        counter._c_words(idx, key, np.empty(3, dtype=np.uint64))
+    with pytest.raises(ValueError, match="pairs"):
+        counter._c_words(idx, np.zeros(3, dtype=np.uint64), np.empty(4, dtype=np.uint64))
+
+
 @pytest.mark.parametrize("seed", [0, 5, 2**63 + 11])
-def test_vectorised_philox_is_numpys(seed):
+def test_vectorised_philox_is_numpys(seed, evaluator):
     key = np.random.SeedSequence(seed).generate_state(2, np.uint64)
     rng = np.random.default_rng(seed % 2**32)
     ks = np.concatenate([np.arange(50), rng.integers(0, 2**63, 200, dtype=np.int64),
@@ -44,7 +82,7 @@ def test_vectorised_philox_is_numpys(seed):
     assert np.array_equal(uniforms_of(stream_words(np.arange(1000), key)), start)
 
 
-def test_several_keys_share_one_pass():
+def test_several_keys_share_one_pass(evaluator):
     keys = np.stack([np.random.SeedSequence(s).generate_state(2, np.uint64) for s in (1, 2, 3)])
     ctr = np.random.default_rng(6).integers(0, 2**62, 9000).astype(np.uint64)  # 3 passes
     blocks = philox4x64(ctr, keys)

@@ -4,7 +4,8 @@ The SimPy link draws frame bits in contiguous windows (numpy's own Philox,
 :meth:`cosim.network.service.FrameService.cumulative_bits`), idle frames
 included; the alternative is to draw only the frames that serve bits, at
 random access (:meth:`~cosim.network.service.FrameService.bits_at`: the
-vectorised Philox4x64-10 of :mod:`cosim.network.counter`, written in numpy
+Philox4x64-10 of :mod:`cosim.network.counter` at chosen counters, compiled
+where the install built ``cosim.network._philox``, else written in numpy
 uint64 arithmetic, or numpy's Philox run by run). This script times, in one
 process (CPU time, best of ``--repeat``), at the link of ``tools/bench_link.py``
 (n = 200, snr = 20, rayleigh, fbl, e = 1e-3):
@@ -16,7 +17,8 @@ process (CPU time, best of ``--repeat``), at the link of ``tools/bench_link.py``
 
 and prints each as a ratio to the baseline, and, per w, the cost of one
 packet's draws at random access against that of the ``--gap`` frames a
-contiguous window spends on it (below 1: random access is cheaper). The
+contiguous window spends on it (below 1: random access is cheaper), with the
+compiled evaluator and with the numpy one (the ratio of the two). The
 default gap, 110 frames, is that of ``tools/bench_link.py`` at light load
 (0.2) and T_f = 0.13 ms; there the idle frames cost about 40 % of a packet.
 
@@ -31,6 +33,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from cosim.network import counter
 from cosim.network.service import FrameService
 
 
@@ -63,12 +66,25 @@ def main(argv: list[str] | None = None) -> None:
     rng = np.random.default_rng(0)
     starts = k0 + np.cumsum(rng.geometric(1.0 / args.gap, args.arrivals)).astype(np.int64)
     print(f"{args.arrivals} scattered runs of w frames, {args.gap:g} frames apart on average:")
+    compiled = counter._c_words
+    if compiled is None:
+        print("  (cosim.network._philox is not built: the numpy evaluator only)")
     for w in (1, 2, 4, 8):
         frames = (starts[:, None] + np.arange(w)).ravel()
-        per = best(lambda fr=frames: np.cumsum(svc.bits_at(fr)), args.repeat) / frames.size
-        print(f"  w = {w}: {per * 1e9:6.1f} ns per frame ({per / base:5.1f}x); "
-              f"a packet's w frames cost {w * per / (args.gap * base):.2f} of its "
-              f"{args.gap:g} window frames")
+        per = {}
+        for name, words in (("compiled", compiled), ("numpy", None)):
+            if name == "compiled" and words is None:
+                continue
+            counter._c_words = words
+            per[name] = best(lambda fr=frames: np.cumsum(svc.bits_at(fr)),
+                             args.repeat) / frames.size
+        counter._c_words = compiled
+        line = "; ".join(f"{name} {t * 1e9:6.1f} ns per frame ({t / base:5.1f}x), a packet's "
+                         f"w frames {w * t / (args.gap * base):.2f} of its {args.gap:g} window "
+                         f"frames" for name, t in per.items())
+        ratio = (f"; numpy / compiled {per['numpy'] / per['compiled']:.1f}x"
+                 if "compiled" in per else "")
+        print(f"  w = {w}: {line}{ratio}")
 
 
 if __name__ == "__main__":

@@ -21,15 +21,17 @@ gammaincinv(m, u) / m`` (Gamma(m, 1/m) by inversion, ``scipy.special``);
 (:class:`cosim.network.server.ServerLink`): ``-log1p(-u)`` indexed by packet
 ``seq``. How frame bits follow from these draws is :mod:`cosim.network.service`.
 
-Two evaluators give the same words (tests check both against numpy's Philox
+Three evaluators give the same words (tests check each against numpy's Philox
 and the known-answer vector): numpy's own Philox for contiguous index ranges
 (C speed, repositioned in about 0.1 us; also for index sets filling much of
-their span, read from the whole span), and :func:`philox4x64`,
-Philox4x64-10 written vectorised in numpy uint64 arithmetic, for arbitrary
-index sets (:func:`stream_words`; :func:`joint_words_at` draws several streams
-at the same indices in one pass over their counters). Nothing is drawn for
-indices never asked for beyond the rest of their block of four, or of a span
-drawn whole.
+their span, read from the whole span); for arbitrary index sets
+(:func:`stream_words`; :func:`joint_words_at` draws several streams at the
+same indices in one call), the compiled ``cosim.network._philox`` (about 13 ns
+a block of four words per stream) where the install built it, else
+:func:`philox4x64`, Philox4x64-10 written vectorised in numpy uint64
+arithmetic (about 10x slower). Integer arithmetic only: which evaluator ran
+never changes a word. Nothing is drawn for indices never asked for beyond the
+rest of their block of four, or of a span drawn whole.
 """
 
 from __future__ import annotations
@@ -39,8 +41,14 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+try:  # the compiled evaluator (setup.py builds it where a C compiler is found)
+    from cosim.network._philox import words as _c_words
+except ImportError:  # pragma: no cover - an install without a C compiler: numpy's words
+    _c_words = None
+
 __all__ = ["DEFAULT_BLOCK", "CounterStream", "Transform", "as_seed_sequence", "philox4x64",
-           "joint_words_at", "stream_words", "uniforms_of", "exponential", "identity"]
+           "joint_words_at", "numpy_stream_words", "stream_words", "uniforms_of", "exponential",
+           "identity"]
 
 DEFAULT_BLOCK = 4096
 """Kept for signatures: the streams have no blocks any more (the argument is ignored)."""
@@ -63,6 +71,7 @@ _CONVERT_MAX = 16384
 """Words up to which a range's uniforms are converted in numpy (one pass each, faster than
 ``Generator.random``'s per-word conversion while the arrays stay in cache; same floats)."""
 _RUN_COST, _CALL_COST = 40, 6000  # in units of ~35 ns: see joint_words_at
+_C_CALL_COST = 60  # the same: a call of the compiled evaluator (~2 us with its arrays)
 _SPAN_WORDS = 8
 """Words numpy's Philox draws in one unit of ~35 ns (:func:`joint_words_at`'s cost model)."""
 _SPAN_MAX = 1 << 21
@@ -182,10 +191,23 @@ def philox4x64(ctr: np.ndarray, key: np.ndarray) -> np.ndarray:
 def stream_words(idx: np.ndarray, key: np.ndarray) -> np.ndarray:
     """Words ``w_k`` of a stream with Philox ``key`` at indices ``idx`` (any order), vectorised.
 
-    Word ``k mod 4`` of :func:`philox4x64` at counter ``k // 4 + 1``; a block
+    Word ``k mod 4`` of Philox4x64-10 at counter ``k // 4 + 1``; a block
     shared by neighbouring indices is computed once when ``idx`` is sorted.
     ``key`` may be an (s, 2) array of s keys: then an (s, n) array, one row per key.
+    The compiled evaluator where it is built, else :func:`numpy_stream_words`.
     """
+    if _c_words is None:
+        return numpy_stream_words(idx, key)
+    ks = np.ascontiguousarray(idx, dtype=np.uint64).ravel()
+    keys = np.ascontiguousarray(key, dtype=np.uint64)
+    out = np.empty(keys.shape[:-1] + (ks.size,), dtype=np.uint64)
+    _c_words(ks, keys, out)
+    return out
+
+
+def numpy_stream_words(idx: np.ndarray, key: np.ndarray) -> np.ndarray:
+    """:func:`stream_words` by :func:`philox4x64` (numpy only; the fallback, and the
+    second implementation the tests hold the compiled one to)."""
     ks = np.asarray(idx, dtype=np.uint64).ravel()
     if ks.size == 0:
         return np.empty(np.asarray(key).shape[:-1] + (0,), dtype=np.uint64)
@@ -377,13 +399,17 @@ def joint_words_at(streams: Sequence[CounterStream], indices: np.ndarray) -> np.
         raise ValueError("indices must be >= 0")
     brk = np.flatnonzero(idx[1:] != idx[:-1] + 1) + 1
     # Cost model (measured, per stream, in units of ~35 ns): numpy's Philox ~1.3 us per
-    # run + 4.5 ns per index of the run; the vectorised Philox ~200 us per call (shared
-    # by the streams) + 150-200 ns per block of four, about n / 4 + 3 runs / 4 blocks
-    # for n indices in runs of consecutive ones.
+    # run + 4.5 ns per index of the run; for about n / 4 + 3 runs / 4 blocks of four (n
+    # indices in runs of consecutive ones), the compiled evaluator ~2 us per call + 13 ns
+    # per block, the vectorised numpy Philox ~200 us per call (both shared by the streams)
+    # + 150-200 ns per block.
     span = int(idx.max()) - lo + 1
     runs = brk.size + 1
     by_run = _RUN_COST * runs
-    vectorised = (5 * idx.size + 15 * runs) // 4 + _CALL_COST // len(streams)
+    if _c_words is not None:
+        vectorised = (idx.size + 3 * runs) // 11 + _C_CALL_COST // len(streams)
+    else:
+        vectorised = (5 * idx.size + 15 * runs) // 4 + _CALL_COST // len(streams)
     if span <= _SPAN_MAX and _RUN_COST + span // _SPAN_WORDS < min(by_run, vectorised):
         off = idx - lo  # dense: read from the whole span
         for row, st in zip(out, streams, strict=True):
