@@ -17,6 +17,7 @@ from cosim import scenario_domain as domain
 from cosim.errors import ScenarioError
 from cosim.fmt import literal as _fmt
 from cosim.scenario_keys import KEYS, shown
+from cosim.streams import first_collision
 
 #: sections a loop entry may override
 LOOP_SECTIONS = ("plant", "sensing", "control")
@@ -110,7 +111,7 @@ def check_loops(entries: list[dict[str, Any]], top: dict[str, Any],
     """Validate the entries against the top-level values; their canonical form.
 
     ``resolve``: :func:`cosim.scenario.resolve`, which checks one loop's flat values."""
-    out, names, scs = [], set(), []
+    out, names, scs, order = [], set(), [], []
     for e in entries:
         name, count = e["name"], e["count"]
         if count is not None and (isinstance(count, bool) or not isinstance(count, int)
@@ -130,10 +131,18 @@ def check_loops(entries: list[dict[str, Any]], top: dict[str, Any],
             if n in names:
                 raise ScenarioError(f"loops.{name}: loop name {n!r} is not unique")
             names.add(n)
+            order.append((n, name))
         out.append(entry)
     if len(names) > MAX_LOOPS:
         raise ScenarioError(f"loops: {len(names)} loops, at most {MAX_LOOPS}")
     if len(names) > 1:
+        keys = ["", *(n for n, _ in order[1:])]  # the first loop keeps the plain names
+        clash = first_collision(keys)
+        if clash is not None:
+            (a, _), (b, entry) = (order[keys.index(x)] for x in clash)
+            raise ScenarioError(f"loops.{entry}.name: loop {b!r} would draw the same random "
+                                f"numbers as loop {a!r} (their random streams' names have the "
+                                "same CRC-32): rename one")
         domain.shared_snc_check(scs, len(names))
         for e in out:
             if loop_flat(top, e["overrides"]).get("control.p1") == "joint":

@@ -21,7 +21,7 @@ import numpy as np
 from cosim.budget import design_allocation, multi_loop_allocations, network_model
 from cosim.scenario import Scenario
 from cosim.scenario_plant import discrete_pair
-from cosim.streams import component_rng, component_seed
+from cosim.streams import component_rng, component_seed, stream_name
 from cosim.theory import Allocation, NetworkModel, agv_discrete
 
 INF = math.inf
@@ -177,17 +177,6 @@ class LoopSpec:
     def rng(self, component: str, index: int = 0) -> np.random.Generator:
         """The sequential random stream of ``component`` (e.g. "sensor", "arrivals")."""
         return component_rng(self.seed, stream_name(self.stream, component), index)
-
-
-def stream_name(loop: str, component: str) -> str:
-    """The random-stream name of a component of the loop whose streams are keyed ``loop``.
-
-    ``""`` (the loop of a scenario without ``[[loops]]``, and the first loop of one
-    with them): the component's own name, today's streams; any other loop:
-    ``loop/<name>/<component>``. So a loop's draws depend on its name only, never on
-    the other loops, and adding a loop changes no draw of the loops already there.
-    """
-    return component if not loop else f"loop/{loop}/{component}"
 
 
 def _frozen(a: Any) -> np.ndarray:

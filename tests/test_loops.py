@@ -117,6 +117,25 @@ def test_adding_a_loop_changes_no_draw_of_the_others():
                           s3["a"].rng("sensor", 0).normal(size=5))
 
 
+def test_loops_whose_stream_names_collide_are_refused():
+    """"plumless" and "buckeroo" have the same CRC-32 (a known pair), so the streams
+    loop/<name>/<component> of equal-length names do too: the same draws for two loops."""
+    import zlib
+
+    from cosim.streams import first_collision
+
+    assert zlib.crc32(b"plumless") == zlib.crc32(b"buckeroo")
+    assert zlib.crc32(b"loop/plumless/sensor") == zlib.crc32(b"loop/buckeroo/sensor")
+    assert first_collision(["", "plumless", "buckeroo"]) == ("plumless", "buckeroo")
+    assert first_collision(["", "plumless", "other", "cell-0", "cell-1"]) is None
+    loops = [{"name": n} for n in ("first", "plumless", "other", "buckeroo")]
+    with pytest.raises(cosim.ScenarioError, match=r"^loops\.buckeroo\.name: .*'plumless'"):
+        scenario.from_dict({"run": {"duration": 1.0}, "loops": loops})
+    ok = loop_specs(scenario.from_dict({"run": {"duration": 1.0}, "loops": loops[:3]}))
+    draws = [s.rng("sensor", 0).normal(size=4).tolist() for s in ok]
+    assert len({tuple(d) for d in draws}) == 3
+
+
 @pytest.mark.parametrize("m", [2, 7, 23, 24, 50])
 def test_identical_loops_get_the_single_loop_stage_at_a_share(m):
     rep = cosim.bounds(scenario.from_dict({"loops": [{"name": "agv", "count": m}]}))
