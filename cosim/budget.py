@@ -187,10 +187,28 @@ def bounds_report(sc: Scenario) -> dict[str, Any]:
         "uplink_deadline_below_batch": bool(alloc.D_u_max < batch),
         "downlink_deadline_below_frame": bool(alloc.D_d_max < t_fd),
         "max_loops": max_loops(net),
+        "allocation_violates": violated_limits(net, alloc),
         "bound": sc["network"]["bound"],
         "snc": side_by_side(net, alloc, snc_bound(sc)),
     }
     return rep
+
+
+def violated_limits(net: NetworkModel, alloc: Allocation) -> list[str]:
+    """The limits of the network stage that ``alloc`` breaks, in this order: ``"W_0"``
+    (W_u + W_d above the band), ``"D_0"`` (D_c,max above the cycle deadline),
+    ``"eps_max"`` (eps_c above it) and ``"capacity"`` (C_i below lambda_i). Empty for
+    the network-stage optimum; a fixed open-loop allocation may break any of them."""
+    out = []
+    if alloc.W_u + alloc.W_d > net.bandwidth_total * (1.0 + 1e-9):
+        out.append("W_0")
+    if alloc.D_c_max > net.cycle_deadline * (1.0 + 1e-9):
+        out.append("D_0")
+    if alloc.eps_c > net.eps_max:
+        out.append("eps_max")
+    if alloc.C_u < alloc.lambda_u or alloc.C_d < alloc.lambda_d:
+        out.append("capacity")
+    return out
 
 
 def fdma_allocations(scenarios: list[Scenario]) -> tuple[list[NetworkModel],

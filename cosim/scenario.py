@@ -275,6 +275,10 @@ def _cross_checks(v: dict[str, Any], given: dict[str, Any], dims: tuple[int, int
             raise ScenarioError(f"{p}snr_db: give snr or snr_db, not both")
         if v[p + "snr_db"] is not None:
             v[p + "snr"] = domain.snr_from_db(p + "snr_db", v[p + "snr_db"])
+        for key in ("bandwidth", "eps"):
+            if v[p + key] is not None and closed:
+                raise ScenarioError(f"{p}{key}: a fixed allocation of run.mode = 'open-loop'; "
+                                    "in closed loop the network stage sets it")
         service = v[p + "service"]
         if service != "fading" and closed:
             raise ScenarioError(f"{p}service: {service!r} is a verification mode and needs "

@@ -335,3 +335,28 @@ def test_decay_rate_at_the_minimum_bandwidth_is_the_design_theta():
     lam = 280e3
     w = up.min_bandwidth(lam)
     assert up.decay_rate(lam, w) == pytest.approx(1e-3, rel=1e-9)
+
+
+@pytest.mark.parametrize("sets, broken", [
+    ([], []),  # the network-stage optimum keeps every limit
+    (['run.mode="open-loop"', "network.uplink.bandwidth=2e6",
+      "network.downlink.bandwidth=2e6"], ["W_0"]),  # 4 MHz in a 1.5 MHz band
+    (['run.mode="open-loop"', "network.uplink.deadline=5"], ["D_0"]),  # D_c > 0.15 s
+    (['run.mode="open-loop"', "network.uplink.bandwidth=5e4"], ["capacity"]),
+    (['run.mode="open-loop"', "network.uplink.eps=0.5"], ["eps_max"]),
+])
+def test_bounds_name_the_limits_a_fixed_allocation_breaks(sets, broken):
+    """`cosim bounds`'s `feasible` is the network stage's; `allocation_violates` holds the
+    allocation in force to W_0, D_0, eps_max and lambda_i, computed here by hand."""
+    from pathlib import Path
+
+    from cosim import bounds, scenario
+
+    table1 = Path(__file__).resolve().parents[1] / "scenarios" / "paper-table1.toml"
+    rep = bounds(scenario.load(table1, sets))
+    assert rep["feasible"]
+    assert rep["allocation_violates"] == broken
+    assert ("W_0" in broken) == (rep["W_u"] + rep["W_d"] > rep["W_0"])
+    assert ("D_0" in broken) == (rep["D_c_max"] > rep["D_0"])
+    assert ("capacity" in broken) == (rep["C_u"] < rep["lambda_u"] or rep["C_d"] < rep["lambda_d"])
+    assert ("eps_max" in broken) == (rep["eps_c"] > 0.1)

@@ -75,6 +75,9 @@ def test_every_key_has_a_documented_default_and_unit_text():
         ({"sweep": {"parameter": "sensing.ks", "values": [1, 2.5]}}, "sweep.values[1]",
          "integer"),
         ({"network": {"uplink": 3}}, "network.uplink", "table"),
+        # the fixed allocation of open loop is refused in closed loop (it would be ignored)
+        ({"network": {"uplink": {"bandwidth": 2e5}}}, "network.uplink.bandwidth", "open-loop"),
+        ({"network": {"downlink": {"eps": 0.5}}}, "network.downlink.eps", "open-loop"),
     ],
 )
 def test_bad_input_names_the_key(raw, key, words):

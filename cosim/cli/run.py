@@ -203,7 +203,9 @@ def cmd_bounds(args: argparse.Namespace) -> int:
         ("copies of this loop that fit W_0", f"{rep['max_loops']}"),
         ("network stage", feas),
         (f"allocation ({rep['allocation']})", f"W_u = {si(rep['W_u'], 'Hz')}, "
-                                              f"W_d = {si(rep['W_d'], 'Hz')}"),
+                                              f"W_d = {si(rep['W_d'], 'Hz')}"
+         + (f"  (breaks {', '.join(rep['allocation_violates'])})"
+            if rep["allocation_violates"] else "")),
         ("loss eps_u, eps_d", f"{rep['eps_u']:.3g}, {rep['eps_d']:.3g}"),
         ("loop loss eps_c", f"{rep['eps_c']:.3g} (log10 = {rep['log10_eps_c']:.2f})"),
         ("delay bounds D_u, D_d", f"{si(rep['D_u_max'], 's')}, {si(rep['D_d_max'], 's')}"),
