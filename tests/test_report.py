@@ -144,3 +144,23 @@ def test_cosim_report_subprocess(store, fig3a_report, tmp_path):
                           "--out", str(tmp_path / "x")], cwd=ROOT, capture_output=True,
                          text=True, timeout=60)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_two_reports_of_one_store_are_identical(store, fig3a_report, tmp_path):
+    """No wall-clock value in a report: the same store gives the same pages, and its
+    scenarios come in the order they were stored."""
+    from cosim.cli.validate import cmd_report
+    from cosim.montecarlo.store import Store
+
+    pages = []
+    for name in ("a", "b"):
+        out = tmp_path / name
+        assert cmd_report(argparse.Namespace(store=str(store), out=str(out), scenario=None)) == 0
+        pages.append([(out / f).read_bytes() for f in ("index.html", "summary.md")])
+    assert pages[0] == pages[1]
+    with Store(store, create=False) as st:
+        sources = [s["source"] for s in st.scenarios()]
+        created = st.conn.execute("SELECT created FROM scenario").fetchall()
+    assert [Path(s).name for s in sources] == ["paper-table1.toml",  # the fixtures' order
+                                               "paper-fig3a-ks-calibrated.toml"]
+    assert all(c == (None,) for c in created)

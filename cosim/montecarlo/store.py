@@ -5,7 +5,11 @@ Tables:
 
 * ``scenario(hash, source, scenario, cosim_version, created)``: ``hash`` is
   :meth:`cosim.scenario.Scenario.digest` of the scenario with its ``--set``
-  overrides (sweep table included); ``scenario`` its canonical JSON.
+  overrides (sweep table included); ``scenario`` its canonical JSON;
+  ``created`` is NULL (it held the wall-clock time of the first write, but a
+  wall-clock value belongs only in a ``wall_*`` field; the column stays so
+  that older stores are still read). Scenarios are listed in the order they
+  were first stored.
 * ``point(hash, point, overrides, model)``: one row per sweep point, the
   overrides and the :func:`~cosim.montecarlo.model.point_model` (JSON) that
   every replication of the point was counted against. Written once; a
@@ -26,7 +30,6 @@ from __future__ import annotations
 import json
 import os
 import sqlite3
-import time
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -176,7 +179,7 @@ class Store:
         with self.conn:
             self.conn.execute(
                 "INSERT OR IGNORE INTO scenario VALUES (?, ?, ?, ?, ?)",
-                (digest, source, scenario_json, __version__, time.time()))
+                (digest, source, scenario_json, __version__, None))
             for i, (overrides, model) in enumerate(points):
                 self.conn.execute(
                     "INSERT OR IGNORE INTO point VALUES (?, ?, ?, ?)",
@@ -185,10 +188,10 @@ class Store:
         return [p["model"] for p in self.points(digest)]
 
     def scenarios(self) -> list[dict[str, Any]]:
-        """Stored scenarios, oldest first: hash, source, scenario (JSON text), created."""
-        rows = self.conn.execute(
-            "SELECT hash, source, scenario, created FROM scenario ORDER BY created, hash")
-        return [{"hash": h, "source": s, "scenario": j, "created": c} for h, s, j, c in rows]
+        """Stored scenarios in the order they were first stored: hash, source, scenario
+        (JSON text)."""
+        rows = self.conn.execute("SELECT hash, source, scenario FROM scenario ORDER BY rowid")
+        return [{"hash": h, "source": s, "scenario": j} for h, s, j in rows]
 
     def points(self, digest: str) -> list[dict[str, Any]]:
         """The points of a scenario: index, overrides, model."""

@@ -25,7 +25,6 @@ from __future__ import annotations
 import base64
 import html
 import json
-import time
 from pathlib import Path
 from typing import Any
 
@@ -315,8 +314,7 @@ def write_report(store: str | Path, out: str | Path, *, scenario: str | None = N
     h += [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>cosim validation report"
           f"</title><style>{_CSS}</style></head><body>",
           "<h1>cosim Monte Carlo validation</h1>",
-          f"<p class='note'>Store <code>{html.escape(str(store))}</code>, written "
-          f"{time.strftime('%Y-%m-%d %H:%M:%S')}. {_NOTE}</p>"]
+          f"<p class='note'>Store <code>{html.escape(str(store))}</code>. {_NOTE}</p>"]
     md += ["# cosim Monte Carlo validation", "",
            f"Store `{store}`. " + _NOTE.replace("<b>", "**").replace("</b>", "**")
            .replace("&le;", "<="), ""]
