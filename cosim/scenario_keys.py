@@ -120,7 +120,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
                            check=_ge1),
         "fading": Key("choice", "rayleigh", "", "block fading of the power gain",
                       choices=FADINGS),
-        "nakagami_m": Key("float", 1.0, "", "Nakagami shape m in [1/2, 1e4] (fading = "
+        "nakagami_m": Key("float", 1.0, "1", "Nakagami shape m in [1/2, 1e4] (fading = "
                           "nakagami)", check=lambda v: None if v >= 0.5 else "must be >= 0.5"),
         "rate_model": Key("choice", "fbl", "", "service rate formula",
                           choices=RATE_MODELS),

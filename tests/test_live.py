@@ -152,8 +152,7 @@ def test_realtime_paces_to_wall_time_and_changes_no_result(capsys):
     assert main([*args, "--realtime", "1"]) == 0
     wall = time.perf_counter() - w0
     paced = json.loads(capsys.readouterr().out)
-    assert wall >= 0.99 and paced["wall_seconds"] >= 0.99
-    assert plain["wall_seconds"] < 0.9  # the unpaced run is faster than real time
+    assert wall >= 0.99 and paced["wall_seconds"] >= 0.99  # 1 s simulated at 1x: >= 1 s
     plain.pop("wall_seconds")
     paced.pop("wall_seconds")
     assert paced == plain

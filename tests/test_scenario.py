@@ -37,11 +37,18 @@ def test_table_one_file_matches_defaults():
     assert scenario.load(TABLE1).data == scenario.from_dict({}).data
 
 
-def test_every_key_has_a_documented_default_and_unit_text():
+def test_every_key_has_a_documented_default_and_unit_text(capsys):
+    from cosim.cli import main
+
+    assert main(["keys"]) == 0
+    listing = dict(line.split(" = ", 1) for line in capsys.readouterr().out.splitlines())
     for key, spec in scenario.KEYS.items():
         assert spec.doc, key
         if not spec.optional:
             assert spec.default is not None, key
+        if spec.kind == "float":  # a quantity: its unit ("1" if dimensionless), as listed
+            assert spec.unit, key
+            assert f"[{spec.unit}]  {spec.doc}" in listing[key], key
 
 
 @pytest.mark.parametrize(
