@@ -2,14 +2,17 @@
 
 Used by ``cosim run`` and by the Monte Carlo executors. A run interrupted by
 SIGINT or SIGTERM (``handle_signals=True``) still finishes its log (summary
-and footer written): the signal is never acted on in the middle of a log
-write, and a second signal while the log is being finished is ignored;
+and footer written, after the metadata record ``interrupted`` naming the signal
+and the simulated time reached, docs/model.md section 4.6): the signal is never
+acted on in the middle of a log write, and a second signal while the log is being
+finished is ignored;
 :class:`Interrupted` carries the exit status (130 or 143). A SIGKILL-ed run
 leaves ``RUN.mcap.<pid>.<random>.part``, readable up to its last flush (the loop flushes
 every second of wall time).
 
 :func:`verify_log` re-runs a logged scenario and seed and compares the two
-logs (``cosim replay --verify``).
+logs (``cosim replay --verify``); an interrupted log, with a re-run stopped just past
+the time it records.
 """
 
 from __future__ import annotations
@@ -61,6 +64,23 @@ def _in_log_code(frame: Any) -> bool:
             return True
         frame = frame.f_back
     return False
+
+
+class _Stopped(BaseException):
+    """The run reached ``stop_after`` (:func:`simulate_scenario`); a ``BaseException`` so
+    that no ``except Exception`` in the simulation takes it for an error."""
+
+
+def _stopping(progress: Callable[[float], None] | None,
+              stop_after: float) -> Callable[[float], None]:
+    """``progress`` that raises :class:`_Stopped` once the simulated time passes
+    ``stop_after`` [s] (every event up to ``stop_after`` has been processed then)."""
+    def report(t: float) -> None:
+        if progress is not None:
+            progress(t)
+        if t > stop_after:
+            raise _Stopped(t)
+    return report
 
 
 class _SignalGuard:
@@ -186,7 +206,8 @@ def simulate_scenario(
     live_port: int | None = None,
     realtime: float | None = None,
     on_live: Callable[[str], None] | None = None,
-) -> CellResult:
+    stop_after: float | None = None,
+) -> CellResult | None:
     """Simulate every loop of ``sc``; with ``out``, write the MCAP log there.
 
     ``seed`` overrides ``run.seed``; ``progress`` is called with the simulated time
@@ -200,7 +221,9 @@ def simulate_scenario(
     ``ws://`` address once it listens); ``realtime``: simulated seconds per wall
     second (:class:`cosim.engine.pacing.Pacer`; None: unpaced). Neither changes
     the result. :class:`~cosim.errors.UsageError` naming ``--live``/``--port``
-    if the server cannot start.
+    if the server cannot start. ``stop_after`` [s]: stop at the first progress report
+    past that simulated time, with the log closed (no record of it), and return None
+    (:func:`verify_log` of an interrupted log; the events up to there are the full run's).
     """
     from cosim import engine as engines
     from cosim.engine.cell import Cell
@@ -254,6 +277,8 @@ def simulate_scenario(
         sink: Any = writer if live is None else live if writer is None else TeeLog(writer, live)
         log: Any = (_GuardedLog(sink, guard, armed=realtime is not None)
                     if handle_signals and sink is not None else sink)
+        if stop_after is not None:
+            progress = _stopping(progress, stop_after)
         loop = Cell(loop_specs(sc, seed), log=log, progress=progress, realtime=realtime)
         result = loop.run()
         guard.closing = True  # a signal from here on cannot cut the log's summary/footer
@@ -266,13 +291,20 @@ def simulate_scenario(
         # a KeyboardInterrupt from a solve the signal cut (cosim.control.p1): its signal
         status = (exc.status if isinstance(exc, Interrupted)
                   else 128 + guard.signum if guard.signum is not None else 130)
-        if writer is not None:
+        if writer is not None and not writer.closed:  # cut mid-run: the log says where
+            writer.mark_interrupted(signal.Signals(status - 128).name, status,
+                                    loop.env.now if loop is not None else 0.0)  # model.md 4.6
             writer.close()
         try:
             partial = loop.summary() if loop is not None else None
         except Exception:  # the loop was stopped at an arbitrary point
             partial = None
         raise Interrupted(status, partial) from None
+    except _Stopped:  # stop_after: the log closed as it stands
+        guard.closing = True
+        if writer is not None:
+            writer.close()
+        return None
     except BaseException:
         guard.closing = True
         if writer is not None:
@@ -305,17 +337,22 @@ def _start_live(port: int) -> Any:
 def verify_log(path: str) -> tuple[int, str]:
     """Re-run the logged scenario and seed and compare; (exit status, one line).
 
-    0: identical; 1: a difference, or a log from another cosim version.
+    0: identical; 1: a difference, or a log from another cosim version. A log of a run
+    stopped by a signal (its ``interrupted`` record, docs/model.md 4.6) is compared with
+    a re-run stopped just past the recorded time: its messages must be exactly the
+    re-run's up to there.
     :raises UsageError: the scenario measures compute delay (machine dependent).
-    :raises LogError: a bad log.
+    :raises LogError: a bad log, or one with no intact message (nothing to verify).
     """
     from cosim.log.accumulator import logged_value
     from cosim.log.compare import compare_logs
     from cosim.log.reader import LogReader
-    from cosim.log.replay import logged_scenario
+    from cosim.log.replay import check_has_messages, logged_scenario
 
     reader = LogReader(path)
     meta = reader.metadata  # a bad seed, scenario or version field: LogError naming it
+    cut = reader.interrupted
+    check_has_messages(reader)
     if logged_value(meta["scenario"], "control.compute_delay", 0.0) == "measured":
         raise UsageError(f"--verify: {path} was run with control.compute_delay = 'measured' "
                          "(wall-clock solve times), so a re-run cannot reproduce it")
@@ -329,21 +366,27 @@ def verify_log(path: str) -> tuple[int, str]:
         raise UsageError(f"--verify: {path}: loop {measured[0]} was run with "
                          "control.compute_delay = 'measured' (wall-clock solve times), so a "
                          "re-run cannot reproduce it")
+    lag = max(1e-9 * float(lsc["plant"]["dt"]) for _, lsc in sc.loop_scenarios())
     with tempfile.TemporaryDirectory(prefix="cosim-verify-") as tmp:
         out = os.path.join(tmp, "rerun.mcap")
-        progress = Progress(float(sc["run"]["duration"]), label="re-running")
+        total = float(sc["run"]["duration"]) if cut is None else min(
+            cut.t, float(sc["run"]["duration"]))
+        progress = Progress(total, label="re-running")
         try:
-            run_scenario(sc, seed=meta["seed"], out=out, progress=progress,
-                         handle_signals=True)
+            simulate_scenario(sc, seed=meta["seed"], out=out, progress=progress,
+                              handle_signals=True, stop_after=None if cut is None else cut.t)
         except Interrupted as exc:
             return exc.status, "not verified: interrupted"
         finally:
             progress.close()
-        ok, _, line = compare_logs(path, out)
+        ok, _, line = compare_logs(path, out, cut=None if cut is None else (cut.t, lag))
         if not ok:
             rerun_versions = LogReader(out).metadata["versions"]
             changed = [f"{k} {v} vs {rerun_versions.get(k)}" for k, v in
                        meta["versions"].items() if rerun_versions.get(k) != v]
             if changed:
                 line += f" (package versions differ: {', '.join(changed)})"
+        elif cut is not None:
+            line += (f" (the run was interrupted by {cut.signal} at t = {cut.t:.9g} s; "
+                     "the re-run matched it up to there)")
     return (0 if ok else 1), line

@@ -5,9 +5,10 @@ Hypothesis cuts, flips, deletes and duplicates the bytes and records of a real l
 readable prefix), sets record fields to extremes, and edits its metadata and
 messages; each mutant goes through ``cosim replay``, ``--json``, ``--verify`` and
 ``--plot`` in process (:func:`cosim.cli.main`). The contract: exit 0 (a readable
-prefix; on stderr at most a warning and the figure's line), 1 only for ``--verify``
-naming a difference, or 2 with exactly one line ``cosim: error: ...``; never an
-unhandled exception, and no figure left under its final name on failure.
+prefix; on stderr at most a warning and the figure's line; ``--verify``: at least
+one message compared), 1 only for ``--verify`` naming a difference, or 2 with exactly
+one line ``cosim: error: ...``; never an unhandled exception, and no figure left under
+its final name on failure.
 Derandomised: every run draws the same cases. Findings are kept as explicit cases.
 """
 
@@ -18,6 +19,7 @@ import functools
 import io
 import json
 import os
+import re
 import struct
 import tempfile
 from pathlib import Path
@@ -133,6 +135,9 @@ def check_contract(status: int, out: str, err: str, flags: tuple[str, ...]) -> N
         assert "--verify" in flags and len(out.splitlines()) == 1, (out, err)
     else:
         assert status == 0, (status, out, err)
+        if "--verify" in flags:  # something was compared: a log without a message is exit 2
+            verdict = re.match(r"verified: (\d+) messages identical", out)
+            assert verdict and int(verdict.group(1)) > 0, (out, err)
         assert len(lines) <= 2 and all(line.startswith("cosim: ") for line in lines), err
         assert not any(line.startswith("cosim: error") for line in lines), err
 
@@ -310,6 +315,15 @@ def test_the_base_log_replays_and_verifies(capsys, tmp_path):
 
 
 # --- the fuzzers' findings, kept as explicit cases -------------------------------------------
+
+
+@pytest.mark.parametrize("flags", [("--verify",), ("--verify", "--json")])
+def test_verify_of_a_cut_before_the_first_chunk_is_exit_2(capsys, tmp_path, flags):
+    """Header and metadata, the first chunk cut: no message to compare, so not verified
+    (it was "verified: 0 messages identical", exit 0, without --json)."""
+    data = base_log()
+    first_chunk = next(a for a, _ in records(data) if data[a] == 0x06)
+    assert run_all(capsys, tmp_path, data[: first_chunk + 100], flags) == 2
 
 
 def edited(changes: dict[str, Any], cut_summary: bool = False, drop_metadata: bool = False

@@ -2,11 +2,15 @@
 
 Messages are matched topic by topic in log order; fields named ``wall_*``
 (wall-clock measurements) are ignored. A truncated recorded log is compared
-as a per-topic prefix of the other.
+as a per-topic prefix of the other. A log of an interrupted run (its
+``interrupted`` record, docs/model.md section 4.6) must hold exactly the other's
+messages up to the recorded time: a per-topic prefix, lacking none that the
+other logged before that time, and holding none after it.
 """
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from itertools import zip_longest
 from typing import Any
@@ -47,12 +51,17 @@ def _first_diff(a: Any, b: Any, where: str = "") -> tuple[str, Any, Any] | None:
 _MAX_BACKLOG = 100_000  # messages waiting for their counterpart before giving up
 
 
-def compare_logs(recorded: str, rerun: str) -> tuple[bool, int, str]:
+def compare_logs(recorded: str, rerun: str, *,
+                 cut: tuple[float, float] | None = None) -> tuple[bool, int, str]:
     """Compare two logs topic by topic in log order.
 
-    Returns (identical, messages compared, one-line verdict). The recorded log
-    may be truncated: then its intact messages must be a per-topic prefix of
-    the re-run's.
+    Returns (identical, messages compared, one-line verdict); a recorded log without
+    messages is not verified. The recorded log may be truncated: then its intact
+    messages must be a per-topic prefix of the re-run's. ``cut`` = (t, lag) [s]: the
+    recorded run was interrupted at simulated time t; then its messages must be a
+    per-topic prefix of the re-run's, none later than t, and every re-run message it
+    lacks must be logged at t - lag or later (lag: how far before the clock a message
+    may be stamped, the actuator's 1e-9 T_d; one ns more for rounding).
     """
     ra, rb = LogReader(recorded), LogReader(rerun)
     qa: dict[str, deque] = {}
@@ -60,6 +69,20 @@ def compare_logs(recorded: str, rerun: str) -> tuple[bool, int, str]:
     index: dict[str, int] = {}
     n = 0
     extra_b = 0
+    prefix = ra.truncated or cut is not None  # the re-run may have more
+    high = low = 0
+    if cut is not None:
+        high, low = round(cut[0] * 1e9), math.floor((cut[0] - cut[1]) * 1e9) - 1
+
+    def lacking(topic: str, ns: int) -> str | None:
+        """The verdict on a re-run message the recorded log lacks, logged at ``ns``."""
+        if not prefix:
+            return (f"not verified: the re-run has more {topic} messages than the log "
+                    f"(first extra at t = {ns / 1e9:.9g} s)")
+        if cut is not None and ns < low:
+            return (f"not verified: the log lacks the re-run's {topic} message at t = "
+                    f"{ns / 1e9:.9g} s, before the interrupt at t = {cut[0]:.9g} s")
+        return None
 
     def match(topic: str) -> str | None:
         nonlocal n
@@ -86,10 +109,14 @@ def compare_logs(recorded: str, rerun: str) -> tuple[bool, int, str]:
             if item is None:
                 continue
             topic, ns, msg = item
+            if q is qa and cut is not None and ns > high:
+                return False, n, (f"not verified: the log has a {topic} message at t = "
+                                  f"{ns / 1e9:.9g} s, after the interrupt it records at "
+                                  f"t = {cut[0]:.9g} s")
             if q is qb and a_done and not qa.get(topic):
-                if not ra.truncated:
-                    return False, n, (f"not verified: the re-run has more {topic} messages "
-                                      f"than the log (first extra at t = {ns / 1e9:.9g} s)")
+                verdict = lacking(topic, ns)
+                if verdict:
+                    return False, n, verdict
                 extra_b += 1
                 continue
             q.setdefault(topic, deque()).append((ns, msg))
@@ -102,9 +129,10 @@ def compare_logs(recorded: str, rerun: str) -> tuple[bool, int, str]:
             return False, n, (f"not verified: the log has more {topic} messages than the re-run "
                               f"(first extra at t = {ns / 1e9:.9g} s)")
     for topic, q in qb.items():
-        if q and not ra.truncated:
-            ns = q[0][0]
-            return False, n, (f"not verified: the re-run has more {topic} messages than the log "
-                              f"(first extra at t = {ns / 1e9:.9g} s)")
+        verdict = lacking(topic, q[0][0]) if q else None
+        if verdict:
+            return False, n, verdict
+    if n == 0:
+        return False, n, f"not verified: {recorded} holds no message to compare"
     tail = " (the log is truncated: its intact part was compared)" if ra.truncated else ""
     return True, n, f"verified: {n} messages identical{tail}"

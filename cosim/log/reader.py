@@ -15,6 +15,7 @@ from __future__ import annotations
 import heapq
 import io
 import json
+import math
 import os
 import struct
 from collections.abc import Iterable, Iterator
@@ -30,7 +31,11 @@ from mcap.stream_reader import breakup_chunk
 from cosim.errors import LogError
 from cosim.log.outfile import find_part
 
-__all__ = ["LogError", "LogReader", "iter_messages", "read_metadata"]
+__all__ = ["INTERRUPTED", "Interruption", "LogError", "LogReader", "iter_messages",
+           "read_metadata"]
+
+#: the metadata record of a run stopped by a signal (docs/model.md section 4.6)
+INTERRUPTED = "interrupted"
 
 MAGIC = b"\x89MCAP0\r\n"
 _RECORD_HEADER = struct.Struct("<BQ")  # opcode, body length [byte]
@@ -45,6 +50,16 @@ LogMessage = tuple[str, int, dict[str, Any]]
 def _one_line(path: str, what: str, exc: BaseException | None = None) -> LogError:
     detail = f" ({type(exc).__name__}: {exc})" if exc is not None else ""
     return LogError(" ".join(f"{path}: {what}{detail}".split()))
+
+
+@dataclass(frozen=True, slots=True)
+class Interruption:
+    """The ``interrupted`` metadata record: the run was stopped by ``signal`` (e.g.
+    ``"SIGTERM"``, exit status ``exit_status``) at simulated time ``t`` [s]."""
+
+    signal: str
+    exit_status: int
+    t: float
 
 
 @dataclass(frozen=True, slots=True)
@@ -116,6 +131,33 @@ class LogReader:
                 "seed": self._field(raw, "seed", int, "an integer"),
                 "cosim_version": self._field(raw, "cosim_version", str, "a string"),
                 "versions": self._field(raw, "versions", dict, "a JSON object")}
+
+    @property
+    def interrupted(self) -> Interruption | None:
+        """The ``interrupted`` metadata record, parsed; None if the run was not stopped
+        by a signal. :raises LogError: naming ``metadata.interrupted.<key>``."""
+        raw = self._metadata().get(INTERRUPTED)
+        if raw is None:
+            return None
+        bad = {k: f"metadata.{INTERRUPTED}.{k}" for k in ("signal", "exit_status", "t")}
+        for key, where in bad.items():
+            if key not in raw:
+                raise LogError(f"{where}: missing (in {self.path})")
+        sig, status, t = raw["signal"], raw["exit_status"], raw["t"]
+        if not (sig.startswith("SIG") and sig[3:].isalnum() and sig.isascii()):
+            raise LogError(f"{bad['signal']}: expected a signal name, got {sig[:40]!r} "
+                           f"(in {self.path})")
+        if not (status.isdigit() and status.isascii() and 0 < int(status) < 256):
+            raise LogError(f"{bad['exit_status']}: expected an exit status 1..255, got "
+                           f"{status[:40]!r} (in {self.path})")
+        try:
+            value = float(t)
+        except ValueError:
+            value = math.nan
+        if not 0.0 <= value < math.inf:
+            raise LogError(f"{bad['t']}: expected a finite time >= 0 [s], got {t[:40]!r} "
+                           f"(in {self.path})")
+        return Interruption(sig, int(status), value)
 
     def _field(self, raw: dict[str, str], key: str, kind: type, what: str) -> Any:
         """One field of the metadata record, parsed (JSON, an integer or the string itself);

@@ -23,7 +23,7 @@ from cosim.log.schemas import split_topic
 from cosim.names import LINKS
 from cosim.summary import combine_loops
 
-__all__ = ["logged_scenario", "replay_log", "resolve_path"]
+__all__ = ["check_has_messages", "logged_scenario", "replay_log", "resolve_path"]
 
 
 def logged_scenario(reader: LogReader) -> Any:
@@ -54,6 +54,17 @@ def logged_scenario(reader: LogReader) -> Any:
         key = "metadata.scenario.loops" if data.get("loops") is not None else \
             "metadata.scenario"
         raise LogError(f"{key}: malformed ({type(exc).__name__}: {exc}) {where}") from None
+
+
+def check_has_messages(reader: LogReader) -> None:
+    """:class:`LogError` (one line naming the file) if ``reader``'s log has no intact
+    message: nothing to report or verify (the first chunk is read to know)."""
+    if next(iter(reader.messages()), None) is not None:
+        return
+    if reader.truncated:
+        raise LogError(f"{reader.path}: truncated log with no intact messages (the run was cut "
+                       "before its first chunk was written)")
+    raise LogError(f"{reader.path}: the log holds no messages (nothing to verify)")
 
 
 def resolve_path(path: str) -> tuple[str, bool]:
@@ -131,8 +142,7 @@ def replay_log(path: str, *, series: bool = False) -> tuple[dict[str, Any], dict
     missing = [tp for tp in REQUIRED_TOPICS if tp not in rp.counts]
     if missing:
         if reader.truncated and not rp.counts:
-            raise LogError(f"{path}: truncated log with no intact messages (the run was cut "
-                           "before its first chunk was written)")
+            check_has_messages(reader)
         raise LogError(f"{path}: lacks the topic(s) {', '.join(missing)} (not a cosim run log?)"
                        + (" (truncated log)" if reader.truncated else ""))
     alloc, why = _allocation(sc)

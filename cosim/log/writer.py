@@ -30,6 +30,7 @@ import orjson
 from cosim.jsonsafe import clean
 
 from .outfile import PART_SUFFIX, LogWriteError, OutFile
+from .reader import INTERRUPTED
 from .schemas import schema_bytes, schema_name
 
 __all__ = ["LogWriter", "PART_SUFFIX", "encode_message", "package_versions"]
@@ -296,6 +297,17 @@ class LogWriter:
         if ns < 0:
             raise ValueError(f"log time must be >= 0 s, got t = {t!r} on {topic}")
         log(data, ns)
+
+    def mark_interrupted(self, signal_name: str, exit_status: int, t: float) -> None:
+        """Write the metadata record ``interrupted`` (docs/model.md section 4.6): the run
+        was stopped by ``signal_name`` (``"SIGINT"``, ``"SIGTERM"``) with ``exit_status``
+        at simulated time ``t`` [s], so the log holds its messages up to there only.
+        Call it once, before :meth:`close`; the messages already written are unchanged."""
+        if self._closed:
+            raise ValueError(f"log {self.path} is closed")
+        self._mcap.write_metadata(INTERRUPTED, {"signal": str(signal_name),
+                                                "exit_status": str(int(exit_status)),
+                                                "t": repr(float(t))})
 
     def flush(self) -> None:
         """Close the chunk in progress, write it and fsync the ``.part`` file.
