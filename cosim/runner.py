@@ -66,20 +66,21 @@ def _in_log_code(frame: Any) -> bool:
     return False
 
 
-class _Stopped(BaseException):
-    """The run reached ``stop_after`` (:func:`simulate_scenario`); a ``BaseException`` so
-    that no ``except Exception`` in the simulation takes it for an error."""
+class Stopped(BaseException):
+    """The run reached ``stop_after`` (:func:`simulate_scenario`), its log closed; a
+    ``BaseException`` so that no ``except Exception`` in the simulation takes it for an
+    error. ``args``: the simulated time [s] it stopped at."""
 
 
 def _stopping(progress: Callable[[float], None] | None,
               stop_after: float) -> Callable[[float], None]:
-    """``progress`` that raises :class:`_Stopped` once the simulated time passes
+    """``progress`` that raises :class:`Stopped` once the simulated time passes
     ``stop_after`` [s] (every event up to ``stop_after`` has been processed then)."""
     def report(t: float) -> None:
         if progress is not None:
             progress(t)
         if t > stop_after:
-            raise _Stopped(t)
+            raise Stopped(t)
     return report
 
 
@@ -207,7 +208,7 @@ def simulate_scenario(
     realtime: float | None = None,
     on_live: Callable[[str], None] | None = None,
     stop_after: float | None = None,
-) -> CellResult | None:
+) -> CellResult:
     """Simulate every loop of ``sc``; with ``out``, write the MCAP log there.
 
     ``seed`` overrides ``run.seed``; ``progress`` is called with the simulated time
@@ -222,7 +223,7 @@ def simulate_scenario(
     second (:class:`cosim.engine.pacing.Pacer`; None: unpaced). Neither changes
     the result. :class:`~cosim.errors.UsageError` naming ``--live``/``--port``
     if the server cannot start. ``stop_after`` [s]: stop at the first progress report
-    past that simulated time, with the log closed (no record of it), and return None
+    past that simulated time, close the log (no record of it) and raise :class:`Stopped`
     (:func:`verify_log` of an interrupted log; the events up to there are the full run's).
     """
     from cosim import engine as engines
@@ -300,11 +301,11 @@ def simulate_scenario(
         except Exception:  # the loop was stopped at an arbitrary point
             partial = None
         raise Interrupted(status, partial) from None
-    except _Stopped:  # stop_after: the log closed as it stands
+    except Stopped:  # stop_after: the log closed as it stands
         guard.closing = True
         if writer is not None:
             writer.close()
-        return None
+        raise
     except BaseException:
         guard.closing = True
         if writer is not None:
@@ -375,6 +376,8 @@ def verify_log(path: str) -> tuple[int, str]:
         try:
             simulate_scenario(sc, seed=meta["seed"], out=out, progress=progress,
                               handle_signals=True, stop_after=None if cut is None else cut.t)
+        except Stopped:  # past the interrupt: the re-run's log is closed, as far as it got
+            pass
         except Interrupted as exc:
             return exc.status, "not verified: interrupted"
         finally:
