@@ -245,6 +245,9 @@ def test_the_zero_rate_refusal_is_the_models_own_threshold():
     ["network.uplink.snr=1e300"],
     ["network.downlink.theta=1e-300"],
     [f"sensing.period={BIG}", "run.duration=0.2"],  # a float beyond 2^63: allowed as a float
+    # Chang's C_u(theta*_u - c theta_d) far below 0: exp(-theta S) overflowed (a warning)
+    ["network.blocklength=1000000000"],
+    ["sensing.packet_bits=0.5"],
 ])
 def test_extremes_inside_the_domain_are_accepted(sets):
     status, out, err = cli(["bounds", TABLE1, "--json", *_sets(sets)])
@@ -252,6 +255,7 @@ def test_extremes_inside_the_domain_are_accepted(sets):
     assert err == ""  # no warning either
     rep = json.loads(out)
     assert math.isfinite(rep["W_u"]) and math.isfinite(rep["W_d"])
+    assert math.isfinite(rep["lambda_d"])
 
 
 # --- logs with edited metadata -----------------------------------------------------------

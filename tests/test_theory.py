@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import warnings
 
 import mpmath
 import numpy as np
@@ -238,6 +239,42 @@ def test_effective_capacity_rayleigh_shannon_closed_form_negative_theta(theta):
         assert rel(c, ref_rayleigh_shannon(theta, 2e5, snr, n)) < 1e-6
 
 
+@pytest.mark.parametrize("theta", [-0.5, -1.0, -10.0, -1e3])
+def test_effective_capacity_negative_theta_beyond_the_nodes(theta):
+    # the integrand peaks near the gain -theta n / ln 2, beyond the nodes (gain ~150): it
+    # overflowed to inf (a warning on stderr), or was cut off there (too small)
+    for snr, n in itertools.product([1.0, 20.0], [100, 1000]):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            c = effective_capacity(theta, 2e5, snr, n, 1e-3, rate_model="shannon")
+        assert rel(c, ref_rayleigh_shannon(theta, 2e5, snr, n)) < 1e-9
+
+
+def _ref_fbl_rayleigh_far(theta, snr, n, e):
+    """C(theta)/W for theta << 0, by mpmath quadrature around the peak of e^-g e^(-theta S)."""
+    with mpmath.workdps(30):
+        q = mpmath.sqrt(2) * mpmath.erfinv(1 - 2 * mpmath.mpf(e))
+
+        def bits(g):
+            s = snr * g
+            v = (1 - 1 / (1 + s) ** 2) * mpmath.log(mpmath.e, 2) ** 2
+            return n * max(mpmath.log(1 + s, 2) - mpmath.sqrt(v / n) * q, 0)
+
+        a = -mpmath.mpf(theta)
+        peak = a * n / mpmath.log(2)
+        top = a * bits(peak) - peak
+        mgf = mpmath.quad(lambda g: mpmath.exp(a * bits(g) - g - top),
+                          [0, 1, *(peak * k for k in (0.5, 0.9, 1, 1.1, 1.5, 3))])
+        return float(-mpmath.log(e + (1 - e) * mpmath.exp(mpmath.log(mgf) + top)) / (a * -n))
+
+
+@pytest.mark.parametrize(("theta", "n"), [(-4e-5, 1e9), (-1e-6, 1e9), (-1.0, 200)])
+def test_effective_capacity_fbl_far_negative_theta(theta, n):
+    # cosim bounds --set network.blocklength=1000000000: Chang's C_u(theta*_u - c theta_d)
+    c = effective_capacity(theta, 1.0, 20.0, n, 1e-3)
+    assert rel(c, _ref_fbl_rayleigh_far(theta, 20.0, n, 1e-3)) < 1e-9
+
+
 FBL_CASES = [  # (theta, snr, n, e)
     (1e-3, 20.0, 200, 1e-3),
     (2e-3, 30.0, 200, 2e-3),
@@ -277,8 +314,8 @@ def test_effective_capacity_awgn_closed_form(rate_model):
 
 
 def test_effective_capacity_awgn_fbl_large_theta():
-    # theta n r >> 1: C -> -W ln(e) / (theta n)
-    for theta in [0.1, 1.0, 10.0]:
+    # theta n r >> 1: C -> -W ln(e) / (theta n); theta n r << -709: exp overflows, not C
+    for theta in [0.1, 1.0, 10.0, -1.0, -10.0]:
         c = effective_capacity(theta, 1e6, 20.0, 200, 1e-3, fading="awgn")
         assert rel(c, ref_awgn(theta, 1e6, 20.0, 200, 1e-3)) < 1e-9
 

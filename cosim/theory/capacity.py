@@ -24,7 +24,7 @@ from __future__ import annotations
 from functools import lru_cache
 
 import numpy as np
-from scipy.optimize import brentq
+from scipy.optimize import brentq, minimize_scalar
 from scipy.special import gammainc, gammaln
 
 from cosim.names import FADINGS, RATE_MODELS
@@ -40,6 +40,11 @@ from cosim.theory.fbl import dispersion, fbl_rate, paper_rate, qinv
 _PANELS = 24
 _NODES = 24
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(_NODES)
+#: theta < 0: a last node within e^-_TAIL of the largest term means the peak is beyond it
+_TAIL = 40.0
+#: theta < 0 beyond the nodes: panels around the peak, out to where it falls by e^-800
+_PEAK_PANELS = 32
+_PEAK_EXPONENT = 800.0
 
 
 def _zero_rate_snr(blocklength: float, error_prob: float) -> float:
@@ -127,8 +132,11 @@ def _log_mgf_per_frame(
 
     Near theta = 0 the mean of ``e + (1-e) exp(-theta S)`` is close to 1 and is
     formed as ``log1p((1-e) E[expm1(-theta S)])`` (no cancellation); where it
-    falls below 1/2 it is formed as a log-sum-exp of the quadrature terms
-    (no underflow, no loss of the small terms).
+    falls below 1/2, or exp(-theta S) overflows (theta < 0, -theta S > 709),
+    it is formed as a log-sum-exp of the quadrature terms (no underflow, no
+    loss of the small terms, no overflow). For theta < 0 the integrand peaks
+    near the gain -theta n / (m ln 2); where that lies beyond the nodes (gain
+    about 150), the mean is taken on panels around the peak (:func:`_peak_terms`).
     """
     err = 0.0 if rate_model == "shannon" else e
     if fading == "awgn":
@@ -140,19 +148,69 @@ def _log_mgf_per_frame(
     else:
         bits, w, p0 = _fading_nodes(snr, n, e, fading, m, rate_model)
     x = -np.multiply.outer(theta, bits)
-    lin = (1.0 - err) * (np.expm1(x) @ w)  # E[...] - 1; S = 0 contributes exactly 0
+    with np.errstate(over="ignore"):  # theta S < -709 (theta < 0): the log-sum-exp below
+        lin = (1.0 - err) * (np.expm1(x) @ w)  # E[...] - 1; S = 0 contributes exactly 0
     with np.errstate(divide="ignore"):
         out = np.log1p(np.maximum(lin, -1.0))
-    far = lin < -0.5
+    far = (lin < -0.5) | ~np.isfinite(lin)
     if np.any(far):
         with np.errstate(divide="ignore"):
-            logs = [np.full(int(far.sum()), np.log(err) if err > 0 else -np.inf)]
-            if p0 > 0:
-                logs.append(np.full(int(far.sum()), np.log1p(-err) + np.log(p0)))
-            terms = np.log1p(-err) + np.log(w)[None, :] + x[far]
-            logs.append(np.logaddexp.reduce(terms, axis=1))
-        out[far] = np.logaddexp.reduce(np.stack(logs), axis=0)
+            out[far] = _log_mixture(err, p0, np.log(w), x[far])
+    if fading != "awgn" and bits.size:
+        # theta < 0: the integrand grows like g^(-theta n / ln 2) e^(-m g); where it is not
+        # negligible at the last node, its peak lies beyond the nodes: panels around the peak
+        with np.errstate(divide="ignore"):
+            top = np.log(w[-1]) + x[:, -1] - np.max(np.log(w)[None, :] + x, axis=1)
+        for i in np.flatnonzero((theta < 0) & (top > -_TAIL)):
+            log_w, psi = _peak_terms(-float(theta[i]), snr, n, e, fading, m, rate_model)
+            out[i] = _log_mixture(err, p0, log_w, psi[None, :])[0]
     return out
+
+
+def _log_mixture(err: float, p0: float, log_w: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``ln(err + (1-err) (p0 + sum_k exp(log_w_k + x_ik)))`` per row i, as a log-sum-exp."""
+    with np.errstate(divide="ignore"):
+        logs = [np.full(len(x), np.log(err) if err > 0 else -np.inf)]
+        if p0 > 0:
+            logs.append(np.full(len(x), np.log1p(-err) + np.log(p0)))
+        terms = np.log1p(-err) + log_w[None, :] + x
+        logs.append(np.logaddexp.reduce(terms, axis=1))
+    return np.logaddexp.reduce(np.stack(logs), axis=0)
+
+
+def _peak_terms(a: float, snr: float, n: float, e: float, fading: str, m: float,
+                rate_model: str) -> tuple[np.ndarray, np.ndarray]:
+    """Quadrature of ``E[exp(a S)]`` (a = -theta > 0 [1/bit]) on the gains where
+    ``f(g) exp(a S(g))`` is within e^-800 of its peak: (ln weights, ``psi`` = ln f + a S
+    at the nodes), ``_PEAK_PANELS`` Gauss-Legendre panels in g of 2.5 peak widths each.
+
+    The peak is near g = a n / (m ln 2) (where m g balances the growth of
+    a n log2(g)); it is found on a log grid and refined, and its width is
+    ``1/sqrt(-psi'')`` of ``psi = ln f + a S`` there.
+    """
+    s0 = _zero_rate_snr(n, e) if rate_model == "fbl" else 0.0
+    mm = 1.0 if fading == "rayleigh" else m
+    g_lo = max(s0 / snr, 1e-30)
+
+    def psi(g: np.ndarray) -> np.ndarray:
+        r = fbl_rate(snr * g, n, e) if rate_model == "fbl" else np.log2(1.0 + snr * g)
+        return _log_density(g, fading, mm) + a * n * np.maximum(r, 0.0)
+
+    guess = a * n / (mm * np.log(2.0)) + 1.0
+    grid = np.geomspace(g_lo, 100.0 * guess + 1e3, 4001)
+    k = int(np.argmax(psi(grid)))
+    lo, hi = grid[max(k - 1, 0)], grid[min(k + 1, grid.size - 1)]
+    peak = float(minimize_scalar(lambda g: -float(psi(np.array([g]))[0]), bounds=(lo, hi),
+                                 method="bounded", options={"xatol": 1e-12 * hi}).x)
+    h = 1e-4 * peak
+    curv = float(np.diff(psi(np.array([peak - h, peak, peak + h])), 2)[0]) / h**2
+    width = 1.0 / np.sqrt(max(-curv, 1e-300))
+    reach = np.sqrt(2.0 * _PEAK_EXPONENT) * width
+    edges = np.linspace(max(g_lo, peak - reach), peak + reach, _PEAK_PANELS + 1)
+    half = 0.5 * np.diff(edges)
+    mid = 0.5 * (edges[:-1] + edges[1:])
+    g = (mid[:, None] + half[:, None] * _GL_X[None, :]).ravel()
+    return np.log((half[:, None] * _GL_W[None, :]).ravel()), psi(g)
 
 
 def mean_frame_bits(
