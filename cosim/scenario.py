@@ -261,7 +261,7 @@ def _cross_checks(v: dict[str, Any], given: dict[str, Any], dims: tuple[int, int
     if not math.isfinite(ratio) or abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) \
             or round(ratio) < 1:
         raise ScenarioError(f"sensing.period: T_s / T_d must be a positive integer, got "
-                            f"{v['sensing.period']!r} / {v['plant.dt']!r} = {ratio:g}")
+                            f"{v['sensing.period']!r} / {v['plant.dt']!r} = {ratio!r}")
     closed = v["run.mode"] == "closed-loop"
     if v["sensing.arrivals"] == "poisson":
         if closed:

@@ -116,9 +116,9 @@ SET_CASES = [
     ([f"control.u_max={HUGE}"], "control.u_max", "expected a number"),
     (["control.u_max=-inf"], "control.u_max", "cannot be -inf"),
     (["sensing.period=1.7976931348623157e308"], "sensing.period", "T_s / T_d"),
-    (["control.command_bits=158260.0"], "control.command_bits", "Theorem 2"),
-    (["sensing.packet_bits=0.001", "network.bandwidth_total=1500.0"], "sensing.packet_bits",
-     "not even the fallback"),
+    # the ratio is printed as it is: not rounded to an integer that would contradict the line
+    (["sensing.period=0.1", "plant.dt=0.0500001"], "sensing.period",
+     "0.1 / 0.0500001 = 1.9999960000080002"),
     (["network.bandwidth_total=1E-322"], "network.bandwidth_total", "frame time"),
     (["plant.varsigma=0.001953125"], "plant.varsigma", "numerically singular"),
     (["control.horizon=100", "plant.varsigma=0.02"], "plant.varsigma", "1.5^100"),
@@ -248,6 +248,9 @@ def test_the_zero_rate_refusal_is_the_models_own_threshold():
     # Chang's C_u(theta*_u - c theta_d) far below 0: exp(-theta S) overflowed (a warning)
     ["network.blocklength=1000000000"],
     ["sensing.packet_bits=0.5"],
+    # refused while that overflow made Theorem 2's downlink rate at W_u,min infinite
+    ["control.command_bits=158260.0"],
+    ["sensing.packet_bits=0.001", "network.bandwidth_total=1500.0"],
 ])
 def test_extremes_inside_the_domain_are_accepted(sets):
     status, out, err = cli(["bounds", TABLE1, "--json", *_sets(sets)])
