@@ -2,8 +2,11 @@
 
 Units are SI throughout (s, bit, Hz, bit/s; docs/model.md section 1). Bad
 input raises :class:`cosim.ScenarioError` (the error that ``cosim`` turns
-into exit status 2, with the same one-line message); an engine that cannot
-run a scenario raises :class:`cosim.errors.EngineError`.
+into exit status 2, with the same one-line message, naming the dotted key or
+the argument); an engine that cannot run a scenario raises
+:class:`cosim.errors.EngineError`. Integers are ints or numpy integer scalars
+(not bools, not floats), numbers also numpy floating scalars, lists also 1-D
+numpy arrays (:func:`cosim.scenario_values.plain`).
 
 ::
 
@@ -24,6 +27,8 @@ from typing import Any
 
 import numpy as np
 
+from cosim.arguments import POSITIVE, REPS, SEED, integer
+from cosim.errors import ScenarioError
 from cosim.jsonsafe import clean
 from cosim.scenario import Overrides, Scenario, from_dict, load, override_items
 
@@ -107,18 +112,17 @@ def simulate(scenario: ScenarioLike, *, seed: int | None = None,
              log: str | os.PathLike | None = None, engine: str = "simpy") -> Simulation:
     """Simulate a scenario at packet level (``cosim run``) and return a :class:`Simulation`.
 
-    ``seed`` overrides ``run.seed``; ``log``: an MCAP file to write (``.mcap``),
-    None for none; ``engine``: "simpy" or "vector" (open loop only, no log).
+    ``seed`` (an integer in 0..2^63 - 1) overrides ``run.seed``; ``log``: an MCAP file
+    to write (``.mcap``), None for none; ``engine``: "simpy" or "vector" (open loop only, no log).
     """
-    from cosim.errors import UsageError
     from cosim.runner import simulate_scenario
 
     sc = load_scenario(scenario)
-    if seed is not None and seed < 0:
-        raise UsageError("seed: must be >= 0")
+    if seed is not None:
+        seed = integer("seed", seed, SEED)
     out = None if log is None else str(log)
     if out is not None and not out.endswith(".mcap"):
-        raise UsageError(f"log: the log file must end in .mcap, got {out!r}")
+        raise ScenarioError(f"log: the log file must end in .mcap, got {out!r}")
     cell = simulate_scenario(sc, seed=seed, out=out, engine=engine)
     summary = cell.summary()
     if out is not None:
@@ -150,8 +154,8 @@ def validate(scenario: ScenarioLike, *, reps: int, executor: str = "local",
              report: str | os.PathLike | None = None) -> dict[str, Any]:
     """Monte Carlo validation (``cosim validate``): the dict of ``cosim validate --json``.
 
-    ``reps`` replications of every sweep point, on a local process pool
-    (``workers``, default one per core) or Dask (``scheduler`` address, or a
+    ``reps`` replications (1..1e6) of every sweep point, on a local process pool
+    (``workers`` >= 1, default one per core) or Dask (``scheduler`` address, or a
     LocalCluster); results go to the SQLite ``store`` (default
     ``runs/validate.sqlite``) and are reused when run again; ``report``: a
     folder for ``index.html`` and ``summary.md``.
@@ -159,6 +163,9 @@ def validate(scenario: ScenarioLike, *, reps: int, executor: str = "local",
     from cosim.montecarlo.store import DEFAULT_STORE
     from cosim.montecarlo.sweep import validate as run_validation
 
+    reps = integer("reps", reps, REPS)
+    if workers is not None:
+        workers = integer("workers", workers, POSITIVE)
     sc = load_scenario(scenario)
     store = str(store) if store is not None else DEFAULT_STORE
     res = run_validation(sc, reps, executor=executor, workers=workers, scheduler=scheduler,

@@ -11,6 +11,7 @@ This module imports nothing from cosim.
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 import math
 from typing import Any
@@ -72,5 +73,24 @@ def pct(x: Any) -> str:
 
 
 def literal(v: Any) -> str:
-    """A value as it would be written in TOML/JSON (floats by ``repr``), for error messages."""
-    return repr(v) if isinstance(v, float) else json.dumps(v, default=str)
+    """A value as it would be written in TOML/JSON (floats by ``repr``), for error messages.
+
+    Dates and times are written as TOML writes them (``1979-05-27``); a value
+    of any other type (a Python object that TOML cannot give) by ``repr`` and
+    its type (``Decimal('3') (a decimal.Decimal)``), never as if it were a string.
+    """
+    return repr(v) if isinstance(v, float) else _json(v)
+
+
+def _json(v: Any) -> str:
+    if v is None or isinstance(v, (str, int, float)):
+        return json.dumps(v)
+    if isinstance(v, (dt.date, dt.time)):
+        return v.isoformat()
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_json(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{json.dumps(str(k))}: {_json(x)}" for k, x in v.items()) + "}"
+    t = type(v)
+    name = t.__qualname__ if t.__module__ == "builtins" else f"{t.__module__}.{t.__qualname__}"
+    return f"{v!r} (a {name})"

@@ -293,8 +293,8 @@ def _start_live(port: int) -> Any:
     try:
         return LiveLog(port)
     except LiveUnavailable:
-        raise UsageError("--live: needs foxglove-sdk, which is not installed "
-                         "(pip install 'cosim[live]')") from None
+        raise UsageError("--live: needs foxglove-sdk, a dependency of cosim that is not "
+                         "installed (pip install foxglove-sdk)") from None
     except PortInUse as exc:
         raise UsageError(f"--port {port}: {exc}") from None
 

@@ -39,6 +39,7 @@ from cosim.scenario_loops import loop_names, n_loops
 from cosim.scenario_loops import raw_loops as _raw_loops
 from cosim.scenario_loops import set_flat as _set_flat
 from cosim.scenario_plant import lti_checks, plant_dims
+from cosim.scenario_values import plain
 from cosim.scenario_values import value as _value
 
 
@@ -357,8 +358,9 @@ def load(path: str | Path, overrides: Overrides = ()) -> Scenario:
 
 
 def from_dict(raw: dict[str, Any], overrides: Overrides = ()) -> Scenario:
-    """A scenario from a nested dict (as TOML would give), for tests and the API."""
-    return resolve(_apply_overrides(_flatten(raw), overrides))
+    """A scenario from a nested dict (as TOML would give, numpy values too: :func:`plain`),
+    for tests and the API."""
+    return resolve(_apply_overrides(_flatten(plain(raw)), overrides))
 
 
 def override_items(overrides: Overrides) -> Iterable[tuple[str, Any]]:
@@ -367,7 +369,7 @@ def override_items(overrides: Overrides) -> Iterable[tuple[str, Any]]:
         for key, value in overrides.items():
             if key not in KEYS and not key.startswith("loops."):
                 raise ScenarioError(f"{shown(key)}: unknown key (in overrides)")
-            yield key, value
+            yield key, plain(value)
         return
     if isinstance(overrides, str):
         raise ScenarioError(f"overrides: expected a list of dotted.key=value strings or a "

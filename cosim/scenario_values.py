@@ -21,6 +21,22 @@ from cosim.scenario_plant import AGV_DIMS, finite_float, input_bound, real_matri
 
 MATRIX_DOC = "a 3x3 list of lists or a flat list of the diagonal"
 
+
+def plain(v: Any) -> Any:
+    """``v`` with numpy values as the Python values TOML gives (for the API's dicts).
+
+    A numpy bool, integer or floating scalar becomes a bool, int or float, a
+    numpy array of them (of any shape) nested lists; dicts and lists are
+    walked. Anything else is left as it is (and refused by its key, by type).
+    """
+    if isinstance(v, dict):
+        return {k: plain(x) for k, x in v.items()}
+    if isinstance(v, list):
+        return [plain(x) for x in v]
+    if isinstance(v, (np.ndarray, np.bool_, np.integer, np.floating)) and v.dtype.kind in "biuf":
+        return v.tolist()
+    return v
+
 @dataclass(frozen=True)
 class Key:
     """One scenario key: kind, default, unit and meaning (shown by ``cosim keys``)."""

@@ -121,3 +121,41 @@ def test_validate_equals_cosim_validate_json(tmp_path):
     assert cli["reused"] == 4 and cli["replications"] == 4
     assert no_wall(cli)["points"] == no_wall(res)["points"]
     assert os.path.getsize(tmp_path / "v.sqlite") > 0
+
+
+@pytest.mark.parametrize("seed, says", [
+    (3.7, "seed: expected an integer, got 3.7 (a float)"),
+    (3.0, "seed: expected an integer, got 3.0 (a float)"),
+    ("3", "seed: expected an integer, got \"3\" (a str)"),
+    (True, "seed: expected an integer, got true (a bool)"),
+    (-1, "seed: must be an integer in 0..2^63 - 1, got -1"),
+    (2**63, f"seed: must be an integer in 0..2^63 - 1, got {2**63}"),
+])
+def test_simulate_refuses_a_seed_the_command_line_refuses(seed, says):
+    with pytest.raises(cosim.ScenarioError) as exc:
+        cosim.simulate(TABLE1, seed=seed)
+    assert str(exc.value) == says
+
+
+def test_numpy_integers_are_integers_to_the_api():
+    sc = cosim.load_scenario(TABLE1, {"run.mode": "open-loop", **SHORT})
+    a = cosim.simulate(sc, seed=np.int64(5))
+    b = cosim.simulate(sc, seed=5)
+    assert no_wall(a.summary) == no_wall(b.summary)
+    np_ks = cosim.load_scenario(TABLE1, {"sensing.ks": np.int64(12)})
+    assert np_ks["sensing"]["ks"] == 12 and type(np_ks["sensing"]["ks"]) is int
+    assert cosim.load_scenario({"sensing": {"ks": np.int32(12)}}).data == np_ks.data
+
+
+@pytest.mark.parametrize("kwargs, says", [
+    ({"reps": 0}, "reps: must be an integer in 1..1e6, got 0"),
+    ({"reps": "2"}, "reps: expected an integer, got \"2\" (a str)"),
+    ({"reps": 10**8}, "reps: 100000000 replications per sweep point, above the cap of 1e6"),
+    ({"reps": 1, "workers": 0}, "workers: must be an integer >= 1, got 0"),
+])
+def test_validate_refuses_bad_counts_before_it_starts(kwargs, says, tmp_path):
+    store = tmp_path / "s.sqlite"
+    with pytest.raises(cosim.ScenarioError) as exc:
+        cosim.validate(TABLE1, store=store, **kwargs)
+    assert str(exc.value) == says
+    assert not store.exists()

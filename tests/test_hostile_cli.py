@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cosim.cli import main
+from cosim.cli import build_parser, main
 from cosim.cli.boundary import guarded, one_line
 from cosim.montecarlo.address import NotAScheduler, probe
 
@@ -120,6 +120,31 @@ CASES = {
     "batch-zero": lambda t: (["validate", TABLE1, "--reps", "1", "--batch-size", "0"], 2,
                              "--batch-size"),
     "reps-not-int": lambda t: (["validate", TABLE1, "--reps", "1e3"], 2, "--reps"),
+    # refused before the scenario is read (sensing.ks = 0 would be refused after): 1e8 ran
+    # out of memory after 18 s
+    "reps-above-cap": lambda t: (["validate", TABLE1, "--reps", "100000000", "--set",
+                                  "sensing.ks=0", "--store", str(t / "s.sqlite")], 2,
+                                 "--reps: 100000000 replications per sweep point, above the "
+                                 "cap of 1e6"),
+    "reps-digits": lambda t: (["validate", TABLE1, "--reps", "9" * 5000, "--store",
+                               str(t / "s.sqlite")], 2, "--reps: must be an integer in 1..1e6"),
+    "workers-text": lambda t: (["validate", TABLE1, "--reps", "1", "--workers", "two"], 2,
+                               "--workers: expected an integer"),
+    # --seed of cosim run: run.seed's range, 0..2^63 - 1 (a log with another cannot replay)
+    "seed-beyond-2^63": lambda t: (["run", TABLE1, *SHORT, "--seed", "9" * 23, "--out",
+                                    str(t / "big.mcap")], 2,
+                                   "--seed: must be an integer in 0..2^63 - 1"),
+    "seed-2^63": lambda t: (["run", TABLE1, *SHORT, "--seed", str(2**63), "--out",
+                             str(t / "big.mcap")], 2, f"got {2**63}"),
+    "seed-negative": lambda t: (["run", TABLE1, *SHORT, "--seed=-1", "--out",
+                                 str(t / "n.mcap")], 2, "--seed: must be an integer in 0.."),
+    "seed-float": lambda t: (["run", TABLE1, *SHORT, "--seed", "3.7", "--out",
+                              str(t / "f.mcap")], 2, "--seed: expected an integer, got '3.7'"),
+    "seed-non-ascii-digit": lambda t: (["run", TABLE1, *SHORT, "--seed", "\u0663", "--out",
+                                        str(t / "f.mcap")], 2, "--seed: expected an integer"),
+    # --out of cosim run: empty, or beside --no-log
+    "out-and-no-log": lambda t: (["run", TABLE1, *SHORT, "--out", str(t / "x.mcap"),
+                                  "--no-log"], 2, "--out: contradicts --no-log"),
     # --out of cosim run
     "out-is-directory": lambda t: (["run", TABLE1, *OPEN, *SHORT, "--out",
                                     str(_dir(t, "d.mcap"))], 2, "--out"),
@@ -185,6 +210,44 @@ def test_bad_input_in_process(case, tmp_path, capsys):
     assert out == ""
     assert_one_line(err, needle)
     assert listing(tmp_path) == before  # nothing written, nothing changed (a foreign DB too)
+
+
+def test_empty_out_is_refused_not_the_default_path(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)  # where runs/<scenario>-seed<N>.mcap would go
+    assert main(["run", TABLE1, *OPEN, *SHORT, "--out", ""]) == 2
+    out, err = capsys.readouterr()
+    assert out == ""
+    assert_one_line(err, "--out: must be a file name")
+    assert listing(tmp_path) == {}
+
+
+def test_seed_takes_exactly_the_range_of_run_seed(tmp_path, capsys):
+    """What --seed accepts, run.seed accepts, and the log replays with that seed."""
+    for seed in (0, 2**63 - 1):
+        path = tmp_path / f"s{seed}.mcap"
+        assert main(["run", TABLE1, *OPEN, *SHORT, "--seed", str(seed), "--out",
+                     str(path)]) == 0
+        capsys.readouterr()
+        assert main(["replay", str(path), "--json"]) == 0
+        assert json.loads(capsys.readouterr().out)["seed"] == seed
+    for seed in (-1, 2**63, 10**22):
+        assert main(["run", TABLE1, *OPEN, *SHORT, f"--seed={seed}", "--no-log"]) == 2
+        assert_one_line(capsys.readouterr().err, "--seed: must be an integer in 0..2^63 - 1")
+        assert main(["run", TABLE1, *OPEN, *SHORT, "--set", f"run.seed={seed}",
+                     "--no-log"]) == 2
+        assert_one_line(capsys.readouterr().err, "run.seed: ")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s0.mcap", f"s{2**63 - 1}.mcap"]
+
+
+def test_help_texts_give_ranges_and_no_stale_extra(capsys):
+    for command in ("run", "validate"):
+        with pytest.raises(SystemExit):
+            build_parser().parse_args([command, "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "extra" not in text  # foxglove-sdk is a core dependency
+    assert "--seed N root seed, an integer in 0..2^63 - 1" in text
+    assert "--reps N replications per sweep point, 1..1e6" in text
+    assert "--port PORT TCP port of --live, 0..65535" in text
 
 
 REPLAY_CASES = {

@@ -282,7 +282,7 @@ def test_resume_does_not_depend_on_batching(tmp_path):
 
 # -- command line -------------------------------------------------------------------------------
 def test_cmd_validate_bad_arguments(tmp_path):
-    from cosim.cli import UsageError, main
+    from cosim.cli import UsageError, build_parser, main
 
     ns = argparse.Namespace(scenario=TABLE1, reps=0, executor=None, workers=None,
                             scheduler=None, store=str(tmp_path / "s.sqlite"), report=None,
@@ -290,7 +290,7 @@ def test_cmd_validate_bad_arguments(tmp_path):
     from cosim.cli.validate import cmd_validate
 
     with pytest.raises(UsageError, match="--reps"):
-        cmd_validate(ns)
+        build_parser().parse_args(["validate", TABLE1, "--reps", "0"])
     with pytest.raises(UsageError, match="--scheduler"):
         cmd_validate(argparse.Namespace(**{**vars(ns), "reps": 1, "executor": "local",
                                            "scheduler": "tcp://127.0.0.1:1"}))

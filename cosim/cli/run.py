@@ -9,6 +9,7 @@ import sys
 from contextlib import nullcontext
 from typing import Any
 
+from cosim.arguments import SEED, option
 from cosim.cli.output import loops_header, note, print_json
 from cosim.cli.paths import check_file_target, writing
 from cosim.errors import EngineError, LogPathError, OutputError, UsageError
@@ -41,18 +42,20 @@ def add_run_parser(sub: Any) -> argparse.ArgumentParser:
     """Register ``cosim run`` on the ``cosim`` subparsers."""
     r = sub.add_parser("run", help="simulate a scenario at packet level and log it to MCAP")
     _scenario_args(r)
-    r.add_argument("--seed", type=int, default=None, help="root seed (default: run.seed)")
+    r.add_argument("--seed", type=option("--seed", SEED), default=None, metavar="N",
+                   help="root seed, an integer in 0..2^63 - 1 (default: run.seed)")
     r.add_argument("--out", default=None, metavar="RUN.mcap",
                    help="MCAP log to write (default: runs/<scenario>-seed<N>.mcap)")
-    r.add_argument("--no-log", action="store_true", help="write no log")
+    r.add_argument("--no-log", action="store_true", help="write no log (not with --out)")
     r.add_argument("--engine", choices=ENGINES, default="simpy",
                    help="simulation engine: simpy (events, MCAP log) or vector (numpy, "
                         "open-loop only, no log; default: simpy)")
     r.add_argument("--live", action="store_true",
                    help="serve the run's topics over the Foxglove WebSocket protocol on "
-                        "127.0.0.1 while it runs (needs the 'live' extra: foxglove-sdk)")
+                        "127.0.0.1 while it runs (in Foxglove: Open connection > Foxglove "
+                        "WebSocket; see --port)")
     r.add_argument("--port", type=int, default=None, metavar="PORT",
-                   help="port of --live (default: 8765; 0: a free one)")
+                   help="TCP port of --live, 0..65535 (default: 8765; 0: a free one)")
     r.add_argument("--realtime", type=float, default=None, metavar="FACTOR",
                    help="pace simulated time to wall time: FACTOR simulated s per wall s "
                         "(1: real time, 0.5: half speed); results are unchanged")
@@ -75,8 +78,10 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     sc = scenario.load(args.scenario, args.overrides)
     seed = int(sc["run"]["seed"] if args.seed is None else args.seed)
-    if args.seed is not None and args.seed < 0:
-        raise UsageError("--seed: must be >= 0")
+    if args.out is not None and args.no_log:
+        raise UsageError("--out: contradicts --no-log (give one of them)")
+    if args.out == "":
+        raise UsageError("--out: must be a file name RUN.mcap, got '' (--no-log: no log)")
     if args.realtime is not None and not (math.isfinite(args.realtime) and args.realtime > 0):
         raise UsageError(f"--realtime: FACTOR must be finite and > 0, got {args.realtime:g}")
     if args.port is not None and not args.live:
@@ -86,7 +91,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise UsageError(f"--port: must be 0..65535, got {port}")
     if args.engine == "vector" and args.out is None:  # it writes no log: none by default
         args.no_log = True
-    out = None if args.no_log else (args.out or str(default_log_path(sc, seed)))
+    out = None if args.no_log else (str(default_log_path(sc, seed)) if args.out is None
+                                    else args.out)
     if out is not None and not out.endswith(".mcap"):
         raise UsageError(f"--out: the log file must end in .mcap, got {out!r}")
     if out is not None:

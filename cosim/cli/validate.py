@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from cosim.arguments import POSITIVE, REPS, option
 from cosim.cli.output import note, print_json
 from cosim.cli.paths import check_dir_target, check_file_target, writing
 from cosim.errors import EngineError, StoreError, UsageError
@@ -33,15 +34,15 @@ def add_validate_parser(subparsers: Any) -> argparse.ArgumentParser:
         "validate", help="Monte Carlo validation: N seeded replications of every sweep point, "
         "stored in SQLite, bound-by-bound verdicts at 95 %%")
     v.add_argument("scenario", help="scenario TOML file (its [sweep] table gives the points)")
-    v.add_argument("--reps", type=int, required=True, metavar="N",
-                   help="replications per sweep point (>= 1)")
+    v.add_argument("--reps", type=option("--reps", REPS), required=True, metavar="N",
+                   help="replications per sweep point, 1..1e6")
     v.add_argument("--executor", choices=("local", "dask"), default=None,
                    help="local process pool (default) or Dask")
     v.add_argument("--engine", choices=ENGINES, default="simpy",
                    help="simulation engine of the replications: simpy (default) or vector "
                         "(numpy, open-loop scenarios only; the same records, much faster)")
-    v.add_argument("--workers", type=int, default=None, metavar="K",
-                   help="worker processes (default: os.cpu_count())")
+    v.add_argument("--workers", type=option("--workers", POSITIVE), default=None, metavar="K",
+                   help="worker processes, >= 1 (default: os.cpu_count())")
     v.add_argument("--scheduler", default=None, metavar="ADDR",
                    help="address of an existing Dask scheduler (implies --executor dask; "
                         "default: a LocalCluster started and stopped by cosim)")
@@ -49,8 +50,10 @@ def add_validate_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help=f"SQLite store; a re-run reuses what it holds (default: {DEFAULT_STORE})")
     v.add_argument("--report", default=None, metavar="DIR",
                    help="also write index.html and summary.md to DIR")
-    v.add_argument("--batch-size", type=int, default=None, metavar="B",
-                   help="replications per batch (default: about 8 batches per worker, <= 8)")
+    v.add_argument("--batch-size", type=option("--batch-size", POSITIVE), default=None,
+                   metavar="B",
+                   help="replications per batch, >= 1 (default: about 8 batches per worker, "
+                        "<= 8)")
     v.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario key, value in TOML syntax; repeatable")
     v.add_argument("--json", action="store_true",
@@ -81,12 +84,6 @@ def cmd_validate(args: argparse.Namespace) -> int:
     from cosim.montecarlo.sweep import validate
     from cosim.montecarlo.worker import FAIL_ENV, parse_fail_spec
 
-    if args.reps is None or args.reps < 1:
-        raise UsageError("--reps: must be >= 1")
-    if args.workers is not None and args.workers < 1:
-        raise UsageError("--workers: must be >= 1")
-    if args.batch_size is not None and args.batch_size < 1:
-        raise UsageError("--batch-size: must be >= 1")
     executor = args.executor or ("dask" if args.scheduler else "local")
     if args.scheduler and executor != "dask":
         raise UsageError("--scheduler: needs --executor dask")
