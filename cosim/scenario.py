@@ -39,6 +39,7 @@ from cosim.scenario_loops import loop_names, n_loops
 from cosim.scenario_loops import raw_loops as _raw_loops
 from cosim.scenario_loops import set_flat as _set_flat
 from cosim.scenario_plant import lti_checks, plant_dims
+from cosim.scenario_values import plain
 from cosim.scenario_values import value as _value
 
 
@@ -261,7 +262,7 @@ def _cross_checks(v: dict[str, Any], given: dict[str, Any], dims: tuple[int, int
     if not math.isfinite(ratio) or abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) \
             or round(ratio) < 1:
         raise ScenarioError(f"sensing.period: T_s / T_d must be a positive integer, got "
-                            f"{v['sensing.period']!r} / {v['plant.dt']!r} = {ratio:g}")
+                            f"{v['sensing.period']!r} / {v['plant.dt']!r} = {ratio!r}")
     closed = v["run.mode"] == "closed-loop"
     if v["sensing.arrivals"] == "poisson":
         if closed:
@@ -361,8 +362,9 @@ def load(path: str | Path, overrides: Overrides = ()) -> Scenario:
 
 
 def from_dict(raw: dict[str, Any], overrides: Overrides = ()) -> Scenario:
-    """A scenario from a nested dict (as TOML would give), for tests and the API."""
-    return resolve(_apply_overrides(_flatten(raw), overrides))
+    """A scenario from a nested dict (as TOML would give, numpy values too: :func:`plain`),
+    for tests and the API."""
+    return resolve(_apply_overrides(_flatten(plain(raw)), overrides))
 
 
 def override_items(overrides: Overrides) -> Iterable[tuple[str, Any]]:
@@ -371,7 +373,7 @@ def override_items(overrides: Overrides) -> Iterable[tuple[str, Any]]:
         for key, value in overrides.items():
             if key not in KEYS and not key.startswith("loops."):
                 raise ScenarioError(f"{shown(key)}: unknown key (in overrides)")
-            yield key, value
+            yield key, plain(value)
         return
     if isinstance(overrides, str):
         raise ScenarioError(f"overrides: expected a list of dotted.key=value strings or a "
