@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 
+import casadi
 import numpy as np
 import pytest
 
@@ -21,8 +22,6 @@ from cosim.theory import (
     knee,
     network_stage,
 )
-
-casadi = pytest.importorskip("casadi")
 
 # Table I
 SNR_U, SNR_D = 20.0, 30.0

@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import pytest
+import websockets
 
 from cosim.cli import main
 
@@ -45,7 +46,6 @@ async def _receive_plant_state(port: int, deadline: float,
                                proc: subprocess.Popen) -> tuple[dict, int, dict]:
     """Connect (retrying until the server is up), subscribe to /plant/state, return
     (serverInfo, the message time [ns], the decoded payload) of its first message."""
-    websockets = pytest.importorskip("websockets")
     from websockets.asyncio.client import connect
 
     def left() -> float:
@@ -129,7 +129,7 @@ def test_live_without_foxglove_sdk_is_a_usage_error(monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "foxglove", None)  # import foxglove -> ImportError
     assert main(["run", TABLE1, "--live", "--no-log", "--set", "run.duration=0.1"]) == 2
     err = capsys.readouterr().err
-    assert "--live" in err and "foxglove-sdk" in err and "cosim[live]" in err
+    assert "--live" in err and "pip install foxglove-sdk" in err and "extra" not in err
 
 
 @pytest.mark.parametrize("bad", ["0", "-1", "nan", "inf"])

@@ -174,7 +174,6 @@ def test_replication_seeds():
 
 # -- executors and store ------------------------------------------------------------------------
 def test_local_pool_and_dask_cluster_store_the_same_results(tmp_path):
-    pytest.importorskip("distributed")
     sc = scenario.load(FIG3A, SMALL)
     a, b = tmp_path / "local.sqlite", tmp_path / "dask.sqlite"
     ra = validate(sc, 2, executor="local", workers=2, store=str(a), progress=False)

@@ -2,8 +2,7 @@
 
 The figures are checked against an independent computation from the messages
 (read with the official ``mcap`` reader) and against ``cosim run --json``.
-Subprocess tests of ``python -m cosim replay`` run once the subcommand is
-registered in :mod:`cosim.cli` (skipped before).
+Subprocess tests run ``python -m cosim replay`` as a user would.
 """
 
 from __future__ import annotations
@@ -164,8 +163,7 @@ def test_figures_equal_the_messages_and_cosim_run(capsys, lossy):
 def test_closed_loop_figures_equal_cosim_run(capsys, closed):
     path, run = closed
     rep = replay_json(capsys, path)
-    if not run["p1_status"]:
-        pytest.skip("closed-loop control is not in this build")
+    assert run["p1_status"], "the closed-loop run solved P1 no time"
     for key, value in run.items():
         if key in ("wall_seconds", "log", "links", "predicted"):
             continue
@@ -224,8 +222,7 @@ def test_verify_passes_on_a_fresh_log(capsys, request, which):
 @pytest.mark.parametrize("target", ["/net/downlink/packet", "/control/p1"])
 def test_verify_names_the_first_changed_message(capsys, lossy, closed, tmp_path, target):
     path = closed[0] if target == "/control/p1" else lossy[0]
-    if target not in direct_figures(path)["messages"]:
-        pytest.skip(f"the run has no {target} messages")
+    assert target in direct_figures(path)["messages"], f"the run has no {target} messages"
     seen = {}
 
     def change(topic, i, msg):
