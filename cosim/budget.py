@@ -194,6 +194,9 @@ def bounds_report(sc: Scenario) -> dict[str, Any]:
     return rep
 
 
+_LIMITS = ("W_0", "D_0", "eps_max", "capacity")
+
+
 def violated_limits(net: NetworkModel, alloc: Allocation) -> list[str]:
     """The limits of the network stage that ``alloc`` breaks, in this order: ``"W_0"``
     (W_u + W_d above the band), ``"D_0"`` (D_c,max above the cycle deadline),
@@ -206,7 +209,8 @@ def violated_limits(net: NetworkModel, alloc: Allocation) -> list[str]:
         out.append("D_0")
     if alloc.eps_c > net.eps_max:
         out.append("eps_max")
-    if alloc.C_u < alloc.lambda_u or alloc.C_d < alloc.lambda_d:
+    if (alloc.C_u < alloc.lambda_u * (1.0 - 1e-9)  # the stage's optimum sits on C_i = lambda_i
+            or alloc.C_d < alloc.lambda_d * (1.0 - 1e-9)):
         out.append("capacity")
     return out
 
@@ -284,8 +288,12 @@ def loops_report(sc: Scenario) -> dict[str, Any]:
     """``cosim bounds --json`` of a scenario with ``[[loops]]``: the joint FDMA network stage.
 
     ``loops``: per loop (copies expanded) its name, allocation status and
-    :data:`LOOP_KEYS`, plus k_s, C_u, C_d [bit/s] and log10 eps_c; ``max_loops``:
-    how many copies of the first loop fit W_0 alone (docs/model.md section 2).
+    :data:`LOOP_KEYS`, plus k_s, C_u, C_d [bit/s] and log10 eps_c (FDMA: and the
+    limits its allocation breaks, :func:`violated_limits` but W_0); ``max_loops``:
+    how many copies of the first loop fit W_0 alone (docs/model.md section 2);
+    ``allocation_violates``: the limits the allocations in force break together
+    (W_0: the loops' bandwidths summed; shared links: the one allocation against the
+    merged traffic).
     """
     loops = sc.loop_scenarios()
     w0 = float(sc["network"]["bandwidth_total"])
@@ -294,14 +302,19 @@ def loops_report(sc: Scenario) -> dict[str, Any]:
     models, allocs, res = fdma_allocations([lsc for _, lsc in loops])
     rows = []
     for (name, _), m, (a, status) in zip(loops, models, allocs, strict=True):
-        rows.append(_loop_row(name, status, m, a))
+        row = _loop_row(name, status, m, a)
+        row["allocation_violates"] = [v for v in violated_limits(m, a) if v != "W_0"]
+        rows.append(row)
+    used = sum(r["W_u"] + r["W_d"] for r in rows)
     return {
         **_report_head(sc, w0, len(rows)),
         "feasible": bool(res.feasible),
         "reason": res.reason,
         "log10_eps_c_worst": max(r["log10_eps_c"] for r in rows),
-        "bandwidth_used": sum(r["W_u"] + r["W_d"] for r in rows),
+        "bandwidth_used": used,
         "max_loops": max_loops(models[0], w0),
+        "allocation_violates": (["W_0"] if used > w0 * (1.0 + 1e-9) else [])
+        + sorted({v for r in rows for v in r["allocation_violates"]}, key=_LIMITS.index),
         "loops": rows,
     }
 
@@ -338,6 +351,7 @@ def _shared_report(sc: Scenario, loops: list[tuple[str, Scenario]], w0: float) -
         rows.append(row)
     return {
         **_report_head(sc, w0, len(rows)),
+        "allocation_violates": violated_limits(agg, a),
         "scheduler": sc["network"]["scheduler"],
         "feasible": bool(best.feasible),
         "reason": best.reason,

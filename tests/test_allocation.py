@@ -359,3 +359,48 @@ def test_bounds_name_the_limits_a_fixed_allocation_breaks(sets, broken):
     assert ("D_0" in broken) == (rep["D_c_max"] > rep["D_0"])
     assert ("capacity" in broken) == (rep["C_u"] < rep["lambda_u"] or rep["C_d"] < rep["lambda_d"])
     assert ("eps_max" in broken) == (rep["eps_c"] > 0.1)
+
+
+@pytest.mark.parametrize("sets", [
+    [],
+    ['run.mode="open-loop"', "network.uplink.bandwidth=4e5", "network.uplink.eps=0.5"],
+    ['run.mode="open-loop"', "network.uplink.bandwidth=1.2e5", "network.downlink.eps=1e-3"],
+    ['run.mode="open-loop"', "network.uplink.eps=1e-30", "network.downlink.eps=1e-30"],
+    ['run.mode="open-loop"', 'network.sharing="shared"', "network.uplink.bandwidth=1e4"],
+    ['network.sharing="shared"'],
+])
+def test_bounds_of_several_loops_name_the_limits_their_allocations_break(sets):
+    """The same limits for several loops, by hand from the rows: W_0 for the bandwidths
+    summed (FDMA) or the one allocation (shared), D_0, eps_max and capacity per loop (FDMA)
+    or against the merged traffic (shared)."""
+    from pathlib import Path
+
+    from cosim import bounds, scenario
+
+    factory = Path(__file__).resolve().parents[1] / "scenarios" / "factory.toml"
+    rep = bounds(scenario.load(factory, sets))
+    rows = rep["loops"]
+    if rep["sharing"] == "shared":
+        r = rows[0]
+        by_hand = ["W_0"] * (r["W_u"] + r["W_d"] > rep["W_0"] * (1 + 1e-9)) \
+            + ["D_0"] * (r["D_u_max"] + r["D_d_max"] > rep["D_0"] * (1 + 1e-9)) \
+            + ["eps_max"] * (r["eps_c"] > 0.1) \
+            + ["capacity"] * (r["C_u"] < rep["lambda_u"] * (1 - 1e-9)
+                              or r["C_d"] < rep["lambda_d"] * (1 - 1e-9))
+        assert rep["allocation_violates"] == by_hand
+        assert all("allocation_violates" not in r for r in rows)
+    else:
+        for r in rows:
+            assert r["allocation_violates"] == (
+                ["D_0"] * (r["D_u_max"] + r["D_d_max"] > rep["D_0"] * (1 + 1e-9))
+                + ["eps_max"] * (r["eps_c"] > 0.1)
+                + ["capacity"] * (r["C_u"] < r["lambda_u"] * (1 - 1e-9)
+                                  or r["C_d"] < r["lambda_d"] * (1 - 1e-9))), r["name"]
+        used = sum(r["W_u"] + r["W_d"] for r in rows)
+        assert ("W_0" in rep["allocation_violates"]) == (used > rep["W_0"] * (1 + 1e-9))
+        assert set(rep["allocation_violates"]) - {"W_0"} == {
+            v for r in rows for v in r["allocation_violates"]}
+    if sets and sets[0] == 'run.mode="open-loop"':
+        assert rep["allocation_violates"]  # each case breaks something
+    else:  # the network stage's own allocations break nothing
+        assert rep["allocation_violates"] == []

@@ -281,11 +281,15 @@ def _print_loops_bounds(sc: Any, rep: dict[str, Any], as_json: bool) -> int:
     print(f"cosim bounds: {sc.source}  ({rep['n_loops']} loops, {how}, W_0 = "
           f"{si(rep['W_0'], 'Hz')}, D_0 = {si(rep['D_0'], 's')}): {stage} network stage {feas}; "
           f"worst log10 eps_c = {rep['log10_eps_c_worst']:.2f}; {rep['max_loops']} copies "
-          "of the first loop would fit")
+          "of the first loop would fit"
+          + (f"; the allocation in force breaks {', '.join(rep['allocation_violates'])}"
+             if rep["allocation_violates"] else ""))
     print(f"  {'loop':<14} {'k_s':>4} {'W_u':>11} {'W_d':>11} {'log10 eps_c':>11} "
           f"{'D_u,max':>10} {'D_d,max':>10}  allocation")
     for r in rep["loops"]:
         print(f"  {r['name']:<14} {r['ks']:>4} {si(r['W_u'], 'Hz'):>11} {si(r['W_d'], 'Hz'):>11} "
               f"{r['log10_eps_c']:>11.2f} {si(r['D_u_max'], 's'):>10} "
-              f"{si(r['D_d_max'], 's'):>10}  {r['allocation']}")
+              f"{si(r['D_d_max'], 's'):>10}  {r['allocation']}"
+              + (f" (breaks {', '.join(r['allocation_violates'])})"
+                 if r.get("allocation_violates") else ""))
     return 0
