@@ -41,7 +41,7 @@ def evaluator(request, monkeypatch):
     if request.param == "numpy":
         monkeypatch.setattr(counter, "_c_words", None)
     elif counter._c_words is None:
-        pytest.skip("cosim.network._philox is not built (no C compiler at install)")
+        pytest.skip("_cosim_philox is not built (no C compiler at install)")
     return request.param
 
 
@@ -49,12 +49,12 @@ def test_the_compiled_evaluator_is_built_where_a_compiler_is():
     cc = (sysconfig.get_config_var("CC") or "cc").split()[0]
     if shutil.which(cc) is None:
         pytest.skip(f"no C compiler ({cc}): the install uses numpy's evaluator")
-    assert counter._c_words is not None, "setup.py did not build cosim.network._philox"
+    assert counter._c_words is not None, "setup.py did not build _cosim_philox"
 
 
 def test_the_compiled_evaluator_refuses_bad_buffers():
     if counter._c_words is None:
-        pytest.skip("cosim.network._philox is not built")
+        pytest.skip("_cosim_philox is not built")
     idx, key = np.arange(4, dtype=np.uint64), np.zeros(2, dtype=np.uint64)
     with pytest.raises(TypeError, match="idx"):
         counter._c_words(idx.astype(np.float64), key, np.empty(4, dtype=np.uint64))

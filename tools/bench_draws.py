@@ -5,7 +5,7 @@ The SimPy link draws frame bits in contiguous windows (numpy's own Philox,
 included; the alternative is to draw only the frames that serve bits, at
 random access (:meth:`~cosim.network.service.FrameService.bits_at`: the
 Philox4x64-10 of :mod:`cosim.network.counter` at chosen counters, compiled
-where the install built ``cosim.network._philox``, else written in numpy
+where the install built ``_cosim_philox``, else written in numpy
 uint64 arithmetic, or numpy's Philox run by run). This script times, in one
 process (CPU time, best of ``--repeat``), at the link of ``tools/bench_link.py``
 (n = 200, snr = 20, rayleigh, fbl, e = 1e-3):
@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{args.arrivals} scattered runs of w frames, {args.gap:g} frames apart on average:")
     compiled = counter._c_words
     if compiled is None:
-        print("  (cosim.network._philox is not built: the numpy evaluator only)")
+        print("  (_cosim_philox is not built: the numpy evaluator only)")
     for w in (1, 2, 4, 8):
         frames = (starts[:, None] + np.arange(w)).ravel()
         per = {}

@@ -127,12 +127,12 @@ static PyMethodDef methods[] = {
 };
 
 static struct PyModuleDef module = {
-    PyModuleDef_HEAD_INIT, "_philox",
+    PyModuleDef_HEAD_INIT, "_cosim_philox",
     "Philox4x64-10 words at arbitrary stream indices (compiled; see cosim.network.counter).",
     -1, methods,
 };
 
-PyMODINIT_FUNC PyInit__philox(void)
+PyMODINIT_FUNC PyInit__cosim_philox(void)
 {
     return PyModule_Create(&module);
 }

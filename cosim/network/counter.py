@@ -26,7 +26,7 @@ and the known-answer vector): numpy's own Philox for contiguous index ranges
 (C speed, repositioned in about 0.1 us; also for index sets filling much of
 their span, read from the whole span); for arbitrary index sets
 (:func:`stream_words`; :func:`joint_words_at` draws several streams at the
-same indices in one call), the compiled ``cosim.network._philox`` (about 13 ns
+same indices in one call), the compiled ``_cosim_philox`` (``cosim/network/_philox.c``; about 13 ns
 a block of four words per stream) where the install built it, else
 :func:`philox4x64`, Philox4x64-10 written vectorised in numpy uint64
 arithmetic (about 10x slower). Integer arithmetic only: which evaluator ran
@@ -42,7 +42,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 try:  # the compiled evaluator (setup.py builds it where a C compiler is found)
-    from cosim.network._philox import words as _c_words
+    from _cosim_philox import words as _c_words
 except ImportError:  # pragma: no cover - an install without a C compiler: numpy's words
     _c_words = None
 
