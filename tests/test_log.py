@@ -16,7 +16,7 @@ from jsonschema import Draft202012Validator
 from mcap.data_stream import ReadDataStream
 from mcap.reader import make_reader
 from mcap.records import Chunk, Message
-from mcap.stream_reader import breakup_chunk
+from mcap.stream_reader import StreamReader, breakup_chunk
 
 from cosim.jsonsafe import clean as sanitize
 from cosim.log import (
@@ -316,10 +316,15 @@ def test_write_errors(tmp_path: Path) -> None:
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run.mcap"]
 
 
-def test_uncompressed_log(tmp_path: Path) -> None:
+@pytest.mark.parametrize("compression", ["none", "lz4"])
+def test_uncompressed_and_lz4_logs_read_back(tmp_path: Path, compression: str) -> None:
     path = tmp_path / "run.mcap"
-    written = write_log(path, rounds=2, compression="none")
+    written = write_log(path, rounds=2, compression=compression)
     assert [(t, ns) for t, ns, _ in iter_messages(path)] == [(t, ns) for t, ns, _ in written]
+    with open(path, "rb") as f:  # the official reader: the chunks say what they hold
+        chunks = [r for r in StreamReader(f, skip_magic=False, emit_chunks=True).records
+                  if isinstance(r, Chunk)]
+    assert chunks and {c.compression for c in chunks} == {"" if compression == "none" else "lz4"}
 
 
 # --- atomic output ---------------------------------------------------------------
