@@ -11,6 +11,7 @@ import copy
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -181,6 +182,21 @@ def test_text_report_says_what_matters(capsys, lossy):
     for text in ("duration", "loss rate", "cycle time", "p99", "uplink", "downlink", "D_max",
                  "dropped", "final state", "settling time", "ms", "P1"):
         assert text in out, text
+
+
+def test_text_report_gives_p1_solve_times_in_one_unit(capsys, closed):
+    """The solve times are logged in ms: printed with an SI prefix of seconds (77.09 us,
+    not '77.09 mms'), the same figure as --json's."""
+    path, _ = closed
+    figures = replay_json(capsys, path)
+    status, out, _ = replay(capsys, str(path))
+    assert status == 0
+    got = re.search(r"solve time p50 ([0-9.]+) (us|ms|s), p99 ([0-9.]+) (us|ms|s), "
+                    r"max ([0-9.]+) (us|ms|s) \(wall clock\)", out)
+    assert got, out
+    scale = {"us": 1e-3, "ms": 1.0, "s": 1e3}
+    for i, key in ((1, "p1_solve_ms_p50"), (3, "p1_solve_ms_p99"), (5, "p1_solve_ms_max")):
+        assert float(got[i]) * scale[got[i + 1]] == pytest.approx(figures[key], rel=1e-3)
 
 
 def test_thinned_series_keeps_at_most_max_rows():

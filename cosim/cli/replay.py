@@ -28,6 +28,11 @@ __all__ = ["add_parser", "cmd_replay", "figure_data", "format_summary"]
 _PLOT_EXT = (".png", ".svg")
 
 
+
+def _seconds(ms: Any) -> Any:
+    """A time in ms as seconds (for :func:`si`); None and NaN as they are."""
+    return ms / 1e3 if isinstance(ms, (int, float)) else ms
+
 def format_summary(s: dict[str, Any]) -> str:
     """The human-readable report (what ``cosim replay`` prints without ``--json``)."""
     lines = [f"cosim replay: {s['log']}  ({s['mode']}, seed {s['seed']}, written by cosim "
@@ -51,9 +56,10 @@ def format_summary(s: dict[str, Any]) -> str:
                      f"{si(ln['D_max'])} ({ln['D_max_source']})")
     if s["p1_status"]:
         counts = ", ".join(f"{k} {v}" for k, v in s["p1_status"].items())
-        lines.append(f"  P1             {counts}; solve time p50 {si(s['p1_solve_ms_p50'], 'ms')}"
-                     f", p99 {si(s['p1_solve_ms_p99'], 'ms')}, max "
-                     f"{si(s['p1_solve_ms_max'], 'ms')} (wall clock)")
+        p50, p99, top = (_seconds(s[k]) for k in ("p1_solve_ms_p50", "p1_solve_ms_p99",
+                                                   "p1_solve_ms_max"))
+        lines.append(f"  P1             {counts}; solve time p50 {si(p50)}, p99 {si(p99)}, "
+                     f"max {si(top)} (wall clock)")
     else:
         lines.append("  P1             no /control/p1 messages")
     x = [math.nan if v is None else v for v in (s["final_state"] or [None] * 3)]
@@ -83,9 +89,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                     "delays [s] against D_max [s], P1 statuses and solve times [ms], the final "
                     "state and the settling time [s].")
     p.add_argument("log", metavar="RUN.mcap",
-                   help="MCAP log of a run; a crashed run's RUN.mcap.part is read up to its "
-                        "last intact chunk (also when RUN.mcap is given and only the .part "
-                        "file exists)")
+                   help="MCAP log of a run; a crashed run's RUN.mcap.<pid>.<random>.part is read "
+                        "up to its last intact chunk (also when RUN.mcap is given and only "
+                        "a .part file exists: the newest)")
     p.add_argument("--json", action="store_true",
                    help="print one JSON object (SI units: s, Hz; solve times in ms)")
     p.add_argument("--plot", metavar="FILE", default=None,

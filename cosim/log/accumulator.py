@@ -29,7 +29,7 @@ messages with :mod:`cosim.summary`, so that they equal ``cosim run --json``:
   ``plant.x0``; for ``plant.model = "lti"`` the state norm |X| against |x0|);
   null if the last logged step is not below the threshold or x0's position is 0.
 
-A ``RUN.mcap.part`` file (a crashed run) is read up to its last intact chunk
+A ``RUN.mcap.<pid>.<random>.part`` file (a crashed run) is read up to its last intact chunk
 (:func:`resolve_path` finds it when only the ``.part`` file exists). Log
 comparison is :mod:`cosim.log.compare`; verification by re-run
 :func:`cosim.runner.verify_log`; the text and the figure :mod:`cosim.cli.replay`.
