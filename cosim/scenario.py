@@ -293,6 +293,10 @@ def _cross_checks(v: dict[str, Any], given: dict[str, Any], dims: tuple[int, int
     if v["network.scheduler"] == "edf" and v["network.sharing"] != "shared":
         raise ScenarioError("network.scheduler: 'edf' orders the queue of a shared link and "
                             "needs network.sharing = 'shared'")
+    if v["control.p1"] == "joint" and given.get("control.solver") == "exact":
+        raise ScenarioError("control.solver: 'exact' solves the two-stage P1's control stage; "
+                            "control.p1 = 'joint' is one NLP that IPOPT solves (give "
+                            "control.solver = 'ipopt' or leave it out)")
     if v["network.sharing"] == "shared" and v["control.p1"] == "joint":
         raise ScenarioError("control.p1: 'joint' changes a loop's own bandwidths and needs "
                             "network.sharing = 'fdma' (the shared links are split once)")

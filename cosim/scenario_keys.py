@@ -97,8 +97,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
                         "'dare' or " + _MATRIX_DOC),
         "p1": Key("choice", "two-stage", "", "how P1 is solved", choices=("two-stage", "joint")),
         "solver": Key("choice", "exact", "", "solver of the two-stage control stage: exact "
-                      "(numpy, no IPOPT) or ipopt (the reference; the joint P1 always uses "
-                      "IPOPT)", choices=("exact", "ipopt")),
+                      "(numpy, no IPOPT) or ipopt (the reference; the joint P1 is solved by "
+                      "IPOPT, and 'exact' beside it is refused)", choices=("exact", "ipopt")),
         "stability_constraint": Key("bool", True, "", "impose Theorem 3 as a penalised slack"),
         "slack_penalty": Key("float", 1.0, "J", "weight of the stability slack", check=_ge0),
         "x_floor": Key("float", 1.0, "state units", "floor of |X_hat| in the minimum-norm gain",

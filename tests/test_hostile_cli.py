@@ -142,6 +142,19 @@ CASES = {
                               str(t / "f.mcap")], 2, "--seed: expected an integer, got '3.7'"),
     "seed-non-ascii-digit": lambda t: (["run", TABLE1, *SHORT, "--seed", "\u0663", "--out",
                                         str(t / "f.mcap")], 2, "--seed: expected an integer"),
+    # argparse's own refusals name the argument first, as cosim's do (not "cosim run:
+    # argument --port: ...")
+    "port-text": lambda t: (["run", TABLE1, *SHORT, "--live", "--port", "abc", "--out",
+                             str(t / "p.mcap")], 2, "cosim: error: --port: invalid int value"),
+    "realtime-text": lambda t: (["run", TABLE1, *SHORT, "--realtime", "abc", "--out",
+                                 str(t / "r.mcap")], 2,
+                                "cosim: error: --realtime: invalid float value"),
+    "engine-choice": lambda t: (["run", TABLE1, *SHORT, "--engine", "bogus"], 2,
+                                "cosim: error: --engine: invalid choice: 'bogus'"),
+    # --realtime 1e-300 ran for 2e299 s of wall time (until killed), its log half-written
+    "realtime-tiny": lambda t: (["run", TABLE1, *SHORT, "--realtime", "1e-300", "--out",
+                                 str(t / "r.mcap")], 2,
+                                 "--realtime: FACTOR 1e-300 would pace run.duration"),
     # --out of cosim run: empty, or beside --no-log
     "out-and-no-log": lambda t: (["run", TABLE1, *SHORT, "--out", str(t / "x.mcap"),
                                   "--no-log"], 2, "--out: contradicts --no-log"),

@@ -73,6 +73,7 @@ def test_every_key_has_a_documented_default_and_unit_text(capsys):
          "network.uplink.service", "open-loop"),
         ({"run": {"mode": "open-loop"}, "network": {"uplink": {"service": "exponential"}}},
          "network.uplink.mu", "required"),
+        ({"control": {"p1": "joint", "solver": "exact"}}, "control.solver", "IPOPT solves"),
         ({"control": {"P": [1.0, 2.0]}}, "control.P", "3 diagonal"),
         ({"control": {"P": [[1, 2, 0], [0, 1, 0], [0, 0, 1]]}}, "control.P", "symmetric"),
         ({"control": {"P": [-1.0, 1.0, 1.0]}}, "control.P", "semidefinite"),

@@ -17,6 +17,7 @@ CasADi, ...) only inside :func:`main`, after the signal handlers are set.
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from collections.abc import Sequence
 from typing import Any, NoReturn
@@ -30,6 +31,11 @@ __all__ = ["UsageError", "build_parser", "main", "print_json"]
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:  # one line, no usage dump
+        """argparse's complaint as one line: ``--port: invalid int value: 'abc'`` where it
+        names an argument (as cosim's own checks do), else prefixed by the subcommand."""
+        named = re.match(r"argument ([^:]+): (.*)", message)
+        if named:
+            raise UsageError(f"{named[1].split('/')[0]}: {named[2]}")
         raise UsageError(f"{self.prog}: {message}")
 
 

@@ -38,6 +38,10 @@ def add_bounds_parser(sub: Any) -> argparse.ArgumentParser:
     return b
 
 
+#: the longest wall time [s] that --realtime may pace a run to (run.duration / FACTOR)
+MAX_PACED_WALL = 1e6
+
+
 def add_run_parser(sub: Any) -> argparse.ArgumentParser:
     """Register ``cosim run`` on the ``cosim`` subparsers."""
     r = sub.add_parser("run", help="simulate a scenario at packet level and log it to MCAP")
@@ -84,6 +88,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise UsageError("--out: must be a file name RUN.mcap, got '' (--no-log: no log)")
     if args.realtime is not None and not (math.isfinite(args.realtime) and args.realtime > 0):
         raise UsageError(f"--realtime: FACTOR must be finite and > 0, got {args.realtime:g}")
+    if args.realtime is not None and sc["run"]["duration"] / args.realtime > MAX_PACED_WALL:
+        raise UsageError(f"--realtime: FACTOR {args.realtime:g} would pace run.duration = "
+                         f"{sc['run']['duration']:g} s to "
+                         f"{sc['run']['duration'] / args.realtime:.3g} s of wall time (at "
+                         f"most {MAX_PACED_WALL:g} s, about 11.6 days)")
     if args.port is not None and not args.live:
         raise UsageError("--port: only with --live")
     port = (8765 if args.port is None else args.port) if args.live else None
