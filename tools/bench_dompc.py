@@ -8,7 +8,8 @@ S = P_L (the DARE solution), the stability constraint off, from X_ini =
 cosim's exact stage, cosim's IPOPT stage (CasADi nlpsol built once,
 warm-started) and do-mpc 5's ``MPC.make_step`` (CasADi + IPOPT, its own
 collocation-free discrete model), in one process; the commands are compared.
-do-mpc is a bench-only dependency: ``pip install do-mpc``.
+do-mpc is a bench-only dependency: ``pip install do-mpc`` (or ``pip install ".[bench]"``);
+without it the script says so in one line and exits with status 2.
 
     python tools/bench_dompc.py [--cycles 400]
 """
@@ -16,6 +17,8 @@ do-mpc is a bench-only dependency: ``pip install do-mpc``.
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import sys
 import time
 import warnings
 
@@ -55,10 +58,17 @@ def dompc_controller(at: np.ndarray, bt: np.ndarray, p_l: np.ndarray):
     return mpc
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
+    """Print the comparison; 2 (one line on stderr) if do-mpc is not installed."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=400, help="receding-horizon cycles")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
+    if importlib.util.find_spec("do_mpc") is None:
+        print("bench_dompc: do-mpc is not installed (a bench-only dependency: "
+              "pip install do-mpc, or pip install \".[bench]\")", file=sys.stderr)
+        return 2
+    # do-mpc 5 calls numpy functions on casadi values: casadi 3.7's FutureWarning, not ours
+    warnings.filterwarnings("ignore", category=FutureWarning, module="casadi")
     at, bt = agv_discrete(0.125, DT)
     p_l = dare_lyapunov(at, bt, P, np.atleast_2d(R))
     kw = {"s": "dare", "horizon": N, "stability_constraint": False}
@@ -91,7 +101,8 @@ def main() -> None:
           f"p99 {p99['do-mpc'] / p99['exact']:.0f}x (bar >= 20x, goal >= 50x)")
     print(f"  do-mpc make_step / IPOPT stage: median {med['do-mpc'] / med['ipopt']:.1f}x")
     print(f"  largest difference of the first command: {du:.2e} m/s^2")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -23,7 +23,8 @@ add nothing), the ratio to the M/M/1's customers per
 second, the cost per packet [us] and, per load, the ratio "T_f 0.13 ms ÷
 T_f 2 ms" of packets per second (cost per packet at T_f = 2 ms over cost per
 packet at T_f = 0.13 ms: 1 when idle frames cost nothing). Each case simulates about ``--packets``
-uplink packets.
+uplink packets, after an untimed warm-up of every case (so that the first timed case does not
+pay the imports and first calls).
 
     PYTHONPATH=. python tools/bench_link.py --packets 20000 --repeat 5
     OPENBLAS_NUM_THREADS=1 PYTHONPATH=. python tools/bench_link.py --repeat 5 --cpu
@@ -126,6 +127,10 @@ def main(argv: list[str] | None = None) -> None:
           f"lookahead={args.lookahead} timing={'cpu' if args.cpu else 'wall'}")
     print(f"{'case':30s} {unit:>8s} {'packets':>8s} {'packets/s':>11s} {'us/pkt':>8s} "
           f"{'vs M/M/1':>9s}")
+    # warm-up, untimed: imports, caches and first-call costs would land on the first case
+    for _, tf in FRAMES:
+        run_cosim(build(args.loads[0], tf, min(args.packets, 2000), args.seed), clock)
+    run_mm1(min(args.packets, 2000), args.loads[0], args.seed, clock)
     for load in args.loads:
         mm1 = min(run_mm1(args.packets, load, args.seed + r, clock) for r in range(args.repeat))
         mm1_rate = args.packets / mm1

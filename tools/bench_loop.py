@@ -42,7 +42,8 @@ TABLE1 = ROOT / "scenarios" / "paper-table1.toml"
 
 
 def _bench_p1():
-    spec = importlib.util.spec_from_file_location("bench_p1", ROOT / "tools" / "bench_p1.py")
+    spec = importlib.util.spec_from_file_location("bench_p1_opti",
+                                                  ROOT / "tools" / "bench_p1_opti.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod

@@ -68,13 +68,13 @@ def timed(stage: ControlStage, calls: list[tuple]) -> tuple[np.ndarray, list]:
     return np.asarray(times) * 1e3, results
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=20.0, help="simulated s (Table I: 20)")
     ap.add_argument("--repeat", type=int, default=3, help="passes over the problems")
     ap.add_argument("--bounds", type=float, default=None,
                     help="also impose |U| <= BOUNDS (m/s^2) in both solvers")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     calls = record(args.duration)
     ipopt, exact = stages(args.bounds)
     t_i, t_e = [], []

@@ -11,19 +11,22 @@ scenario in open-loop mode, rayleigh fading, fbl rates) with
 
 and prints packets per wall-clock second of each (packets of both links over
 the simulation's own ``wall_seconds``, best of ``--repeat``) and the ratio.
-The uplink carries ``--load`` (default 0.85) of its mean service rate:
-``W_u = k_s beta / T_s / (load E[S] / n)``. The downlink keeps the scenario's
-allocation (the network stage's ``W_d``) unless ``--downlink-bandwidth`` is
-given. Both engines draw only the frames that serve bits (random-access
+By default both links have the network stage's allocation (W_u, W_d), as the
+Table I scenario runs in open loop: a lightly loaded uplink (about 7 % of its mean
+rate) and a wide, nearly idle downlink. With ``--load`` the uplink carries that
+share of its mean service rate instead: ``W_u = k_s beta / T_s / (load E[S] / n)``;
+``--downlink-bandwidth`` fixes W_d. Both engines draw only the frames that serve bits (random-access
 counter-based draws, :mod:`cosim.network.counter`), so a wide, nearly idle
 downlink costs neither of them its idle frames. ``--ks 1 --period 0.005
---downlink-bandwidth 1e5`` is the heavy uplink case. Then, unless
+--load 0.85 --downlink-bandwidth 6e4`` is the heavy uplink case. Then, unless
 ``--rare-packets 0``, one long run of at least that many packets prints the
 uplink and downlink delay CCDFs (delivered packets) down to 1e-6 and its wall
 time.
 
-    PYTHONPATH=. python tools/bench_vector.py                        # ks = 10, T_s = 50 ms
-    PYTHONPATH=. python tools/bench_vector.py --ks 1 --period 0.005 --downlink-bandwidth 1e5
+    PYTHONPATH=. python tools/bench_vector.py              # Table I: ks = 10, T_s = 50 ms
+    PYTHONPATH=. python tools/bench_vector.py --load 0.85  # the same, a busy uplink
+    PYTHONPATH=. python tools/bench_vector.py --ks 1 --period 0.005 --load 0.85 \
+        --downlink-bandwidth 6e4                           # a heavy uplink
 """
 
 from __future__ import annotations
@@ -49,11 +52,14 @@ def build(args: argparse.Namespace, duration: float) -> scenario.Scenario:
                        fading=net["fading"], fading_seed=1, error_seed=2)
     mean_rate = svc.mean_bits() / float(net["blocklength"])  # bit/s per Hz
     lam = args.ks * float(base["sensing"]["packet_bits"]) / args.period  # bit/s
-    w_u = lam / (args.load * mean_rate)
+    w_u = lam / (args.load * mean_rate) if args.load is not None else None
     sets = ['run.mode="open-loop"', f"run.duration={duration}", f"run.seed={args.seed}",
             f"sensing.ks={args.ks}", f"sensing.period={args.period}",
-            f"plant.dt={args.period}", f'sensing.phase="{args.phase}"',
-            f"network.uplink.bandwidth={w_u}", f"network.uplink.deadline={args.deadline}"]
+            f"plant.dt={args.period}", f'sensing.phase="{args.phase}"']
+    if args.deadline is not None:
+        sets.append(f"network.uplink.deadline={args.deadline}")
+    if args.load is not None:
+        sets.append(f"network.uplink.bandwidth={w_u}")
     if args.downlink_bandwidth is not None:
         sets.append(f"network.downlink.bandwidth={args.downlink_bandwidth}")
     return scenario.load("scenarios/paper-table1.toml", sets)
@@ -68,8 +74,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--ks", type=int, default=10, help="sensors per round")
     ap.add_argument("--period", type=float, default=0.05, help="T_s (= T_d) [s]")
     ap.add_argument("--phase", default="synchronous", choices=("synchronous", "staggered"))
-    ap.add_argument("--load", type=float, default=0.85, help="uplink load (of its mean rate)")
-    ap.add_argument("--deadline", default="inf", help="uplink deadline [s] (TOML value)")
+    ap.add_argument("--load", type=float, default=None,
+                    help="uplink load, of its mean rate (default: the network stage's W_u, "
+                         "as Table I's open loop runs; 0.85: a busy uplink)")
+    ap.add_argument("--deadline", default=None,
+                    help="uplink deadline [s] (TOML value, inf: none; default: the network "
+                         "stage's D_u,max)")
     ap.add_argument("--downlink-bandwidth", type=float, default=None,
                     help="fixed downlink bandwidth [Hz] (default: the network stage's W_d)")
     ap.add_argument("--simpy-duration", type=float, default=100.0, help="[s] simulated")
@@ -90,7 +100,10 @@ def main(argv: list[str] | None = None) -> None:
         best_v = max(best_v, packets(v) / v["wall_seconds"])
     w_u, w_d = v["predicted"]["W_u"], v["predicted"]["W_d"]
     print(f"scenario: open-loop, ks={args.ks} {args.phase}, T_s={args.period:g} s, "
-          f"uplink load {args.load:g} (W_u={w_u / 1e3:.1f} kHz, deadline {args.deadline}), "
+          f"uplink {'at the network stage' if args.load is None else f'load {args.load:g}'} "
+          f"(W_u={w_u / 1e3:.1f} kHz, deadline "
+          f"{format(v['predicted']['D_u_max'], '.4g') if args.deadline is None else args.deadline}"
+          " s), "
           f"W_d={w_d / 1e3:.1f} kHz")
     print(f"uplink drop rate {v['links']['uplink']['drop_rate']:.4g}, "
           f"mean delay {v['links']['uplink']['delay_mean'] * 1e3:.3f} ms")
