@@ -16,7 +16,8 @@ line, ``--seed``) :class:`~cosim.errors.UsageError` (exit status 2). The ranges
 An integer is an ``int`` or a numpy integer scalar; a bool is not one, nor is a
 float (3.0 included). On the command line it is written in decimal digits.
 
-This module imports nothing from cosim but :mod:`cosim.errors` and :mod:`cosim.fmt`.
+This module imports nothing from cosim but :mod:`cosim.errors`, :mod:`cosim.fmt` and
+:data:`cosim.scenario_domain.MAX_INT`.
 """
 
 from __future__ import annotations
@@ -28,12 +29,13 @@ from typing import Any, NamedTuple
 
 from cosim.errors import ScenarioError, UsageError
 from cosim.fmt import literal
+from cosim.scenario_domain import MAX_INT
 
 __all__ = ["MAX_REPS", "MAX_SEED", "POSITIVE", "REPS", "SEED", "Range", "integer", "option",
            "parse_integer"]
 
-#: the largest seed [1]: ``run.seed``'s bound (``cosim.scenario_domain.MAX_INT``)
-MAX_SEED = 2**63 - 1
+#: the largest seed [1]: ``run.seed``'s bound
+MAX_SEED = MAX_INT
 #: the most replications per sweep point [1] of one validation
 MAX_REPS = 10**6
 
