@@ -43,16 +43,21 @@ def first_collision(loops: Sequence[str]) -> tuple[str, str] | None:
     seen: dict[int, str] = {}
     for loop in loops:
         for c in COMPONENTS:
-            h = zlib.crc32(stream_name(loop, c).encode())
+            h = name_key(stream_name(loop, c))
             other = seen.setdefault(h, loop)
             if other != loop:
                 return other, loop
     return None
 
 
+def name_key(name: str) -> int:
+    """The spawn-key word of stream ``name``: its CRC-32 (equal keys, equal draws)."""
+    return zlib.crc32(name.encode())
+
+
 def component_seed(seed: int, name: str, index: int = 0) -> np.random.SeedSequence:
     """The SeedSequence of component ``name`` (number ``index``) under root ``seed``."""
-    return np.random.SeedSequence(int(seed), spawn_key=(zlib.crc32(name.encode()), int(index)))
+    return np.random.SeedSequence(int(seed), spawn_key=(name_key(name), int(index)))
 
 
 def component_rng(seed: int, name: str, index: int = 0) -> np.random.Generator:
