@@ -74,6 +74,15 @@ def _log_density(g: np.ndarray, fading: str, m: float) -> np.ndarray:
     return m * np.log(m) + (m - 1.0) * np.log(g) - m * g - gammaln(m)
 
 
+def _panel_nodes(edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nodes and weights of the ``_NODES``-point Gauss-Legendre rule on each panel
+    ``[edges[i], edges[i + 1]]``, panel after panel."""
+    half = 0.5 * np.diff(edges)
+    mid = 0.5 * (edges[:-1] + edges[1:])
+    return ((mid[:, None] + half[:, None] * _GL_X[None, :]).ravel(),
+            (half[:, None] * _GL_W[None, :]).ravel())
+
+
 @lru_cache(maxsize=256)
 def _fading_nodes(
     snr: float, blocklength: float, error_prob: float, fading: str, m: float, rate_model: str
@@ -98,12 +107,7 @@ def _fading_nodes(
     g_hi = (80.0 + 4.0 * mm + 40.0 * np.log1p(np.log2(1.0 + snr))) / mm
     if not g_lo < g_hi:
         return np.zeros(0), np.zeros(0), 1.0
-    x_lo, x_hi = np.log(g_lo), np.log(g_hi)
-    edges = np.linspace(x_lo, x_hi, _PANELS + 1)
-    half = 0.5 * np.diff(edges)
-    mid = 0.5 * (edges[:-1] + edges[1:])
-    x = (mid[:, None] + half[:, None] * _GL_X[None, :]).ravel()
-    wx = (half[:, None] * _GL_W[None, :]).ravel()
+    x, wx = _panel_nodes(np.linspace(np.log(g_lo), np.log(g_hi), _PANELS + 1))
     g = np.exp(x)
     weights = wx * np.exp(_log_density(g, fading, mm) + x)
     if rate_model == "fbl":
@@ -206,11 +210,8 @@ def _peak_terms(a: float, snr: float, n: float, e: float, fading: str, m: float,
     curv = float(np.diff(psi(np.array([peak - h, peak, peak + h])), 2)[0]) / h**2
     width = 1.0 / np.sqrt(max(-curv, 1e-300))
     reach = np.sqrt(2.0 * _PEAK_EXPONENT) * width
-    edges = np.linspace(max(g_lo, peak - reach), peak + reach, _PEAK_PANELS + 1)
-    half = 0.5 * np.diff(edges)
-    mid = 0.5 * (edges[:-1] + edges[1:])
-    g = (mid[:, None] + half[:, None] * _GL_X[None, :]).ravel()
-    return np.log((half[:, None] * _GL_W[None, :]).ravel()), psi(g)
+    g, w = _panel_nodes(np.linspace(max(g_lo, peak - reach), peak + reach, _PEAK_PANELS + 1))
+    return np.log(w), psi(g)
 
 
 def mean_frame_bits(
