@@ -91,9 +91,16 @@ def ref_expect(func, snr, n, e, fading, m, rate_model):
     def h(g):
         return func(n * rate(g)) * d.pdf(g)
 
-    for a, b in itertools.pairwise(pts):
-        total += integrate.quad(h, a, b, epsabs=0, epsrel=1e-13, limit=200)[0]
-    total += integrate.quad(h, pts[-1], np.inf, epsabs=0, epsrel=1e-13, limit=200)[0]
+    rough = []  # pieces where quad could not reach epsrel: they must be negligible
+    for a, b in [*itertools.pairwise(pts), (pts[-1], np.inf)]:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", integrate.IntegrationWarning)
+            piece = integrate.quad(h, a, b, epsabs=0, epsrel=1e-13, limit=200)[0]
+        if caught:
+            rough.append(piece)
+        total += piece
+    # roundoff at epsrel 1e-13 (the tiny pieces near g_start): never more than 1e-12 of E
+    assert all(abs(piece) <= 1e-12 * abs(total) for piece in rough), (rough, total)
     return total
 
 
