@@ -1,8 +1,12 @@
-"""Helpers shared by the tests that compare two summaries or records."""
+"""Helpers shared by the tests that compare two summaries or records, or copy logs."""
 
 from __future__ import annotations
 
+from collections import Counter
+from pathlib import Path
 from typing import Any
+
+from cosim.log import LogReader, LogWriter
 
 
 def without_wall(d: Any, *, prefix: str = "wall", drop: tuple[str, ...] = ()) -> Any:
@@ -14,3 +18,18 @@ def without_wall(d: Any, *, prefix: str = "wall", drop: tuple[str, ...] = ()) ->
     if isinstance(d, list):
         return [without_wall(v, prefix=prefix, drop=drop) for v in d]
     return d
+
+
+def copy_log(src: Path, dst: Path, *, change=None, scenario=None, version=None,
+             chunk_size: int = 1 << 20) -> None:
+    """Copy every message of ``src`` to ``dst`` with LogWriter; ``change(topic, i, msg)``."""
+    r = LogReader(src)
+    meta = r.metadata
+    index: Counter = Counter()
+    with LogWriter(dst, scenario=scenario or meta["scenario"], seed=meta["seed"],
+                   cosim_version=version or meta["cosim_version"], chunk_size=chunk_size) as w:
+        for topic, ns, msg in r.messages():
+            if change is not None:
+                msg = change(topic, index[topic], msg)
+            index[topic] += 1
+            w.write(topic, ns / 1e9, msg)

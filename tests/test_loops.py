@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from mcap.reader import make_reader
-from support import without_wall
+from support import copy_log, without_wall
 
 import cosim
 from cosim import scenario
@@ -90,6 +90,32 @@ def test_several_loops_run_log_and_replay(tmp_path):
             x["links"]["uplink"]["delay_p99"]
     v = cosim_cli("replay", str(log), "--verify")
     assert v.returncode == 0 and "identical" in v.stdout
+
+
+def test_a_log_of_several_loops_cut_short_is_read_up_to_its_last_intact_chunk(tmp_path):
+    """A crashed run of several loops (a log without summary and footer, as SIGKILL leaves
+    it): replay reads every loop up to the last intact chunk and says so, exit 0."""
+    path = write(tmp_path, SHORT + '[[loops]]\nname = "agv"\ncount = 2\n')
+    full = tmp_path / "full.mcap"
+    assert cosim_cli("run", str(path), "--out", str(full)).returncode == 0
+    small = tmp_path / "small-chunks.mcap"
+    copy_log(full, small, chunk_size=16_384)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(small.read_bytes()[: small.stat().st_size * 2 // 3])
+    whole = json.loads(cosim_cli("replay", str(small), "--json").stdout)
+    r = cosim_cli("replay", str(cut), "--json")
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(r.stdout)
+    assert rep["truncated"] is True and rep["interrupted"] is None
+    assert 0 < rep["t_last"] < whole["t_last"] == max(
+        ls["t_last"] for ls in whole["loops"].values())
+    assert rep["t_last"] == max(ls["t_last"] for ls in rep["loops"].values())
+    assert 0 < rep["rounds"] < whole["rounds"]
+    assert r.stderr.splitlines()[-1] == (f"cosim: warning: {cut} is truncated (no summary/footer:"
+                                         f" the run did not finish); read up to t = "
+                                         f"{rep['t_last']:.6g} s")
+    text = cosim_cli("replay", str(cut))
+    assert text.returncode == 0 and "[TRUNCATED]" in text.stdout, text.stderr
 
 
 def test_adding_a_loop_changes_no_draw_of_the_others():

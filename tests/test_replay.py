@@ -25,6 +25,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
+from support import copy_log
 
 from cosim import __version__
 from cosim.cli import UsageError, build_parser
@@ -209,21 +210,6 @@ def test_thinned_series_keeps_at_most_max_rows():
 
 
 # --- verify ----------------------------------------------------------------------------------
-
-
-def copy_log(src: Path, dst: Path, *, change=None, scenario=None, version=None,
-             chunk_size: int = 1 << 20) -> None:
-    """Copy every message of ``src`` to ``dst`` with LogWriter; ``change(topic, i, msg)``."""
-    r = LogReader(src)
-    meta = r.metadata
-    index: Counter = Counter()
-    with LogWriter(dst, scenario=scenario or meta["scenario"], seed=meta["seed"],
-                   cosim_version=version or meta["cosim_version"], chunk_size=chunk_size) as w:
-        for topic, ns, msg in r.messages():
-            if change is not None:
-                msg = change(topic, index[topic], msg)
-            index[topic] += 1
-            w.write(topic, ns / 1e9, msg)
 
 
 @pytest.mark.parametrize("which", ["lossy", "closed"])

@@ -119,8 +119,23 @@ def test_an_interrupted_log_says_so_and_verifies(stopped):
     m = VERIFIED.fullmatch(r.stdout.strip())
     assert m, r.stdout
     assert int(m.group(1)) == len(msgs) and m.group(2) == rec["signal"]
-    assert float(m.group(3)) == pytest.approx(t_cut, rel=1e-9)
+    assert m.group(3) == f"{t_cut:.9g}"  # the time the run reached, to 9 digits
     assert r.stderr == ""
+
+
+def test_replay_of_an_interrupted_log_says_where_the_run_was_stopped(stopped):
+    """Text and JSON name the signal, the exit status and the simulated time reached."""
+    path, sig, status = stopped
+    t_cut = float(read(path)[0]["interrupted"]["t"])
+    r = cosim("replay", str(path), "--json")
+    assert r.returncode == 0 and r.stderr == "", r.stderr
+    rep = json.loads(r.stdout)
+    assert rep["interrupted"] == {"signal": signal.Signals(sig).name, "exit_status": status,
+                                  "t": t_cut}
+    assert rep["truncated"] is False and rep["t_last"] <= t_cut + 1e-9 < rep["duration"]  # ns
+    text = cosim("replay", str(path)).stdout.splitlines()
+    line = next(x for x in text if x.lstrip().startswith("interrupted"))
+    assert f"by {signal.Signals(sig).name} at t = " in line and f"exit status {status}" in line
 
 
 def test_an_interrupted_log_with_a_message_altered_fails(stopped, tmp_path):

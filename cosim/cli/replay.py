@@ -28,10 +28,15 @@ __all__ = ["add_parser", "cmd_replay", "figure_data", "format_summary"]
 _PLOT_EXT = (".png", ".svg")
 
 
-
 def _seconds(ms: Any) -> Any:
     """A time in ms as seconds (for :func:`si`); None and NaN as they are."""
     return ms / 1e3 if isinstance(ms, (int, float)) else ms
+
+def _interrupted(rec: dict[str, Any]) -> str:
+    """The words for a log's ``interrupted`` record (a run stopped by a signal)."""
+    return (f"by {rec['signal']} at t = {si(rec['t'])} (exit status {rec['exit_status']}): "
+            "the log holds the run up to there only")
+
 
 def format_summary(s: dict[str, Any]) -> str:
     """The human-readable report (what ``cosim replay`` prints without ``--json``)."""
@@ -40,6 +45,8 @@ def format_summary(s: dict[str, Any]) -> str:
     cover = f"log covers {si(s['t_first'])} to {si(s['t_last'])}"
     lines.append(f"  duration       {si(s['duration'])} simulated; {cover}"
                  + ("  [TRUNCATED]" if s["truncated"] else ""))
+    if s.get("interrupted"):
+        lines.append(f"  interrupted    {_interrupted(s['interrupted'])}")
     lines.append(f"  rounds         {s['rounds']} resolved, {s['rounds_lost']} lost (loop loss "
                  f"rate {num(s['loss_rate'])}); rounds with a drop "
                  f"{num(s['round_drop_rate'])}")
@@ -208,6 +215,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         if "loops" in summary:
             top = {k: summary[k] for k in ("log", "truncated", "cosim_version")}
             print(f"cosim replay: {summary['log']}: " + loops_header(summary))
+            if summary["interrupted"]:
+                print(f"interrupted {_interrupted(summary['interrupted'])}")
             print(per_loop(summary, lambda ls: format_summary({**top, **ls})))
         else:
             print(format_summary(summary))

@@ -86,6 +86,15 @@ def _messages(reader: LogReader) -> Iterator[tuple[str, float, dict[str, Any]]]:
         yield topic, ns / 1e9, msg
 
 
+def _interruption(reader: LogReader) -> dict[str, Any] | None:
+    """The log's ``interrupted`` record (docs/model.md section 4.6) as JSON data: the signal,
+    the exit status and the simulated time ``t`` [s] the run reached; None if it finished."""
+    rec = reader.interrupted
+    if rec is None:
+        return None
+    return {"signal": rec.signal, "exit_status": rec.exit_status, "t": rec.t}
+
+
 def _allocation(sc: Any) -> tuple[dict[str, Any] | None, str]:
     """design_allocation of the logged (validated) scenario as a dict, or (None, why not)."""
     from cosim.budget import design_allocation
@@ -148,6 +157,7 @@ def replay_log(path: str, *, series: bool = False) -> tuple[dict[str, Any], dict
     alloc, why = _allocation(sc)
     summary = rp.summary(alloc)
     summary = {"log": path, "truncated": reader.truncated,
+               "interrupted": _interruption(reader),
                "cosim_version": meta["cosim_version"], **summary}
     if why:
         summary["allocation_error"] = why
@@ -185,5 +195,16 @@ def _replay_loops(path: str, reader: LogReader, loops: list[tuple[str, Any]],
     allocs = _loop_allocations(loops)
     per = {name: rp.summary(allocs.get(name)) for name, rp in rps.items()}
     summary = {"log": path, "truncated": reader.truncated,
-               "cosim_version": reader.metadata["cosim_version"], **combine_loops(per, LINKS)}
+               "interrupted": _interruption(reader),
+               "cosim_version": reader.metadata["cosim_version"],
+               **_span(per), **combine_loops(per, LINKS)}
     return summary, rps
+
+
+def _span(per: dict[str, dict[str, Any]]) -> dict[str, float]:
+    """``t_first`` and ``t_last`` [s] of a log of several loops: over all its loops."""
+    def known(key: str) -> list[float]:
+        return [s[key] for s in per.values() if s[key] is not None and not math.isnan(s[key])]
+
+    return {"t_first": min(known("t_first"), default=None),
+            "t_last": max(known("t_last"), default=math.nan)}
