@@ -55,6 +55,24 @@ def test_bounds_infeasible_reports_fallback():
     assert rep["W_u"] + rep["W_d"] == pytest.approx(50e3)
 
 
+def test_a_starved_band_reads_without_nan():
+    """W_0 = 1 Hz: no decay rate, packets left queued, no downlink packet; the text says
+    so in words ("n/a", "none: ...", "left queued"), never "nan"."""
+    b = cosim("bounds", TABLE1, "--set", "network.bandwidth_total=1")
+    assert b.returncode == 0, b.stderr
+    assert "nan" not in b.stdout and "-0.00" not in b.stdout
+    assert "theta*_u        none: lambda_u >= the mean service rate" in b.stdout
+    r = cosim("run", TABLE1, "--no-log", "--json", "--set", "network.bandwidth_total=1",
+              "--set", "run.duration=0.5")
+    up = json.loads(r.stdout)["links"]["uplink"]
+    assert up["queued"] > 0 and up["arrived"] == up["delivered"] + up["dropped"] + up["queued"]
+    t = cosim("run", TABLE1, "--no-log", "--set", "network.bandwidth_total=1",
+              "--set", "run.duration=0.5")
+    assert t.returncode == 0 and "nan" not in t.stdout, t.stdout
+    assert f"{up['dropped']} dropped (rate 1), {up['queued']} left queued;" in t.stdout
+    assert "downlink 0 packets, 0 delivered, 0 dropped (rate n/a);" in t.stdout
+
+
 @pytest.mark.parametrize(
     ("args", "needle"),
     [

@@ -262,6 +262,18 @@ def test_replay_plots_one_loop_of_several(tmp_path):
     assert ok.returncode == 0 and (tmp_path / "b.png").stat().st_size > 10_000
     bad = cosim_cli("replay", str(log), "--loop", "zz")
     assert bad.returncode == 2 and "zz" in bad.stderr
+    # --loop alone reports that loop only, with the log's own fields; a new folder is made
+    whole = json.loads(cosim_cli("replay", str(log), "--json").stdout)
+    one = json.loads(cosim_cli("replay", str(log), "--json", "--loop", "b").stdout)
+    assert one == {"log": str(log), "truncated": False, "interrupted": None,
+                   "cosim_version": whole["cosim_version"], "loop": "b", **whole["loops"]["b"]}
+    text = cosim_cli("replay", str(log), "--loop", "b", "--plot",
+                     str(tmp_path / "new" / "dir" / "b.png"))
+    assert text.returncode == 0 and (tmp_path / "new" / "dir" / "b.png").stat().st_size > 10_000
+    pos = f"position {whole['loops']['b']['final_state'][0]:.4g} m"
+    assert "loop a:" not in text.stdout and pos in text.stdout
+    assert whole["loops"]["a"]["final_state"][0] != whole["loops"]["b"]["final_state"][0]
+    assert text.stdout.startswith(f"cosim replay: {log}  (closed-loop, seed 1")
 
 
 def test_the_factory_log_has_a_schema_per_topic_and_verifies(tmp_path):

@@ -266,9 +266,12 @@ def test_two_input_log_validates_and_replays(tmp_path):
         assert msgs
         for m in msgs:
             Draft202012Validator(TOPIC_SCHEMAS[topic]).validate(m)
-    assert isinstance(messages(out, "/plant/state")[-1]["u"], list)
+    u = messages(out, "/plant/state")[-1]["u"]
+    assert isinstance(u, list)
     r = cosim("replay", str(out), "--verify")
     assert r.returncode == 0, r.stdout + r.stderr
+    text = cosim("replay", str(out)).stdout  # the command in 4 digits, as the state
+    assert f"command u [{', '.join(f'{v:.4g}' for v in u)}]" in text, text
 
 
 # -- validation -----------------------------------------------------------------------------

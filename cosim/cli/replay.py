@@ -26,6 +26,8 @@ from cosim.runner import verify_log
 __all__ = ["add_parser", "cmd_replay", "figure_data", "format_summary"]
 
 _PLOT_EXT = (".png", ".svg")
+#: fields of a log of several loops that are the log's, not a loop's
+_LOG_FIELDS = ("log", "truncated", "interrupted", "cosim_version")
 
 
 def _seconds(ms: Any) -> Any:
@@ -73,8 +75,10 @@ def format_summary(s: dict[str, Any]) -> str:
     st = s["settling_time"]
     settled = si(st) if st is not None else 'not settled'
     if len(x) != 3 or isinstance(s["final_u"], list):  # an LTI plant, in its own units
+        u = s["final_u"]
+        u_text = f"[{', '.join(num(v) for v in u)}]" if isinstance(u, list) else num(u)
         lines.append(f"  final state    [{', '.join(f'{v:.4g}' for v in x)}]; command u "
-                     f"{s['final_u']}")
+                     f"{u_text}")
         lines.append(f"  settling time  {settled} (|X| < {s['settling_threshold']:.4g} "
                      "from then on)")
         return "\n".join(lines)
@@ -106,7 +110,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                         "[m/s^2], per-link delay [ms] against D_max, P1 allocation [Hz] and "
                         "eps_c over time [s]")
     p.add_argument("--loop", metavar="NAME", default=None,
-                   help="the loop of a log of several loops to --plot (its name, e.g. agv-0)")
+                   help="one loop of a log of several loops (its name, e.g. agv-0): report "
+                        "only it (text and --json) and --plot it (required with --plot)")
     p.add_argument("--verify", action="store_true",
                    help="re-run the logged scenario and seed and check that every message "
                         "(except wall_* fields) is identical; exit 1 naming the first "
@@ -119,10 +124,7 @@ def _check_plot_path(path: str) -> None:
     ext = os.path.splitext(path)[1].lower()
     if ext not in _PLOT_EXT:
         raise UsageError(f"--plot: the figure file must end in .png or .svg, got {path!r}")
-    parent = os.path.dirname(os.path.abspath(path))
-    if not os.path.exists(parent):
-        raise UsageError(f"--plot: directory {parent!r} does not exist")
-    check_file_target("--plot", path)
+    check_file_target("--plot", path)  # a missing folder is created, as for run --out
 
 
 def _title(path: str, s: dict[str, Any], meta_sc: dict[str, Any]) -> str:
@@ -166,8 +168,10 @@ def _float(x: Any) -> float:
 def _write_plot(path: str, rp: Replay, summary: dict[str, Any], title: str) -> None:
     from cosim.report.figures import replay_figure
 
-    with writing("--plot", path), atomic_path(path) as tmp:  # whole or not at all
-        replay_figure(figure_data(rp, title, summary), str(tmp))
+    with writing("--plot", path):
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        with atomic_path(path) as tmp:  # whole or not at all
+            replay_figure(figure_data(rp, title, summary), str(tmp))
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
@@ -206,6 +210,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if summary["truncated"]:  # after everything that may fail: an error is the only line
         note(f"cosim: warning: {path} is truncated (no summary/footer: the run did not finish); "
              f"read up to t = {summary['t_last']:.6g} s")
+    if args.loop is not None:  # that loop's report, with the log's own fields
+        summary = {**{k: summary[k] for k in _LOG_FIELDS}, "loop": args.loop,
+                   **summary["loops"][args.loop]}
     if args.verify:
         summary["verify"] = {"identical": status == 0, "message": line}
         print(line, file=sys.stderr if args.json else sys.stdout)
@@ -213,7 +220,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print_json(summary)
     elif not args.verify:
         if "loops" in summary:
-            top = {k: summary[k] for k in ("log", "truncated", "cosim_version")}
+            top = {k: summary[k] for k in _LOG_FIELDS}
             print(f"cosim replay: {summary['log']}: " + loops_header(summary))
             if summary["interrupted"]:
                 print(f"interrupted {_interrupted(summary['interrupted'])}")

@@ -13,7 +13,7 @@ from cosim.arguments import SEED, option
 from cosim.cli.output import loops_header, note, print_json
 from cosim.cli.paths import check_file_target, writing
 from cosim.errors import EngineError, LogPathError, OutputError, UsageError
-from cosim.fmt import si
+from cosim.fmt import num, si
 from cosim.names import ENGINES
 
 __all__ = ["add_bounds_parser", "add_keys_parser", "add_run_parser", "cmd_bounds", "cmd_keys",
@@ -156,11 +156,12 @@ def _print_run(s: dict[str, Any], lti: bool = False, header: bool = True) -> Non
     if header:
         print(f"cosim run: {s['mode']}, seed {s['seed']}, {s['duration']:g} s simulated in "
               f"{s['wall_seconds']:.2f} s wall")
-    print(f"  rounds {s['rounds']}, lost {s['rounds_lost']} (loss rate {s['loss_rate']:.4g}); "
+    print(f"  rounds {s['rounds']}, lost {s['rounds_lost']} (loss rate {num(s['loss_rate'])}); "
           f"cycle time p50 {f(s['cycle_time_p50'])}, p99 {f(s['cycle_time_p99'])}")
     for name, ln in s["links"].items():
+        queued = f", {ln['queued']} left queued" if ln.get("queued") else ""
         print(f"  {name:<8} {ln['arrived']} packets, {ln['delivered']} delivered, "
-              f"{ln['dropped']} dropped (rate {ln['drop_rate']:.4g}); delay mean "
+              f"{ln['dropped']} dropped (rate {num(ln['drop_rate'])}){queued}; delay mean "
               f"{f(ln['delay_mean'])}, p50 {f(ln['delay_p50'])}, p99 {f(ln['delay_p99'])}, "
               f"p99.9 {f(ln['delay_p999'])}")
     x = s["final_state"]
@@ -211,7 +212,7 @@ def cmd_bounds(args: argparse.Namespace) -> int:
         ("downlink arrival rate lambda_d", si(rep["lambda_d"], "bit/s")),
         ("uplink capacity c_u at theta_u", f"{rep['c_u']:.4f} bit/s/Hz"),
         ("downlink capacity c_d at theta_d", f"{rep['c_d']:.4f} bit/s/Hz"),
-        ("uplink decay rate theta*_u", f"{rep['theta_star_u']:.4g} 1/bit"),
+        ("uplink decay rate theta*_u", _decay(rep["theta_star_u"])),
         ("minimum bandwidths W_u, W_d", f"{si(rep['W_u_min'], 'Hz')}, "
                                         f"{si(rep['W_d_min'], 'Hz')}"),
         ("knee k_s* (largest feasible k_s)", f"{rep['ks_knee']}"),
@@ -222,7 +223,8 @@ def cmd_bounds(args: argparse.Namespace) -> int:
          + (f"  (breaks {', '.join(rep['allocation_violates'])})"
             if rep["allocation_violates"] else "")),
         ("loss eps_u, eps_d", f"{rep['eps_u']:.3g}, {rep['eps_d']:.3g}"),
-        ("loop loss eps_c", f"{rep['eps_c']:.3g} (log10 = {rep['log10_eps_c']:.2f})"),
+        ("loop loss eps_c", f"{rep['eps_c']:.3g} (log10 = {rep['log10_eps_c'] + 0.0:.2f})"
+         if rep["log10_eps_c"] < -0.005 else f"{rep['eps_c']:.3g}"),
         ("delay bounds D_u, D_d", f"{si(rep['D_u_max'], 's')}, {si(rep['D_d_max'], 's')}"),
         ("cycle time bound D_c,max", f"{si(rep['D_c_max'], 's')} (D_0 = "
                                      f"{si(rep['D_0'], 's')})"),
@@ -239,6 +241,13 @@ def cmd_bounds(args: argparse.Namespace) -> int:
         print(f"  {name:<{width}}  {val}")
     _print_pair(rep["snc"])
     return 0
+
+
+def _decay(theta: float) -> str:
+    """theta*_u [1/bit], or why there is none (NaN: the uplink is overloaded)."""
+    if math.isnan(theta):
+        return "none: lambda_u >= the mean service rate (the uplink queue grows)"
+    return f"{theta:.4g} 1/bit"
 
 
 def _prob(p: float, log10: float) -> str:
