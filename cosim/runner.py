@@ -368,15 +368,21 @@ def verify_log(path: str) -> tuple[int, str]:
                          "control.compute_delay = 'measured' (wall-clock solve times), so a "
                          "re-run cannot reproduce it")
     lag = max(1e-9 * float(lsc["plant"]["dt"]) for _, lsc in sc.loop_scenarios())
+    # how far to re-run: to the interrupt, or past the last intact message of a truncated
+    # log (it is compared as a prefix: the re-run's later messages are not looked at; 1 us
+    # more than its log time, which is rounded to the ns)
+    stop = cut.t if cut is not None else \
+        max(ns for _, ns, _ in reader.messages()) / 1e9 + 1e-6 if reader.truncated else None
     with tempfile.TemporaryDirectory(prefix="cosim-verify-") as tmp:
         out = os.path.join(tmp, "rerun.mcap")
-        total = float(sc["run"]["duration"]) if cut is None else min(
-            cut.t, float(sc["run"]["duration"]))
+        total = float(sc["run"]["duration"]) if stop is None else min(
+            stop, float(sc["run"]["duration"]))
         progress = Progress(total, label="re-running")
         try:
             simulate_scenario(sc, seed=meta["seed"], out=out, progress=progress,
-                              handle_signals=True, stop_after=None if cut is None else cut.t)
-        except Stopped:  # past the interrupt: the re-run's log is closed, as far as it got
+                              handle_signals=True, stop_after=stop)
+        except Stopped:  # past the interrupt (or the truncated log's end): the re-run's log
+            # is closed, as far as it got
             pass
         except Interrupted as exc:
             return exc.status, "not verified: interrupted"

@@ -498,6 +498,34 @@ def test_a_log_cut_short_is_read_up_to_its_last_intact_chunk(capsys, lossy, tmp_
     assert status == 2 and "no intact messages" in err
 
 
+def test_verify_of_a_log_cut_short_re_runs_only_past_its_last_message(lossy, tmp_path,
+                                                                     monkeypatch):
+    """The intact part is compared as a prefix of a re-run stopped just past its last message
+    (a SIGKILL-ed 2000 s run's ``.part`` is not re-run for 2000 s)."""
+    import cosim.runner as runner
+
+    small = tmp_path / "small-chunks.mcap"
+    copy_log(lossy[0], small, chunk_size=16_384)
+    cut = tmp_path / "cut.mcap"
+    data = small.read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    t_last = max(ns for _, ns, _ in LogReader(cut).messages()) / 1e9
+    stops: list[float | None] = []
+    real = runner.simulate_scenario
+
+    def spy(*args, **kw):
+        stops.append(kw.get("stop_after"))
+        return real(*args, **kw)
+
+    monkeypatch.setattr(runner, "simulate_scenario", spy)
+    status, line = runner.verify_log(str(cut))
+    assert status == 0 and line.endswith("(the log is truncated: its intact part was "
+                                         "compared)"), line
+    assert stops == [pytest.approx(t_last + 1e-6, abs=1e-12)] and t_last < 4.0
+    status, _ = runner.verify_log(str(small))  # a whole log: the whole run
+    assert status == 0 and stops[-1] is None
+
+
 # --- bad logs --------------------------------------------------------------------------------
 
 
