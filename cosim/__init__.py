@@ -6,7 +6,9 @@ the network stage of P1) lives in :mod:`cosim.theory`; scenarios in
 :mod:`cosim.scenario`; the packet engines in :mod:`cosim.engine`; the command
 line in :mod:`cosim.cli`. The Python API (:mod:`cosim.api`):
 :func:`load_scenario`, :func:`simulate`, :func:`bounds`, :func:`replay` and
-:func:`validate`; bad input raises :class:`ScenarioError`.
+:func:`validate`; bad input raises an :class:`InputError`: :class:`ScenarioError` (the
+scenario), :class:`LogError` (a log file) or :class:`EngineError` (an engine that cannot
+run the scenario).
 
 The API names are imported on first use, so that ``import cosim`` (and the
 command line's start, which installs its signal handlers first) stays light.
@@ -16,11 +18,11 @@ from __future__ import annotations
 
 from typing import Any
 
-from cosim.errors import EngineError, ScenarioError
+from cosim.errors import EngineError, InputError, LogError, ScenarioError
 from cosim.version import __version__
 
-__all__ = ["EngineError", "ScenarioError", "Simulation", "__version__", "bounds",
-           "load_scenario", "replay", "simulate", "validate"]
+__all__ = ["EngineError", "InputError", "LogError", "ScenarioError", "Simulation",
+           "__version__", "bounds", "load_scenario", "replay", "simulate", "validate"]
 
 _API = ("Simulation", "bounds", "load_scenario", "replay", "simulate", "validate")
 

@@ -1,12 +1,12 @@
 """The Python API: what the command line does, as functions for notebooks and scripts.
 
 Units are SI throughout (s, bit, Hz, bit/s; docs/model.md section 1). Bad
-input raises :class:`cosim.ScenarioError` (the error that ``cosim`` turns
-into exit status 2, with the same one-line message, naming the dotted key or
-the argument); an engine that cannot run a scenario raises
-:class:`cosim.errors.EngineError`. Integers are ints or numpy integer scalars
-(not bools, not floats), numbers also numpy floating scalars, lists also 1-D
-numpy arrays (:func:`cosim.scenario_values.plain`).
+input raises a :class:`cosim.InputError` (the error that ``cosim`` turns into
+exit status 2, with the same one-line message, naming the dotted key or the
+argument): :class:`cosim.ScenarioError` for the scenario, :class:`cosim.LogError`
+for a log file, :class:`cosim.EngineError` for an engine that cannot run it.
+Integers are ints or numpy integer scalars (not bools, not floats), numbers also
+numpy floating scalars, lists also 1-D numpy arrays (:func:`cosim.scenario_values.plain`).
 
 ::
 

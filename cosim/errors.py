@@ -10,19 +10,25 @@ This module imports nothing from cosim, so that any module may import it.
 
 from __future__ import annotations
 
-__all__ = ["EngineError", "LogError", "LogPathError", "OutputError", "ScenarioError",
-           "StoreError", "UsageError"]
+__all__ = ["EngineError", "InputError", "LogError", "LogPathError", "OutputError",
+           "ScenarioError", "StoreError", "UsageError"]
 
 
 class UsageError(Exception):
     """A bad command-line argument (exit status 2)."""
 
 
-class ScenarioError(ValueError):
+class InputError(ValueError):
+    """Bad input to the Python API or the command line: the base of :class:`ScenarioError`,
+    :class:`LogError`, :class:`EngineError` and :class:`LogPathError` (one ``except``
+    catches every refusal); ``str(err)`` is one line."""
+
+
+class ScenarioError(InputError):
     """Bad scenario input; ``str(err)`` is one line naming the dotted key."""
 
 
-class LogError(ValueError):
+class LogError(InputError):
     """The file is missing, not MCAP, corrupt, or lacks the cosim metadata.
 
     ``str(err)`` is one line naming the file and what is wrong.
@@ -33,11 +39,11 @@ class StoreError(Exception):
     """The store file cannot be opened or is not a cosim validation store."""
 
 
-class EngineError(ValueError):
+class EngineError(InputError):
     """The chosen engine cannot run this scenario (a usage error: exit 2)."""
 
 
-class LogPathError(ValueError):
+class LogPathError(InputError):
     """The log file cannot be created (a bad ``--out``)."""
 
 

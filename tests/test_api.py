@@ -159,3 +159,16 @@ def test_validate_refuses_bad_counts_before_it_starts(kwargs, says, tmp_path):
         cosim.validate(TABLE1, store=store, **kwargs)
     assert str(exc.value) == says
     assert not store.exists()
+
+
+def test_every_refusal_of_the_api_is_an_input_error(tmp_path):
+    """One ``except cosim.InputError`` catches a bad scenario, a bad log and a bad engine."""
+    not_a_log = tmp_path / "bad.mcap"
+    not_a_log.write_text("not MCAP")
+    cases = [(lambda: cosim.load_scenario(TABLE1, {"sensing.ks": 0}), cosim.ScenarioError),
+             (lambda: cosim.replay(not_a_log), cosim.LogError),
+             (lambda: cosim.simulate(TABLE1, engine="vector"), cosim.EngineError)]
+    for call, kind in cases:
+        with pytest.raises(cosim.InputError) as exc:
+            call()
+        assert type(exc.value) is kind and "\n" not in str(exc.value)
