@@ -86,6 +86,7 @@ def test_validate_report_for_calibrated_fig3a(fig3a_report):
     eps_u = next(r for r in ks16 if r[0] == "eps_u")
     assert eps_u[-1] == "**violated**"
     assert "Trajectories" in html
+    assert f"; replications per point: {N}." in md  # a count, not a Python list
 
 
 def test_report_command_for_the_whole_store(store, fig3a_report, tmp_path):

@@ -110,6 +110,11 @@ def _rows(verdicts: list[dict[str, Any]]) -> list[list[str]]:
     return out
 
 
+def _per_point(counts: list[int]) -> str:
+    """A count per sweep point in words: ``2`` if all are equal, else ``2, 3, 5``."""
+    return str(counts[0]) if len(set(counts)) == 1 else ", ".join(map(str, counts))
+
+
 _HEAD = ["bound", "link", "at", "theta", "predicted", "measured", "95 % CI", "ratio",
          "verdict"]
 
@@ -327,10 +332,10 @@ def write_report(store: str | Path, out: str | Path, *, scenario: str | None = N
         doc.heading(2, f"{sec['source']} (hash {tag})")
         desc = (f"{len(pts)} point(s)" + (f", sweep over <code>{html.escape(param)}</code> = "
                 f"{html.escape(str(sw.get('values')))}" if param else "")
-                + f"; replications per point: {n_reps}.")
+                + f"; replications per point: {_per_point(n_reps)}.")
         if sec["multi"]:
-            desc += (" Loops per point: " + str([len(p["loops"]) for p in pts]) + "; every "
-                     "loop is judged on its own (verdicts carry the loop's name).")
+            desc += (" Loops per point: " + _per_point([len(p["loops"]) for p in pts])
+                     + "; every loop is judged on its own (verdicts carry the loop's name).")
         h.append(f"<p>{desc}</p>")
         md += [desc.replace("<code>", "`").replace("</code>", "`"), ""]
         tally_rows = [(i, _label(p["overrides"]), p["replications"], p.get("failed", 0),
