@@ -445,3 +445,19 @@ def test_replications_of_another_cosim_version_are_run_again(tmp_path):
         versions = {v for (v,) in conn.execute("SELECT cosim_version FROM replication")}
     assert versions == {cosim.__version__}
     assert validate(sc, 1, workers=1, store=str(store), progress=False)["reused"] == 1
+
+
+def test_validate_text_gives_the_units_of_quantities(tmp_path, capsys):
+    """Probabilities bare, cycle times in s and effective bandwidths in bit/s, with SI
+    prefixes (the rows had no units: 'predicted 0.15 measured 0.00478')."""
+    from cosim.cli.validate import print_validation
+
+    res = validate(scenario.load(TABLE1, ["run.duration=1.0"]), 1, workers=1,
+                   store=str(tmp_path / "s.sqlite"), progress=False)
+    capsys.readouterr()
+    print_validation(res)
+    rows = {line.split()[0]: line for line in capsys.readouterr().out.splitlines()
+            if line.startswith("    ")}
+    v = next(x for x in res["points"][0]["verdicts"] if x["bound"] == "cycle_time_p99")
+    assert f"predicted {v['predicted'] * 1e3:.4g} ms" in " ".join(rows["cycle_time_p99"].split())
+    assert "bit/s" in rows["departure_eb"] and " s" not in rows["eps_c"].split("predicted")[1]

@@ -22,8 +22,9 @@ from cosim.arguments import POSITIVE, REPS, option
 from cosim.cli.output import note, print_json
 from cosim.cli.paths import check_dir_target, check_file_target, writing
 from cosim.errors import EngineError, StoreError, UsageError
-from cosim.fmt import num
+from cosim.fmt import num, si
 from cosim.montecarlo.address import check_address
+from cosim.montecarlo.stats import value_unit
 from cosim.montecarlo.store import DEFAULT_STORE
 from cosim.names import ENGINES
 
@@ -180,6 +181,7 @@ def print_validation(res: dict[str, Any]) -> None:
         print(f"  point {i} ({ov}{loops}): {t['holds']} holds, {t['violated']} violated, "
               f"{t['inconclusive']} inconclusive")
         loop = None
+        width = max((len(_where(v)) for v in pt["verdicts"]), default=0)
         for v in pt["verdicts"]:
             if "loop" in v and v["loop"] != loop:  # a point of several loops: loop by loop
                 loop = v["loop"]
@@ -187,10 +189,10 @@ def print_validation(res: dict[str, Any]) -> None:
                              and x["verdict"] == k) for k in ("holds", "violated", "inconclusive")}
                 print(f"   loop {loop}: {lt['holds']} holds, {lt['violated']} violated, "
                       f"{lt['inconclusive']} inconclusive")
-            where = " ".join(x for x in (v.get("link") or "", _at(v)) if x)
-            print(f"    {v['bound']:<16} {where:<28} predicted {num(v['predicted'], 3):>9}  "
-                  f"measured {num(v['measured'], 3):>9}  "
-                  f"[{num(v['ci_low'], 3)}, {num(v['ci_high'], 3)}]"
+            u = value_unit(v["bound"])
+            print(f"    {v['bound']:<16} {_where(v):<{width}} predicted "
+                  f"{_value(v['predicted'], u):>11}  measured {_value(v['measured'], u):>11}  "
+                  f"[{_value(v['ci_low'], u)}, {_value(v['ci_high'], u)}]"
                   f"  {v['verdict']}")
 
 
@@ -204,6 +206,17 @@ _WHERE = {
     "snc_loss": "D={ms} ms",
     "snc_cycle": "d={ms} ms ({point})",
 }
+
+
+def _value(x: Any, unit: str) -> str:
+    """A verdict's predicted or measured value: a probability in 3 digits, a quantity with
+    an SI prefix and its unit (``150 ms``, ``200 kbit/s``)."""
+    return si(x, unit) if unit else num(x, 3)
+
+
+def _where(v: dict[str, Any]) -> str:
+    """The link and the point of a verdict (``uplink d=3.95 ms (theta_u)``)."""
+    return " ".join(x for x in (v.get("link") or "", _at(v)) if x)
 
 
 def _at(v: dict[str, Any]) -> str:

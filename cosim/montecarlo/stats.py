@@ -173,6 +173,15 @@ def ratio(measured: float, predicted: float) -> float | None:
     return measured / predicted
 
 
+#: unit of a verdict's predicted and measured values, by bound (the others are probabilities)
+VALUE_UNITS = {"departure_eb": "bit/s", "cycle_time_p99": "s"}
+
+
+def value_unit(bound: str) -> str:
+    """The unit of ``bound``'s predicted and measured values ("" for a probability)."""
+    return VALUE_UNITS.get(bound, "")
+
+
 def make_verdict(bound: str, predicted: float, measured: float, ci_low: float, ci_high: float,
                  *, link: str | None = None, at: float | None = None, sense: str = "upper",
                  **extra: Any) -> dict[str, Any]:

@@ -31,6 +31,7 @@ from typing import Any
 from cosim.atomic import write_atomic
 from cosim.fmt import num
 from cosim.montecarlo.analysis import analyse_point
+from cosim.montecarlo.stats import value_unit
 from cosim.montecarlo.store import Store
 from cosim.report import loop_figures, loops, mc_figures
 from cosim.report.snc_curves import snc_curves
@@ -84,11 +85,8 @@ def _at(v: dict[str, Any]) -> str:
 
 
 def _unit(v: dict[str, Any]) -> str:
-    if v["bound"] == "departure_eb":
-        return " bit/s"
-    if v["bound"] == "cycle_time_p99":
-        return " s"
-    return ""
+    u = value_unit(v["bound"])
+    return f" {u}" if u else ""
 
 
 def _theta(v: dict[str, Any]) -> str:
