@@ -165,3 +165,17 @@ def test_two_reports_of_one_store_are_identical(store, fig3a_report, tmp_path):
     assert [Path(s).name for s in sources] == ["paper-table1.toml",  # the fixtures' order
                                                "paper-fig3a-ks-calibrated.toml"]
     assert all(c == (None,) for c in created)
+
+
+def test_validate_prints_where_the_report_is_after_the_results(tmp_path, capsys):
+    from cosim.cli.validate import cmd_validate
+
+    ns = argparse.Namespace(scenario=TABLE1, reps=1, executor=None, workers=1, scheduler=None,
+                            store=str(tmp_path / "s.sqlite"), report=str(tmp_path / "r"),
+                            batch_size=None, overrides=["run.duration=1"], json=False)
+    capsys.readouterr()
+    assert cmd_validate(ns) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("cosim validate: ")
+    assert lines[-1] == (f"report written to {tmp_path / 'r' / 'index.html'} and "
+                         f"{tmp_path / 'r' / 'summary.md'}")

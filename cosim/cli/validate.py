@@ -14,7 +14,6 @@ import argparse
 import os
 import signal
 import sqlite3
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -138,12 +137,14 @@ def cmd_validate(args: argparse.Namespace) -> int:
             paths = write_report(args.store, args.report, scenario=res["scenario_hash"],
                                  reps=args.reps)
         where = f"report written to {paths['html']} and {paths['markdown']}"
-        print(("cosim: " + where) if args.json else where,
-              file=sys.stderr if args.json else sys.stdout)
+        if args.json:
+            note("cosim: " + where)
     if args.json:
         print_json(res)
     else:
         print_validation(res)
+        if args.report:  # after the results it reports on
+            print(where)
     return 0
 
 
