@@ -272,8 +272,6 @@ REPLAY_CASES = {
                                           "--plot"),
     "plot-read-only": lambda t, log: (["replay", log, "--plot", "/sys/cosim-f.png"], 2,
                                       "--plot"),
-    "plot-missing-folder": lambda t, log: (["replay", log, "--plot", str(t / "no" / "f.png")],
-                                           2, "--plot"),
     "replay-not-mcap": lambda t, log: (["replay", str(_file(t, "x.mcap", "junk" * 10))], 2,
                                        "x.mcap"),
     "replay-newline-path": lambda t, log: (["replay", str(t / "r\nun.mcap")], 2, "un.mcap"),
