@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from cosim.arguments import POSITIVE, REPS, SEED, integer
+from cosim.arguments import REPS, SEED, WORKERS, integer
 from cosim.errors import ScenarioError
 from cosim.jsonsafe import clean
 from cosim.scenario import Overrides, Scenario, from_dict, load, override_items
@@ -155,8 +155,8 @@ def validate(scenario: ScenarioLike, *, reps: int, executor: str = "local",
     """Monte Carlo validation (``cosim validate``): the dict of ``cosim validate --json``.
 
     ``reps`` replications (1..1e6) of every sweep point, on a local process pool
-    (``workers`` >= 1, default one per core) or Dask (``scheduler`` address, or a
-    LocalCluster); results go to the SQLite ``store`` (default
+    (``workers`` 1..1024, default one per core; at most one per batch is started) or
+    Dask (``scheduler`` address, or a LocalCluster); results go to the SQLite ``store`` (default
     ``runs/validate.sqlite``) and are reused when run again; ``report``: a
     folder for ``index.html`` and ``summary.md``.
     """
@@ -165,7 +165,7 @@ def validate(scenario: ScenarioLike, *, reps: int, executor: str = "local",
 
     reps = integer("reps", reps, REPS)
     if workers is not None:
-        workers = integer("workers", workers, POSITIVE)
+        workers = integer("workers", workers, WORKERS)
     sc = load_scenario(scenario)
     store = str(store) if store is not None else DEFAULT_STORE
     res = run_validation(sc, reps, executor=executor, workers=workers, scheduler=scheduler,

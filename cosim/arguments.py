@@ -5,13 +5,15 @@ and ``cosim.validate(reps=...)``, ... refuse the same values with the same line,
 naming the argument as the caller wrote it: :func:`integer` (the API, ``seed``)
 raises :class:`~cosim.errors.ScenarioError`, :func:`parse_integer` (the command
 line, ``--seed``) :class:`~cosim.errors.UsageError` (exit status 2). The ranges
-(:data:`SEED`, :data:`REPS`, :data:`POSITIVE`):
+(:data:`SEED`, :data:`REPS`, :data:`WORKERS`, :data:`POSITIVE`):
 
 - seed: 0..2^63 - 1, what ``run.seed`` accepts (a log stores it as a signed
   64-bit integer, and ``cosim replay`` refuses any other).
 - reps: 1..1e6 replications per sweep point (a validation holds the list of
   its replications in memory: 1e8 ran out of it).
-- workers, batch size: >= 1.
+- workers: 1..1024 worker processes (``--workers 100000`` forked that many; a
+  validation starts at most one per batch it runs, :mod:`cosim.montecarlo.sweep`).
+- batch size: >= 1.
 
 An integer is an ``int`` or a numpy integer scalar; a bool is not one, nor is a
 float (3.0 included). On the command line it is written in decimal digits.
@@ -31,13 +33,15 @@ from cosim.errors import ScenarioError, UsageError
 from cosim.fmt import literal
 from cosim.scenario_domain import MAX_INT
 
-__all__ = ["MAX_REPS", "MAX_SEED", "POSITIVE", "REPS", "SEED", "Range", "integer", "option",
-           "parse_integer"]
+__all__ = ["MAX_REPS", "MAX_SEED", "MAX_WORKERS", "POSITIVE", "REPS", "SEED", "WORKERS", "Range",
+           "integer", "option", "parse_integer"]
 
 #: the largest seed [1]: ``run.seed``'s bound
 MAX_SEED = MAX_INT
 #: the most replications per sweep point [1] of one validation
 MAX_REPS = 10**6
+#: the most worker processes [1] of one validation (each is a Python process of its own)
+MAX_WORKERS = 1024
 
 
 class Range(NamedTuple):
@@ -52,6 +56,7 @@ class Range(NamedTuple):
 
 SEED = Range(0, MAX_SEED, "2^63 - 1")
 REPS = Range(1, MAX_REPS, "1e6", "replications per sweep point")
+WORKERS = Range(1, MAX_WORKERS, str(MAX_WORKERS), "worker processes")
 POSITIVE = Range(1)
 
 _DECIMAL = re.compile(r"[+-]?[0-9]+")

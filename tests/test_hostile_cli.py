@@ -130,6 +130,13 @@ CASES = {
                                str(t / "s.sqlite")], 2, "--reps: must be an integer in 1..1e6"),
     "workers-text": lambda t: (["validate", TABLE1, "--reps", "1", "--workers", "two"], 2,
                                "--workers: expected an integer"),
+    # --workers 100000 forked 100000 processes; refused before the scenario is read
+    "workers-above-cap": lambda t: (["validate", TABLE1, "--reps", "1", "--workers", "100000",
+                                     "--set", "sensing.ks=0", "--store", str(t / "s.sqlite")],
+                                    2, "--workers: 100000 worker processes, above the cap of "
+                                    "1024"),
+    "workers-1025": lambda t: (["validate", TABLE1, "--reps", "1", "--workers", "1025",
+                                "--store", str(t / "s.sqlite")], 2, "above the cap of 1024"),
     # --seed of cosim run: run.seed's range, 0..2^63 - 1 (a log with another cannot replay)
     "seed-beyond-2^63": lambda t: (["run", TABLE1, *SHORT, "--seed", "9" * 23, "--out",
                                     str(t / "big.mcap")], 2,
@@ -223,6 +230,36 @@ def test_bad_input_in_process(case, tmp_path, capsys):
     assert out == ""
     assert_one_line(err, needle)
     assert listing(tmp_path) == before  # nothing written, nothing changed (a foreign DB too)
+
+
+def test_workers_beyond_the_batches_are_not_started(tmp_path, capsys, monkeypatch):
+    """--workers 64 for two batches starts a pool of two processes, and says so; run again,
+    everything is reused and no pool starts at all."""
+    from cosim.montecarlo import sweep
+
+    pools: list[int] = []
+    real = sweep.make_executor
+
+    def spy(kind, workers=None, scheduler=None):
+        ex = real(kind, workers, scheduler)
+        pools.append(ex.pool._max_workers)  # the processes the pool forks
+        return ex
+
+    monkeypatch.setattr(sweep, "make_executor", spy)
+    argv = ["validate", FIG3A, "--reps", "1", "--workers", "64", "--engine", "vector",
+            "--store", str(tmp_path / "s.sqlite"), *SWEEP]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert pools == [2]
+    assert "on local x2 (64 asked, 2 batches; vector engine)" in out
+    assert main([*argv, "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert pools == [2]  # nothing to run: no pool
+    assert (res["workers"], res["workers_asked"], res["batches"]) == (0, 64, 0)
+    assert main(["validate", FIG3A, "--reps", "2", "--workers", "1", "--engine", "vector",
+                 "--store", str(tmp_path / "s.sqlite"), *SWEEP]) == 0
+    assert pools == [2, 1]
+    assert "on local x1 (vector engine)" in capsys.readouterr().out  # as asked: no note
 
 
 def test_empty_out_is_refused_not_the_default_path(tmp_path, monkeypatch, capsys):

@@ -45,6 +45,7 @@ SCENARIOS = ROOT / "scenarios"
 sys.path.insert(0, str(ROOT))  # the cosim of this checkout, not another installed one
 
 from cosim import scenario  # noqa: E402
+from cosim.arguments import MAX_WORKERS  # noqa: E402
 from cosim.fmt import fixed, num, pct  # noqa: E402
 from cosim.jsonsafe import clean  # noqa: E402
 from cosim.montecarlo.runs import PointRuns, correlation, max_gap, point_runs  # noqa: E402
@@ -602,7 +603,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
                     help="simulated seconds per run (default 20; 2 with --quick)")
     ap.add_argument("--panels", default="a,a-cal,a-snc,b,c",
                     help="comma-separated subset of a, a-cal, a-snc, b, c")
-    ap.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
+    ap.add_argument("--jobs", type=int, default=1,
+                    help=f"worker processes, 1..{MAX_WORKERS} (default 1)")
     ap.add_argument("--executor", choices=("local", "dask"), default="local",
                     help="local process pool (default) or Dask")
     ap.add_argument("--scheduler", default=None,
@@ -624,8 +626,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         ap.error("--seeds: must be at least 1")
     if not args.duration > 0:
         ap.error("--duration: must be positive")
-    if args.jobs < 1:
-        ap.error("--jobs: must be at least 1")
+    if not 1 <= args.jobs <= MAX_WORKERS:
+        ap.error(f"--jobs: must be in 1..{MAX_WORKERS}, got {args.jobs}")
     return args
 
 

@@ -17,7 +17,7 @@ import sqlite3
 from pathlib import Path
 from typing import Any
 
-from cosim.arguments import POSITIVE, REPS, option
+from cosim.arguments import MAX_WORKERS, POSITIVE, REPS, WORKERS, option
 from cosim.cli.output import note, print_json
 from cosim.cli.paths import check_dir_target, check_file_target, writing
 from cosim.errors import EngineError, StoreError, UsageError
@@ -41,8 +41,9 @@ def add_validate_parser(subparsers: Any) -> argparse.ArgumentParser:
     v.add_argument("--engine", choices=ENGINES, default="simpy",
                    help="simulation engine of the replications: simpy (default) or vector "
                         "(numpy, open-loop scenarios only; the same records, much faster)")
-    v.add_argument("--workers", type=option("--workers", POSITIVE), default=None, metavar="K",
-                   help="worker processes, >= 1 (default: os.cpu_count())")
+    v.add_argument("--workers", type=option("--workers", WORKERS), default=None, metavar="K",
+                   help=f"worker processes, 1..{MAX_WORKERS} (default: os.cpu_count()); at "
+                        "most one per batch is started")
     v.add_argument("--scheduler", default=None, metavar="ADDR",
                    help="address of an existing Dask scheduler (implies --executor dask; "
                         "default: a LocalCluster started and stopped by cosim)")
@@ -55,7 +56,8 @@ def add_validate_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="replications per batch, >= 1 (default: about 8 batches per worker, "
                         "<= 8)")
     v.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scenario key, value in TOML syntax; repeatable")
+                   help="override a scenario key, value in TOML syntax; repeatable "
+                        "(cosim keys lists the keys)")
     v.add_argument("--json", action="store_true",
                    help="print replications, reused, failed and per-point verdicts as JSON")
     v.set_defaults(func=cmd_validate)
@@ -173,7 +175,7 @@ def print_validation(res: dict[str, Any]) -> None:
           f"{n_points} point{'s' if n_points != 1 else ''} x {res['reps']} replications")
     print(f"  replications {res['replications']} (reused {res['reused']}, failed "
           f"{res['failed']}, retried {res['retried']}) on {res['executor']} x{res['workers']} "
-          f"({res.get('engine', 'simpy')} engine) "
+          f"({_capped(res)}{res.get('engine', 'simpy')} engine) "
           f"in {res['wall_seconds']:.1f} s; store {res['store']}")
     for i, pt in enumerate(res["points"]):
         ov = ", ".join(f"{k} = {v}" for k, v in pt["overrides"].items()) or "base scenario"
@@ -195,6 +197,16 @@ def print_validation(res: dict[str, Any]) -> None:
                   f"{_value(v['predicted'], u):>11}  measured {_value(v['measured'], u):>11}  "
                   f"[{_value(v['ci_low'], u)}, {_value(v['ci_high'], u)}]"
                   f"  {v['verdict']}")
+
+
+def _capped(res: dict[str, Any]) -> str:
+    """``64 asked, 1 batch; `` when fewer workers than asked were started (one per batch at
+    most), else ""."""
+    asked, batches = res.get("workers_asked"), res.get("batches")
+    if asked is None or batches is None or res["workers"] >= asked:
+        return ""
+    what = f"{batches} batch{'es' if batches != 1 else ''}" if batches else "nothing to run"
+    return f"{asked} asked, {what}; "
 
 
 #: Where a verdict is taken, by bound: ``d`` a delay [ms], ``theta`` the decay rate [1/bit],

@@ -87,6 +87,13 @@ def auto_batch_size(n_tasks: int, workers: int) -> int:
     return max(1, min(MAX_BATCH, math.ceil(n_tasks / max(1, 8 * workers))))
 
 
+def workers_to_start(asked: int, batches: int) -> int:
+    """Worker processes [1] to start for ``batches`` batches when ``asked`` were asked for:
+    one per batch at most (a process with no batch to run is only start-up cost; a pool
+    of ``--workers 100000`` forked that many), none without a batch."""
+    return max(0, min(asked, batches))
+
+
 class CountProgress(ProgressBar):
     """Replications done of a sweep, on stderr (terminal only)."""
 
@@ -126,7 +133,10 @@ def validate(
     ``replications`` (ok replications now stored for the requested set),
     ``reused`` (of those, how many were already stored), ``failed``
     (replications recorded as failed after their retry), ``retried``, ``ran``,
-    ``executor``, ``workers``, ``wall_seconds`` (all of it), ``wall_startup_seconds``
+    ``executor``, ``workers`` (the worker processes started: at most one per batch, 0
+    with nothing to run), ``workers_asked`` (``workers`` as given, default
+    ``os.cpu_count()``), ``batches`` (run, retries aside), ``wall_seconds`` (all of it),
+    ``wall_startup_seconds``
     (starting the pool or cluster) and ``points`` (per point:
     ``overrides``, ``replications``, ``failed``, ``predicted``, ``measured``,
     ``verdicts``) and ``engine``. ``on_batch(n_stored)`` is called after each stored
@@ -173,7 +183,13 @@ def validate(
         bar = CountProgress(total, enabled=progress)
         bar.update(reused, reused, 0)
         kind = executor
-        n_workers = int(workers or os.cpu_count() or 1)
+        asked = int(workers or os.cpu_count() or 1)
+        size = batch_size or auto_batch_size(n_todo, asked)
+        payloads = [_payload(points[i][1], models[i], i,
+                             [(r, seed_of(root, i, r), 1) for r in rs[k:k + size]],
+                             fail_text, engine)
+                    for i, rs in todo.items() for k in range(0, len(rs), size)]
+        n_workers = workers_to_start(asked, len(payloads))
         t_start = 0.0
         if n_todo:
             t0 = time.perf_counter()
@@ -182,13 +198,6 @@ def validate(
             try:
                 st.put_scenario(digest, sc.source, sc.to_json(),
                                 [(ov, m) for (ov, _psc), m in zip(points, models, strict=True)])
-                size = batch_size or auto_batch_size(n_todo, n_workers)
-                payloads = []
-                for i, rs in todo.items():
-                    for k in range(0, len(rs), size):
-                        payloads.append(_payload(points[i][1], models[i], i, [
-                            (r, seed_of(root, i, r), 1) for r in rs[k:k + size]],
-                            fail_text, engine))
                 _drive(ex, payloads, st, digest, counts, bar, reused, on_batch)
             except BaseException:
                 ex.close(abort=True)
@@ -221,6 +230,8 @@ def validate(
         "executor": kind,
         "engine": engine,
         "workers": n_workers,
+        "workers_asked": asked,
+        "batches": len(payloads),
         "wall_seconds": time.perf_counter() - w0,
         "wall_startup_seconds": t_start,
         "points": out_points,
