@@ -154,7 +154,7 @@ def validate(scenario: ScenarioLike, *, reps: int, executor: str = "local",
              report: str | os.PathLike | None = None) -> dict[str, Any]:
     """Monte Carlo validation (``cosim validate``): the dict of ``cosim validate --json``.
 
-    ``reps`` replications (1..1e6) of every sweep point, on a local process pool
+    ``reps`` replications (1..1000000) of every sweep point, on a local process pool
     (``workers`` 1..1024, default one per core; at most one per batch is started) or
     Dask (``scheduler`` address, or a LocalCluster); results go to the SQLite ``store`` (default
     ``runs/validate.sqlite``) and are reused when run again; ``report``: a

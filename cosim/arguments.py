@@ -9,11 +9,14 @@ line, ``--seed``) :class:`~cosim.errors.UsageError` (exit status 2). The ranges
 
 - seed: 0..2^63 - 1, what ``run.seed`` accepts (a log stores it as a signed
   64-bit integer, and ``cosim replay`` refuses any other).
-- reps: 1..1e6 replications per sweep point (a validation holds the list of
+- reps: 1..1000000 replications per sweep point (a validation holds the list of
   its replications in memory: 1e8 ran out of it).
 - workers: 1..1024 worker processes (``--workers 100000`` forked that many; a
   validation starts at most one per batch it runs, :mod:`cosim.montecarlo.sweep`).
 - batch size: >= 1.
+
+A bound is written in decimal digits (``1..1000000``, not ``1..1e6``: the command
+line takes digits only), 2^63 - 1 aside, which also gives its digits.
 
 An integer is an ``int`` or a numpy integer scalar; a bool is not one, nor is a
 float (3.0 included). On the command line it is written in decimal digits.
@@ -55,7 +58,7 @@ class Range(NamedTuple):
 
 
 SEED = Range(0, MAX_SEED, "2^63 - 1")
-REPS = Range(1, MAX_REPS, "1e6", "replications per sweep point")
+REPS = Range(1, MAX_REPS, str(MAX_REPS), "replications per sweep point")
 WORKERS = Range(1, MAX_WORKERS, str(MAX_WORKERS), "worker processes")
 POSITIVE = Range(1)
 

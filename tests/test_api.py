@@ -148,9 +148,9 @@ def test_numpy_integers_are_integers_to_the_api():
 
 
 @pytest.mark.parametrize("kwargs, says", [
-    ({"reps": 0}, "reps: must be an integer in 1..1e6, got 0"),
+    ({"reps": 0}, "reps: must be an integer in 1..1000000, got 0"),
     ({"reps": "2"}, "reps: expected an integer, got \"2\" (a str)"),
-    ({"reps": 10**8}, "reps: 100000000 replications per sweep point, above the cap of 1e6"),
+    ({"reps": 10**8}, "reps: 100000000 replications per sweep point, above the cap of 1000000"),
     ({"reps": 1, "workers": 0}, "workers: must be an integer in 1..1024, got 0"),
     ({"reps": 1, "workers": 100_000}, "workers: 100000 worker processes, above the cap of 1024"),
 ])

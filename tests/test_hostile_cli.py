@@ -125,9 +125,9 @@ CASES = {
     "reps-above-cap": lambda t: (["validate", TABLE1, "--reps", "100000000", "--set",
                                   "sensing.ks=0", "--store", str(t / "s.sqlite")], 2,
                                  "--reps: 100000000 replications per sweep point, above the "
-                                 "cap of 1e6"),
+                                 "cap of 1000000"),
     "reps-digits": lambda t: (["validate", TABLE1, "--reps", "9" * 5000, "--store",
-                               str(t / "s.sqlite")], 2, "--reps: must be an integer in 1..1e6"),
+                               str(t / "s.sqlite")], 2, "--reps: must be an integer in 1..1000000"),
     "workers-text": lambda t: (["validate", TABLE1, "--reps", "1", "--workers", "two"], 2,
                                "--workers: expected an integer"),
     # --workers 100000 forked 100000 processes; refused before the scenario is read
@@ -295,8 +295,15 @@ def test_help_texts_give_ranges_and_no_stale_extra(capsys):
             build_parser().parse_args([command, "--help"])
     text = " ".join(capsys.readouterr().out.split())
     assert "extra" not in text  # foxglove-sdk is a core dependency
-    assert "--seed N root seed, an integer in 0..2^63 - 1" in text
-    assert "--reps N replications per sweep point, 1..1e6" in text
+    assert "--reps N replications per sweep point, 1..1000000" in text
+    assert "--seed N root seed, an integer in 0..2^63 - 1 = 9223372036854775807" in text
+    assert "--workers K worker processes, 1..1024" in text
+    assert "..1e" not in text  # an integer bound the command line would refuse as written
+    # the bounds as the help writes them are taken
+    assert build_parser().parse_args(["validate", TABLE1, "--reps", "1000000", "--workers",
+                                      "1024"]).reps == 10**6
+    assert build_parser().parse_args(["run", TABLE1, "--seed",
+                                      "9223372036854775807"]).seed == 2**63 - 1
     assert "--port PORT TCP port of --live, 0..65535" in text
 
 

@@ -9,7 +9,7 @@ import sys
 from contextlib import nullcontext
 from typing import Any
 
-from cosim.arguments import SEED, option
+from cosim.arguments import MAX_SEED, SEED, option
 from cosim.cli.output import loops_header, note, print_json
 from cosim.cli.paths import check_file_target, writing
 from cosim.errors import EngineError, LogPathError, OutputError, UsageError
@@ -47,7 +47,7 @@ def add_run_parser(sub: Any) -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="simulate a scenario at packet level and log it to MCAP")
     _scenario_args(r)
     r.add_argument("--seed", type=option("--seed", SEED), default=None, metavar="N",
-                   help="root seed, an integer in 0..2^63 - 1 (default: run.seed)")
+                   help=f"root seed, an integer in 0..2^63 - 1 = {MAX_SEED} (default: run.seed)")
     r.add_argument("--out", default=None, metavar="RUN.mcap",
                    help="MCAP log to write (default: runs/<scenario>-seed<N>.mcap)")
     r.add_argument("--no-log", action="store_true", help="write no log (not with --out)")

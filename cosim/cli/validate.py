@@ -17,7 +17,7 @@ import sqlite3
 from pathlib import Path
 from typing import Any
 
-from cosim.arguments import MAX_WORKERS, POSITIVE, REPS, WORKERS, option
+from cosim.arguments import MAX_REPS, MAX_WORKERS, POSITIVE, REPS, WORKERS, option
 from cosim.cli.output import note, print_json
 from cosim.cli.paths import check_dir_target, check_file_target, writing
 from cosim.errors import EngineError, StoreError, UsageError
@@ -35,7 +35,7 @@ def add_validate_parser(subparsers: Any) -> argparse.ArgumentParser:
         "stored in SQLite, bound-by-bound verdicts at 95 %%")
     v.add_argument("scenario", help="scenario TOML file (its [sweep] table gives the points)")
     v.add_argument("--reps", type=option("--reps", REPS), required=True, metavar="N",
-                   help="replications per sweep point, 1..1e6")
+                   help=f"replications per sweep point, 1..{MAX_REPS}")
     v.add_argument("--executor", choices=("local", "dask"), default=None,
                    help="local process pool (default) or Dask")
     v.add_argument("--engine", choices=ENGINES, default="simpy",
