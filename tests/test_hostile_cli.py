@@ -305,6 +305,13 @@ def test_help_texts_give_ranges_and_no_stale_extra(capsys):
     assert build_parser().parse_args(["run", TABLE1, "--seed",
                                       "9223372036854775807"]).seed == 2**63 - 1
     assert "--port PORT TCP port of --live, 0..65535" in text
+    assert ("(1: real time, 0.5: half speed), finite and > 0, with run.duration / FACTOR at "
+            "most 1000000 s of wall time (default: off," in text)
+    for command in ("bounds", "run", "validate"):
+        with pytest.raises(SystemExit):
+            build_parser().parse_args([command, "--help"])
+        text = " ".join(capsys.readouterr().out.split())
+        assert "repeatable (cosim keys lists the keys)" in text, command
 
 
 REPLAY_CASES = {

@@ -25,7 +25,8 @@ def _scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="KEY=VALUE",
                    help="override a scenario key, value in TOML syntax "
-                        "(e.g. network.bandwidth_total=1e6 for 1 MHz); repeatable")
+                        "(e.g. network.bandwidth_total=1e6 for 1 MHz); repeatable "
+                        "(cosim keys lists the keys)")
 
 
 def add_bounds_parser(sub: Any) -> argparse.ArgumentParser:
@@ -62,7 +63,9 @@ def add_run_parser(sub: Any) -> argparse.ArgumentParser:
                    help="TCP port of --live, 0..65535 (default: 8765; 0: a free one)")
     r.add_argument("--realtime", type=float, default=None, metavar="FACTOR",
                    help="pace simulated time to wall time: FACTOR simulated s per wall s "
-                        "(1: real time, 0.5: half speed); results are unchanged")
+                        "(1: real time, 0.5: half speed), finite and > 0, with "
+                        f"run.duration / FACTOR at most {MAX_PACED_WALL:.0f} s of wall time "
+                        "(default: off, as fast as it runs); results are unchanged")
     r.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     r.set_defaults(func=cmd_run)
     return r
