@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hostile_support import error_key
 
 from cosim.cli import build_parser, main
 from cosim.cli.boundary import guarded, one_line
@@ -114,6 +115,25 @@ CASES = {
     "nul-free-bell": lambda t: (["bounds", TABLE1, "--set", "sensing.\x07ks=3"], 2, "\\x07"),
     "unknown-command": lambda t: (["frobnicate"], 2, "frobnicate"),
     "unknown-flag": lambda t: (["bounds", TABLE1, "--frobnicate"], 2, "--frobnicate"),
+    # argparse's own lines name the argument first and the subcommand (it said "cosim: error:
+    # cosim: unrecognized arguments: --bogus")
+    "unrecognized-of-replay": lambda t: (["replay", str(t / "x.mcap"), "--bogus"], 2,
+                                         "cosim: error: --bogus: unrecognized argument of "
+                                         "cosim replay"),
+    "unrecognized-of-keys": lambda t: (["keys", "extra", "more"], 2,
+                                       "cosim: error: extra: unrecognized argument of cosim "
+                                       "keys (and 1 more: more)"),
+    "unrecognized-with-space": lambda t: (["keys", "a b"], 2,
+                                          "cosim: error: 'a b': unrecognized argument of "),
+    "required-scenario": lambda t: (["bounds"], 2,
+                                    "cosim: error: scenario: required by cosim bounds"),
+    "required-reps": lambda t: (["validate", TABLE1], 2,
+                                "cosim: error: --reps: required by cosim validate"),
+    "required-command": lambda t: ([], 2, "cosim: error: command: required by cosim, one of "
+                                   "bounds, run, replay"),
+    "ambiguous-option": lambda t: (["validate", TABLE1, "--rep", "1"], 2,
+                                   "cosim: error: --rep: ambiguous option of cosim validate, "
+                                   "could match --reps, --report"),
     "reps-zero": lambda t: (["validate", TABLE1, "--reps", "0"], 2, "--reps"),
     "workers-zero": lambda t: (["validate", TABLE1, "--reps", "1", "--workers", "0"], 2,
                                "--workers"),
@@ -229,6 +249,7 @@ def test_bad_input_in_process(case, tmp_path, capsys):
     out, err = capsys.readouterr()
     assert out == ""
     assert_one_line(err, needle)
+    error_key(err)  # "cosim: error: <argument>: <reason>"
     assert listing(tmp_path) == before  # nothing written, nothing changed (a foreign DB too)
 
 

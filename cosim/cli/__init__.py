@@ -29,13 +29,44 @@ from cosim.version import __version__
 __all__ = ["UsageError", "build_parser", "main", "print_json"]
 
 
+def _arg(text: str) -> str:
+    """A command-line word as an error line names it: as is, or quoted (``repr``) if it is
+    empty or holds a space, so that the line still starts with one word."""
+    return text if text and not any(c.isspace() for c in text) else repr(text)
+
+
 class _Parser(argparse.ArgumentParser):
+    def parse_args(self, args: Sequence[str] | None = None,  # type: ignore[override]
+                   namespace: argparse.Namespace | None = None) -> argparse.Namespace:
+        """As argparse's, but a word that no parser takes is refused naming the word and
+        the subcommand (``--bogus: unrecognized argument of cosim replay``)."""
+        ns, extras = self.parse_known_args(args, namespace)
+        if extras:
+            command = getattr(ns, "command", None)
+            where = f"{self.prog} {command}" if command else self.prog
+            more = f" (and {len(extras) - 1} more: {' '.join(extras[1:])})" \
+                if len(extras) > 1 else ""
+            raise UsageError(f"{_arg(extras[0])}: unrecognized argument of {where}{more}")
+        return ns
+
     def error(self, message: str) -> NoReturn:  # one line, no usage dump
-        """argparse's complaint as one line: ``--port: invalid int value: 'abc'`` where it
-        names an argument (as cosim's own checks do), else prefixed by the subcommand."""
+        """argparse's complaint as one line naming the argument first, as cosim's own checks
+        do: ``--port: invalid int value: 'abc'``, ``scenario: required by cosim bounds``,
+        ``--js: ambiguous option of cosim run, could match --json``."""
         named = re.match(r"argument ([^:]+): (.*)", message)
         if named:
             raise UsageError(f"{named[1].split('/')[0]}: {named[2]}")
+        required = re.match(r"the following arguments are required: (.*)", message)
+        if required:
+            names = required[1].split(", ")
+            more = f" (and {', '.join(names[1:])})" if len(names) > 1 else ""
+            choices = next((f", one of {', '.join(a.choices)}" for a in self._actions
+                            if names[0] == a.dest and isinstance(a.choices, dict)), "")
+            raise UsageError(f"{names[0]}: required by {self.prog}{more}{choices}")
+        ambiguous = re.match(r"ambiguous option: (\S+) could match (.*)", message)
+        if ambiguous:
+            raise UsageError(f"{_arg(ambiguous[1].split('=')[0])}: ambiguous option of "
+                             f"{self.prog}, could match {ambiguous[2]}")
         raise UsageError(f"{self.prog}: {message}")
 
 
