@@ -33,7 +33,8 @@ from collections.abc import Callable
 from typing import Any, NamedTuple
 
 from cosim.errors import ScenarioError, UsageError
-from cosim.fmt import literal
+from cosim.fmt import abridged, literal
+from cosim.fmt import integer as short_integer
 from cosim.scenario_domain import MAX_INT
 
 __all__ = ["MAX_REPS", "MAX_SEED", "MAX_WORKERS", "POSITIVE", "REPS", "SEED", "WORKERS", "Range",
@@ -87,8 +88,8 @@ def parse_integer(name: str, text: str, allowed: Range) -> int:
     digits = text.lstrip("+-").lstrip("0") or "0"
     if len(digits) > 20:  # beyond every bound (and int() refuses a very long text)
         sign = "-" if text.startswith("-") else ""
-        raise UsageError(f"{name}: {_range(allowed)}, got {sign}{digits[:6]}... "
-                         f"({len(digits)} digits)")
+        raise UsageError(f"{name}: {_range(allowed)}, got {sign}"
+                         f"{abridged(digits, 20, 6, 'digits')}")
     n = int(text)
     try:
         _check(name, n, allowed)
@@ -112,18 +113,9 @@ def _range(allowed: Range) -> str:
     return f"must be an integer in {allowed.lo}..{allowed.hi_text or allowed.hi}"
 
 
-def _short(v: int) -> str:
-    """A huge integer, short: its leading digits and its number of digits."""
-    if abs(v).bit_length() > 10_000:  # str() refuses more than 4300 digits
-        return f"{'-' if v < 0 else ''}an integer of {abs(v).bit_length()} bits"
-    text = str(abs(v))
-    return f"{'-' if v < 0 else ''}{text[:6]}... ({len(text)} digits)" if len(text) > 20 \
-        else str(v)
-
-
 def _check(name: str, n: int, allowed: Range) -> None:
     if allowed.unit and allowed.hi is not None and n > allowed.hi:
-        raise ScenarioError(f"{name}: {_short(n)} {allowed.unit}, above the cap of "
+        raise ScenarioError(f"{name}: {short_integer(n)} {allowed.unit}, above the cap of "
                             f"{allowed.hi_text}")
     if n < allowed.lo or (allowed.hi is not None and n > allowed.hi):
-        raise ScenarioError(f"{name}: {_range(allowed)}, got {_short(n)}")
+        raise ScenarioError(f"{name}: {_range(allowed)}, got {short_integer(n)}")

@@ -4,7 +4,10 @@
 :func:`num` a dimensionless number (``0.05263``, ``1.3e-111``), :func:`fixed`
 a number with fixed decimals and a unit (``3.45 s``), :func:`pct` a share as a
 percentage (``1.2 %``), :func:`literal` a value as the user wrote it (in error
-messages). None and NaN are ``n/a``.
+messages). None and NaN are ``n/a``. :func:`abridged` cuts what an error line echoes
+(a key, a value, a ``--set`` string) to its head and its length, :func:`integer` a
+huge integer to its leading digits (``123456... (5000 digits)``), so that a line
+stays short.
 
 This module imports nothing from cosim.
 """
@@ -16,8 +19,10 @@ import json
 import math
 from typing import Any
 
-__all__ = ["fixed", "literal", "num", "pct", "si"]
+__all__ = ["abridged", "fixed", "integer", "literal", "num", "pct", "si"]
 
+#: the longest value [characters] that :func:`literal` writes whole
+LONGEST_LITERAL = 120
 _PREFIXES = ((1e9, "G"), (1e6, "M"), (1e3, "k"), (1.0, ""), (1e-3, "m"), (1e-6, "u"))
 
 
@@ -72,17 +77,41 @@ def pct(x: Any) -> str:
     return f"{100 * x:.2g} %" if x < 1e-3 else f"{100 * x:.1f} %"
 
 
+def abridged(text: str, longest: int = 80, keep: int = 48, unit: str = "characters", *,
+             quote: bool = False) -> str:
+    """``text`` for an error line: whole if it has at most ``longest`` characters, else its
+    first ``keep`` and its length (``network.upl... (100000 characters)``); ``quote``:
+    ``repr`` of it, or of its head (``'network.upl'... (100000 characters)``)."""
+    if len(text) <= longest:
+        return repr(text) if quote else text
+    head = text[:keep]
+    return f"{head!r}... ({len(text)} {unit})" if quote else f"{head}... ({len(text)} {unit})"
+
+
+def integer(v: int) -> str:
+    """An integer for an error line: up to 20 digits whole, else its first 6 and how many
+    (``123456... (5000 digits)``), or its size in bits where ``str`` refuses it."""
+    sign = "-" if v < 0 else ""
+    if abs(v).bit_length() > 10_000:  # str() refuses more than 4300 digits
+        return f"{sign}an integer of {abs(v).bit_length()} bits"
+    return sign + abridged(str(abs(v)), 20, 6, "digits")
+
+
 def literal(v: Any) -> str:
-    """A value as it would be written in TOML/JSON (floats by ``repr``), for error messages.
+    """A value as it would be written in TOML/JSON (floats by ``repr``), for error messages,
+    abridged beyond :data:`LONGEST_LITERAL` characters (huge integers to their leading
+    digits, :func:`integer`).
 
     Dates and times are written as TOML writes them (``1979-05-27``); a value
     of any other type (a Python object that TOML cannot give) by ``repr`` and
     its type (``Decimal('3') (a decimal.Decimal)``), never as if it were a string.
     """
-    return repr(v) if isinstance(v, float) else _json(v)
+    return abridged(repr(v) if isinstance(v, float) else _json(v), LONGEST_LITERAL, 80)
 
 
 def _json(v: Any) -> str:
+    if isinstance(v, int) and not isinstance(v, bool):
+        return integer(v)
     if v is None or isinstance(v, (str, int, float)):
         return json.dumps(v)
     if isinstance(v, (dt.date, dt.time)):

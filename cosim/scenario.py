@@ -27,6 +27,7 @@ from typing import Any
 
 from cosim import scenario_domain as domain
 from cosim.errors import ScenarioError
+from cosim.fmt import abridged
 from cosim.scenario_keys import DEFAULTS as _DEFAULTS
 from cosim.scenario_keys import KEYS, SCHEMA, shown
 from cosim.scenario_keys import keys as keys
@@ -66,19 +67,20 @@ def _flatten(raw: dict, prefix: str = "") -> dict[str, Any]:
 def parse_override(text: str) -> tuple[str, Any]:
     """``dotted.key=value`` with the value parsed as TOML (bare words as strings)."""
     if "=" not in text:
-        raise ScenarioError(f"--set: expected dotted.key=value, got {text!r}")
+        raise ScenarioError(f"--set: expected dotted.key=value, got {abridged(text, quote=True)}")
     key, raw = (s.strip() for s in text.split("=", 1))
     if not key:
-        raise ScenarioError(f"--set: expected dotted.key=value, got {text!r}")
+        raise ScenarioError(f"--set: expected dotted.key=value, got {abridged(text, quote=True)}")
     if key not in KEYS and not key.startswith("loops."):
-        raise ScenarioError(f"{shown(key)}: unknown key (in --set {text!r})")
+        raise ScenarioError(f"{shown(key)}: unknown key (in --set {abridged(text, quote=True)})")
     try:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         if raw and all(c.isalnum() or c in "-_." for c in raw):
             value = raw
         else:
-            raise ScenarioError(f"{key}: cannot parse value {raw!r} (use TOML syntax)") from None
+            raise ScenarioError(f"{shown(key)}: cannot parse value {abridged(raw, quote=True)} "
+                                "(use TOML syntax)") from None
     return key, value
 
 

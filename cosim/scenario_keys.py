@@ -168,7 +168,14 @@ DEFAULTS = {k: spec.default for k, spec in KEYS.items()}
 _KEY_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789-_.[]")
 
 
+#: the longest key [characters] that :func:`shown` writes whole
+LONGEST_KEY = 80
+
+
 def shown(key: str) -> str:
     """A key as an error line names it: as is if it is a plain dotted name, else quoted
-    (``repr``: control characters and spaces escaped, so the line stays one line)."""
+    (``repr``: control characters and spaces escaped, so the line stays one line); a key
+    longer than :data:`LONGEST_KEY` by its first 48 characters and ``...``."""
+    if len(key) > LONGEST_KEY:
+        return shown(key[:48]) + "..."
     return key if key and set(key) <= _KEY_CHARS else repr(key)

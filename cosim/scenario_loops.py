@@ -15,6 +15,7 @@ from typing import Any
 
 from cosim import scenario_domain as domain
 from cosim.errors import ScenarioError
+from cosim.fmt import abridged
 from cosim.fmt import literal as _fmt
 from cosim.scenario_keys import KEYS, shown
 from cosim.streams import first_collision
@@ -78,7 +79,8 @@ def loop_key(key: str) -> str:
     if inner not in KEYS:
         raise ScenarioError(f"{shown(key)}: unknown key")
     if inner.split(".")[0] not in LOOP_SECTIONS:
-        raise ScenarioError(f"{key}: a loop may override only the {', '.join(LOOP_SECTIONS)} "
+        raise ScenarioError(f"{shown(key)}: a loop may override only the "
+                            f"{', '.join(LOOP_SECTIONS)} "
                             "sections")
     return inner
 
@@ -97,8 +99,8 @@ def set_flat(flat: dict[str, Any], key: str, value: Any) -> None:
             else:
                 e["overrides"][inner] = value
             return
-    raise ScenarioError(f"loops.{name}: no such loop (names: "
-                        f"{', '.join(e['name'] for e in flat.get('loops') or []) or 'none'})")
+    names = ", ".join(e["name"] for e in flat.get("loops") or []) or "none"
+    raise ScenarioError(f"{shown('loops.' + name)}: no such loop (names: {abridged(names)})")
 
 
 def loop_flat(top: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:

@@ -38,14 +38,8 @@ def finite_float(x: Any) -> float | None:
 def _entry(key: str, x: Any) -> float:
     f = finite_float(x)
     if f is None:
-        raise ScenarioError(f"{key}: entries must be finite numbers, got {_short(x)}")
+        raise ScenarioError(f"{key}: entries must be finite numbers, got {_fmt(x)}")
     return f
-
-
-def _short(x: Any) -> str:
-    """A value for an error line, a huge integer cut short."""
-    return _fmt(x) if not isinstance(x, int) or abs(x) < 10**20 else f"{str(x)[:6]}... " \
-        f"({len(str(abs(x)))} digits)"
 
 
 def real_matrix(key: str, v: Any) -> list[list[float]]:
@@ -97,7 +91,7 @@ def input_bound(key: str, v: Any, m: int, sign: float) -> list[float]:
         if isinstance(x, str) and x.strip().lower() in ("inf", "+inf", "-inf"):
             x = -math.inf if x.strip().startswith("-") else math.inf
         if not (isinstance(x, float) and math.isinf(x)) and finite_float(x) is None:
-            raise ScenarioError(f"{key}: expected a number or a list of {m}, got {_short(v)}")
+            raise ScenarioError(f"{key}: expected a number or a list of {m}, got {_fmt(v)}")
         if math.isinf(x) and (x > 0) != (sign > 0):
             raise ScenarioError(f"{key}: cannot be {_fmt(x)}")
         return float(x)

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from cosim.errors import ScenarioError
+from cosim.fmt import integer as _big
 from cosim.fmt import literal as _fmt
 from cosim.scenario_domain import MAX_INT
 from cosim.scenario_plant import AGV_DIMS, finite_float, input_bound, real_matrix, weight_r
@@ -88,13 +89,6 @@ def number(key: str, v: Any, spec: Key) -> float:
     if x == -math.inf:  # only +inf has a meaning ("none")
         raise ScenarioError(f"{key}: cannot be -inf (inf: none)")
     return x
-
-
-def _big(v: int) -> str:
-    """A huge integer, short: its leading digits and its number of digits."""
-    text = str(abs(v))
-    return f"{'-' if v < 0 else ''}{text[:6]}... ({len(text)} digits)" if len(text) > 20 else \
-        str(v)
 
 
 def matrix(key: str, v: Any, size: int = 3) -> list[list[float]]:

@@ -391,3 +391,31 @@ def test_every_numeric_key_takes_hostile_values_by_the_contract(key, tmp_path, m
             assert status == 0 and "Traceback" not in err, (value, status, err)
     assert refused >= 6  # nan, -inf, a huge integer, a date, a string, a list at least
     assert files_under(tmp_path) == []
+
+
+# --- long keys and values: the line stays short ------------------------------------------
+
+LONG = "a" * 100_000
+
+
+@pytest.mark.parametrize("text, key, reason", [
+    (f"network.{LONG}=1", "network." + "a" * 40 + "...", "(100010 characters)"),
+    (f"loops.{LONG}.count=2", "loops." + "a" * 42 + "...", "no such loop"),
+    (f"loops.x.network.{LONG}=1", "loops.x.network." + "a" * 32 + "...", "unknown key"),
+    (f"run.mode={LONG}", "run.mode", "... (100002 characters)"),
+    (f'run.mode="{LONG}"', "run.mode", "... (100002 characters)"),
+    (f"plant.x0=[{LONG}", "plant.x0", "cannot parse value '[aaa"),
+    (LONG, "--set", "'... (100000 characters)"),
+    (f"run.duration=[1{'0' * 3000}]", "run.duration", "expected a number, got [100000..."),
+])
+def test_a_long_key_or_value_is_abridged_in_the_line(text, key, reason):
+    """A 100 kB --set key made a 200 kB error line (the key, then the --set string)."""
+    line = assert_refused(["bounds", TABLE1, f"--set={text}"], key, reason)
+    assert len(line) < 300, len(line)
+
+
+def test_a_long_key_in_a_file_is_abridged(tmp_path):
+    path = tmp_path / "long.toml"
+    path.write_text(f"[run]\n{LONG} = 1\n", encoding="utf-8")
+    line = assert_refused(["bounds", str(path)], "run." + "a" * 44 + "...", "unknown key")
+    assert len(line) < 300, len(line)
