@@ -6,7 +6,8 @@ so a file lists only what it changes. ``load(path, overrides)`` returns a
 serialises to JSON (``to_json``) with infinity written as the string "inf".
 Any problem raises :class:`ScenarioError` whose message starts with the
 dotted key at fault. One concept, the scenario schema and its validation
-(docs/model.md section 4); the key table (kinds, defaults, units) is in
+(docs/model.md section 4); reading the file and parsing TOML (bounded) is in
+:mod:`cosim.scenario_text`, the key table (kinds, defaults, units) in
 :mod:`cosim.scenario_keys`, the ``[[loops]]`` entries in :mod:`cosim.scenario_loops`,
 the validation of one value in :mod:`cosim.scenario_values`, the plant's
 dimensions, LTI matrices, input limits and DARE check in
@@ -20,7 +21,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import tomllib
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -40,6 +40,7 @@ from cosim.scenario_loops import loop_names, n_loops
 from cosim.scenario_loops import raw_loops as _raw_loops
 from cosim.scenario_loops import set_flat as _set_flat
 from cosim.scenario_plant import lti_checks, plant_dims
+from cosim.scenario_text import check_depth, parse, parse_value, read_file
 from cosim.scenario_values import plain
 from cosim.scenario_values import value as _value
 
@@ -73,15 +74,7 @@ def parse_override(text: str) -> tuple[str, Any]:
         raise ScenarioError(f"--set: expected dotted.key=value, got {abridged(text, quote=True)}")
     if key not in KEYS and not key.startswith("loops."):
         raise ScenarioError(f"{shown(key)}: unknown key (in --set {abridged(text, quote=True)})")
-    try:
-        value = tomllib.loads(f"v = {raw}")["v"]
-    except tomllib.TOMLDecodeError:
-        if raw and all(c.isalnum() or c in "-_." for c in raw):
-            value = raw
-        else:
-            raise ScenarioError(f"{shown(key)}: cannot parse value {abridged(raw, quote=True)} "
-                                "(use TOML syntax)") from None
-    return key, value
+    return key, parse_value(raw, key)
 
 
 class Scenario:
@@ -353,23 +346,14 @@ Overrides = Iterable[str] | Mapping[str, Any]
 
 def load(path: str | Path, overrides: Overrides = ()) -> Scenario:
     """Read a TOML scenario and apply overrides (``--set`` strings or a mapping)."""
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ScenarioError(f"{path}: cannot read scenario ({exc.strerror or exc})") from None
-    except UnicodeDecodeError:
-        raise ScenarioError(f"{path}: not a UTF-8 text file") from None
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{path}: invalid TOML ({exc})") from None
-    return resolve(_apply_overrides(_flatten(raw), overrides), str(p))
+    raw = parse(read_file(path), path)
+    return resolve(_apply_overrides(_flatten(raw), overrides), str(Path(path)))
 
 
 def from_dict(raw: dict[str, Any], overrides: Overrides = ()) -> Scenario:
     """A scenario from a nested dict (as TOML would give, numpy values too: :func:`plain`),
     for tests and the API."""
+    check_depth(raw)  # before anything recurses over it
     return resolve(_apply_overrides(_flatten(plain(raw)), overrides))
 
 
@@ -379,6 +363,7 @@ def override_items(overrides: Overrides) -> Iterable[tuple[str, Any]]:
         for key, value in overrides.items():
             if key not in KEYS and not key.startswith("loops."):
                 raise ScenarioError(f"{shown(key)}: unknown key (in overrides)")
+            check_depth(value, key)
             yield key, plain(value)
         return
     if isinstance(overrides, str):

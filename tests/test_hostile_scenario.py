@@ -30,6 +30,7 @@ from hostile_support import (
     small_log,
 )
 
+import cosim
 from cosim.scenario import KEYS
 from cosim.theory.capacity import _zero_rate_snr
 
@@ -419,3 +420,68 @@ def test_a_long_key_in_a_file_is_abridged(tmp_path):
     path.write_text(f"[run]\n{LONG} = 1\n", encoding="utf-8")
     line = assert_refused(["bounds", str(path)], "run." + "a" * 44 + "...", "unknown key")
     assert len(line) < 300, len(line)
+
+
+# --- nesting beyond the parser's (or our walks') recursion --------------------------------
+
+def _nested(depth: int, inner: str = "") -> str:
+    return "[" * depth + inner + "]" * depth
+
+
+@pytest.mark.parametrize("text, key, reason", [
+    # the parser recursed into a RecursionError: exit 1, "unexpected RecursionError"
+    (f"control.P={_nested(5000)}", "control.P", "invalid TOML (nested too deeply)"),
+    (f"control.P={'{a=' * 2000}1{'}' * 2000}", "control.P", "invalid TOML (nested too deeply)"),
+    # parsed, but deeper than a scenario goes: refused before anything recurses over it
+    (f"control.P={_nested(40, '1')}", "control.P[0][0][0][0][0][0][0][0][0][0][0][0][0]...",
+     "nested too deeply (more than 32 levels"),
+    (f"loops.x.count={_nested(33)}", ("loops.x.count" + "[0]" * 12)[:48] + "...",
+     "nested too deeply"),
+    # an integer beyond int(): ValueError, exit 1
+    (f"sensing.ks=1{'0' * 5000}", "sensing.ks", "invalid TOML (an integer of more than 4300 "
+     "digits)"),
+])
+def test_set_values_beyond_the_parser_are_invalid_toml(text, key, reason):
+    assert_refused(["bounds", TABLE1, f"--set={text}"], key, reason)
+
+
+DEEP_FILES = [
+    (f"[control]\nP = {_nested(600)}\n", None, "invalid TOML (nested too deeply)"),
+    (f"[control]\nP = {_nested(5000)}\n", None, "invalid TOML (nested too deeply)"),
+    (f"[control]\nP = {'{a=' * 600}1{'}' * 600}\n", None, "invalid TOML (nested too deeply)"),
+    (f"[run]\nduration = 1{'0' * 5000}\n", None, "invalid TOML (an integer of more than 4300"),
+    (f"[control]\nP = {_nested(100, '1')}\n", "control.P[0][0]", "nested too deeply (more "
+     "than 32 levels of tables and arrays)"),
+    (f'[[loops]]\nname = "a"\nplant.x0 = {_nested(40)}\n', "loops[0].plant.x0[0]",
+     "nested too deeply"),
+]
+
+
+@pytest.mark.parametrize("command", ["bounds", "run", "validate"])
+@pytest.mark.parametrize("text, key, reason", DEEP_FILES,
+                         ids=[f"{i}" for i in range(len(DEEP_FILES))])
+def test_deep_files_are_refused_naming_the_file_or_the_key(command, text, key, reason,
+                                                           tmp_path, monkeypatch):
+    work = tmp_path / "work"
+    work.mkdir()
+    path = tmp_path / "deep.toml"
+    path.write_text(text, encoding="utf-8")
+    monkeypatch.chdir(work)
+    extra = {"bounds": [], "run": ["--out", str(work / "r.mcap")],
+             "validate": ["--reps", "1", "--store", str(work / "s.sqlite")]}[command]
+    assert_refused([command, str(path), *extra],
+                   str(path) if key is None else (lambda k: k.startswith(key)), reason)
+    assert files_under(work) == []
+
+
+def test_the_api_refuses_deep_and_cyclic_values():
+    deep: list = [1.0]
+    for _ in range(5000):
+        deep = [deep]
+    cyclic: list = []
+    cyclic.append(cyclic)
+    for make in (lambda: cosim.load_scenario({"control": {"P": deep}}),
+                 lambda: cosim.load_scenario(TABLE1, {"control.P": deep}),
+                 lambda: cosim.load_scenario({"run": {"duration": cyclic}})):
+        with pytest.raises(cosim.ScenarioError, match="nested too deeply"):
+            make()

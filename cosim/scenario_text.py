@@ -1,0 +1,97 @@
+"""A scenario's text: the file read, TOML parsed, nesting bounded.
+
+:func:`read_file` reads a scenario file (UTF-8). :func:`parse` parses TOML text,
+refusing text nested deeper than the parser's recursion can go (or an integer longer
+than ``int()`` converts) as invalid TOML; :func:`check_depth`
+refuses a parsed value (or an API dict) of more than :data:`MAX_DEPTH` levels of
+tables and arrays before any code recurses over it. :func:`parse_value` parses the
+value of a ``--set`` (TOML, or a bare word as a string). Every problem raises
+:class:`~cosim.errors.ScenarioError`, one line naming the file or the key.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from cosim.errors import ScenarioError
+from cosim.fmt import abridged
+from cosim.scenario_keys import shown
+
+__all__ = ["MAX_DEPTH", "check_depth", "parse", "parse_value", "read_file"]
+
+#: most levels of tables and arrays in a scenario (a matrix of a loop in a sweep needs 5)
+MAX_DEPTH = 32
+
+
+def read_file(path: str | os.PathLike[str]) -> str:
+    """The text of scenario file ``path`` (UTF-8), or ScenarioError naming ``path``."""
+    try:
+        return Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot read scenario ({exc.strerror or exc})") from None
+    except UnicodeDecodeError:
+        raise ScenarioError(f"{path}: not a UTF-8 text file") from None
+
+
+def parse(text: str, where: str | Path) -> dict[str, Any]:
+    """TOML ``text`` as a dict of at most :data:`MAX_DEPTH` levels; ScenarioError naming
+    ``where`` (the file) if it is invalid TOML, or naming the key nested too deeply."""
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{where}: invalid TOML ({exc})") from None
+    except (RecursionError, ValueError) as exc:
+        raise ScenarioError(f"{where}: invalid TOML ({_beyond(exc)})") from None
+    check_depth(raw)
+    return raw
+
+
+def parse_value(raw: str, key: str) -> Any:
+    """The value ``raw`` of ``--set key=raw``: TOML, or a bare word (letters, digits,
+    ``-_.``) as a string; ScenarioError naming ``key`` otherwise."""
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        if raw and all(c.isalnum() or c in "-_." for c in raw):
+            return raw
+        raise ScenarioError(f"{shown(key)}: cannot parse value {abridged(raw, quote=True)} "
+                            "(use TOML syntax)") from None
+    except (RecursionError, ValueError) as exc:
+        raise ScenarioError(f"{shown(key)}: invalid TOML ({_beyond(exc)})") from None
+    check_depth(value, key)
+    return value
+
+
+def _beyond(exc: Exception) -> str:
+    """What of the text is beyond the TOML parser's reach (``exc``: what it raised): nesting
+    deeper than its recursion, or an integer longer than ``int()`` converts."""
+    if isinstance(exc, RecursionError):  # arrays or inline tables ~300-500 deep
+        return "nested too deeply"
+    if "integer string conversion" in str(exc):
+        return f"an integer of more than {sys.get_int_max_str_digits()} digits"
+    raise exc
+
+
+def check_depth(tree: Any, name: str = "") -> None:
+    """ScenarioError if ``tree`` has more than :data:`MAX_DEPTH` levels of dicts and lists,
+    naming the dotted key (``name`` and the path below it) where it does.
+
+    Iterative: it holds for a value nested deeper than Python's recursion limit (or one
+    that contains itself), which the recursive walks of scenario values could not."""
+    stack: list[tuple[Any, int, str]] = [(tree, 0, name)]
+    while stack:
+        node, depth, path = stack.pop()
+        if isinstance(node, dict):
+            children = [(v, f"{path}.{k}" if path else str(k)) for k, v in node.items()]
+        elif isinstance(node, list):
+            children = [(v, f"{path}[{i}]") for i, v in enumerate(node)]
+        else:
+            continue
+        if depth >= MAX_DEPTH:
+            raise ScenarioError(f"{shown(path)}: nested too deeply (more than {MAX_DEPTH} "
+                                "levels of tables and arrays)")
+        stack += [(v, depth + 1, p) for v, p in children]
