@@ -1,38 +1,68 @@
-"""A scenario's text: the file read, TOML parsed, nesting bounded.
+"""A scenario's text: the file read with bounds, TOML parsed, nesting bounded.
 
-:func:`read_file` reads a scenario file (UTF-8). :func:`parse` parses TOML text,
-refusing text nested deeper than the parser's recursion can go (or an integer longer
-than ``int()`` converts) as invalid TOML; :func:`check_depth`
-refuses a parsed value (or an API dict) of more than :data:`MAX_DEPTH` levels of
-tables and arrays before any code recurses over it. :func:`parse_value` parses the
-value of a ``--set`` (TOML, or a bare word as a string). Every problem raises
-:class:`~cosim.errors.ScenarioError`, one line naming the file or the key.
+:func:`read_file` reads a scenario file: a regular file (not a directory, FIFO,
+device or socket: ``cosim run /dev/zero`` read without end), at most
+:data:`MAX_FILE_BYTES` of it, UTF-8.
+:func:`parse` parses TOML text, refusing text nested deeper than the parser's
+recursion can go (or an integer longer than ``int()`` converts) as invalid TOML;
+:func:`check_depth` refuses a parsed value (or an API dict) of more than
+:data:`MAX_DEPTH` levels of tables and arrays before any code recurses over it.
+:func:`parse_value` parses the value of a ``--set`` (TOML, or a bare word as a
+string). Every problem raises :class:`~cosim.errors.ScenarioError`, one line naming
+the file or the key.
 """
 
 from __future__ import annotations
 
 import os
+import stat
 import sys
 import tomllib
 from pathlib import Path
 from typing import Any
 
 from cosim.errors import ScenarioError
+from cosim.files import file_kind
 from cosim.fmt import abridged
 from cosim.scenario_keys import shown
 
-__all__ = ["MAX_DEPTH", "check_depth", "parse", "parse_value", "read_file"]
+__all__ = ["MAX_DEPTH", "MAX_FILE_BYTES", "check_depth", "parse", "parse_value", "read_file"]
 
+#: the largest scenario file [byte] (Table I's is 1 kB; a sweep of 10^5 values ~1 MB)
+MAX_FILE_BYTES = 16 * 2**20
 #: most levels of tables and arrays in a scenario (a matrix of a loop in a sweep needs 5)
 MAX_DEPTH = 32
 
 
 def read_file(path: str | os.PathLike[str]) -> str:
-    """The text of scenario file ``path`` (UTF-8), or ScenarioError naming ``path``."""
+    """The text of scenario file ``path``: a regular file of at most :data:`MAX_FILE_BYTES`
+    bytes, UTF-8, or ScenarioError naming ``path``.
+
+    It is opened without blocking (a FIFO is refused, not waited on) and at most
+    MAX_FILE_BYTES + 1 bytes are read (a file whose size the system does not tell, as
+    in /proc, cannot make it read more)."""
     try:
-        return Path(path).read_text(encoding="utf-8")
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
     except OSError as exc:
         raise ScenarioError(f"{path}: cannot read scenario ({exc.strerror or exc})") from None
+    try:
+        mode = os.fstat(fd).st_mode
+        if not stat.S_ISREG(mode):
+            raise ScenarioError(f"{path}: {file_kind(mode)}, not a scenario file (a TOML file)")
+        chunks, left = [], MAX_FILE_BYTES + 1
+        while left > 0 and (chunk := os.read(fd, min(left, 2**20))):
+            chunks.append(chunk)
+            left -= len(chunk)
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot read scenario ({exc.strerror or exc})") from None
+    finally:
+        os.close(fd)
+    data = b"".join(chunks)
+    if len(data) > MAX_FILE_BYTES:
+        raise ScenarioError(f"{path}: more than {MAX_FILE_BYTES // 2**20} MiB, too large for "
+                            "a scenario file")
+    try:
+        return data.decode("utf-8")
     except UnicodeDecodeError:
         raise ScenarioError(f"{path}: not a UTF-8 text file") from None
 

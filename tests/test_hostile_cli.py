@@ -376,6 +376,15 @@ REPORT_CASES = {
                                          str(t / "r")], 2, "not an SQLite database"),
     "report-unknown-hash": lambda t, st: (["report", st, "--out", str(t / "r"), "--scenario",
                                            "ffffffff"], 2, "--scenario"),
+    # it said "STORE: /tmp: no such file"
+    "report-store-is-directory": lambda t, st: (["report", str(_dir(t, "d")), "--out",
+                                                 str(t / "r")], 2,
+                                                "a directory, not a cosim validation store (a "
+                                                "store is the SQLite file that cosim validate "
+                                                "--store writes"),
+    "report-store-missing": lambda t, st: (["report", str(t / "none.sqlite"), "--out",
+                                            str(t / "r")], 2, "none.sqlite: no such file (a "
+                                           "store is the SQLite file"),
 }
 
 
@@ -439,6 +448,44 @@ def test_stdout_to_a_full_device():
                            stderr=subprocess.PIPE, text=True, cwd=ROOT, timeout=60)
     assert r.returncode == 1
     assert_one_line(r.stderr, "stdout")
+
+
+def _limited_memory() -> None:
+    """In the child: at most 2 GiB of address space, so that an unbounded read fails fast
+    (MemoryError) instead of filling the machine."""
+    resource.setrlimit(resource.RLIMIT_AS, (2 << 30, 2 << 30))
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/dev/zero, mkfifo")
+@pytest.mark.parametrize("command", ["bounds", "run", "validate"])
+def test_endless_and_blocking_scenario_files_are_refused(command, tmp_path):
+    """``cosim run /dev/zero`` read until it ran out of memory; a FIFO blocked the open."""
+    fifo = tmp_path / "scenario.fifo"
+    os.mkfifo(fifo)
+    extra = {"bounds": [], "run": ["--no-log"],
+             "validate": ["--reps", "1", "--store", str(tmp_path / "s.sqlite")]}[command]
+    for path, kind in (("/dev/zero", "a character device"), (str(fifo), "a FIFO"),
+                       (str(tmp_path), "a directory")):
+        r = cosim(command, path, *extra, preexec_fn=_limited_memory)
+        assert r.returncode == 2, (path, r.stderr)
+        assert_one_line(r.stderr, f"cosim: error: {path}: {kind}")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["scenario.fifo"]
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="mkfifo, /dev/zero")
+def test_a_store_that_is_no_regular_file_is_refused(tmp_path):
+    """A FIFO as --store (or STORE) blocked the read of its header until killed."""
+    fifo = tmp_path / "store.fifo"
+    os.mkfifo(fifo)
+    for path, kind in ((str(fifo), "a FIFO"), ("/dev/zero", "a character device")):
+        r = cosim("validate", FIG3A, "--reps", "1", "--engine", "vector", *SWEEP, "--store",
+                  path)
+        assert r.returncode == 2, r.stderr
+        assert_one_line(r.stderr, f"--store: {path}: {kind}")
+        r = cosim("report", path, "--out", str(tmp_path / "rep"))
+        assert r.returncode == 2, r.stderr
+        assert_one_line(r.stderr, f"STORE: {path}: {kind}")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["store.fifo"]
 
 
 def test_broken_pipe_exits_quietly():

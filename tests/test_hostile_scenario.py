@@ -485,3 +485,23 @@ def test_the_api_refuses_deep_and_cyclic_values():
                  lambda: cosim.load_scenario({"run": {"duration": cyclic}})):
         with pytest.raises(cosim.ScenarioError, match="nested too deeply"):
             make()
+
+
+# --- scenario files too large ------------------------------------------------------------
+
+def test_a_scenario_file_above_16_mib_is_refused_and_16_mib_is_read(tmp_path):
+    from cosim.scenario_text import MAX_FILE_BYTES
+
+    path = tmp_path / "big.toml"
+    filler = b"# " + b"x" * 1021 + b"\n"  # 1 KiB comment lines
+    body = b"[run]\nduration = 0.5\n"
+    with open(path, "wb") as fh:
+        fh.write(body + filler * ((MAX_FILE_BYTES - len(body)) // len(filler)))
+        fh.write(b"#" * (MAX_FILE_BYTES - fh.tell() - 1) + b"\n")
+    assert path.stat().st_size == MAX_FILE_BYTES
+    status, out, err = cli(["bounds", str(path), "--json"])
+    assert status == 0, err
+    with open(path, "ab") as fh:
+        fh.write(b"\n")
+    assert_refused(["bounds", str(path)], str(path), "more than 16 MiB, too large for a "
+                   "scenario file")

@@ -14,7 +14,6 @@ import argparse
 import os
 import signal
 import sqlite3
-from pathlib import Path
 from typing import Any
 
 from cosim.arguments import MAX_REPS, MAX_WORKERS, POSITIVE, REPS, WORKERS, option
@@ -24,7 +23,7 @@ from cosim.errors import EngineError, StoreError, UsageError
 from cosim.fmt import num, si
 from cosim.montecarlo.address import check_address
 from cosim.montecarlo.stats import value_unit
-from cosim.montecarlo.store import DEFAULT_STORE
+from cosim.montecarlo.store import DEFAULT_STORE, STORE_IS, check_store_file
 from cosim.names import ENGINES
 
 
@@ -154,8 +153,12 @@ def cmd_report(args: argparse.Namespace) -> int:
     """``cosim report``: write the report of every scenario in a store."""
     from cosim.report.html import write_report
 
-    if not Path(args.store).is_file():
-        raise UsageError(f"STORE: {args.store}: no such file")
+    if not os.path.lexists(args.store):
+        raise UsageError(f"STORE: {args.store}: no such file ({STORE_IS})")
+    try:
+        check_store_file(args.store)  # a directory, a FIFO, another program's database
+    except StoreError as exc:
+        raise UsageError(f"STORE: {exc}") from None
     check_dir_target("--out", args.out)
     try:
         with writing("--out", args.out):

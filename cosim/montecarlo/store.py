@@ -30,16 +30,20 @@ from __future__ import annotations
 import json
 import os
 import sqlite3
+import stat
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 from cosim.atomic import temp_name
 from cosim.errors import StoreError
+from cosim.files import file_kind
 from cosim.jsonsafe import clean
 from cosim.version import __version__
 
 DEFAULT_STORE = "runs/validate.sqlite"
+#: what a store is, for the error line that refuses a path that is none
+STORE_IS = f"a store is the SQLite file that cosim validate --store writes, default {DEFAULT_STORE}"
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS scenario (
@@ -69,14 +73,17 @@ _MAGIC = b"SQLite format 3\x00"
 def check_store_file(path: str | Path) -> None:
     """Refuse (StoreError) an existing file that is not a cosim store, writing nothing to it.
 
-    It must be an SQLite database (its 16-byte header) whose tables are exactly
+    It must be a regular file (not a directory, FIFO or device), an SQLite database
+    (its 16-byte header) whose tables are exactly
     ``scenario``, ``point`` and ``replication`` with their columns. It is read
     as immutable (no lock, no journal files), so the check writes nothing at all.
     """
     p = Path(path)
-    if p.is_dir():
-        raise StoreError(f"{path}: is a directory, not a store")
     try:
+        mode = p.stat().st_mode
+        if not stat.S_ISREG(mode):  # a FIFO would block the read below, /dev/zero say nothing
+            raise StoreError(f"{path}: {file_kind(mode)}, not a cosim validation store "
+                             f"({STORE_IS})")
         with open(p, "rb") as fh:
             head = fh.read(len(_MAGIC))
     except OSError as exc:
