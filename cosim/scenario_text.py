@@ -2,7 +2,8 @@
 
 :func:`read_file` reads a scenario file: a regular file (not a directory, FIFO,
 device or socket: ``cosim run /dev/zero`` read without end), at most
-:data:`MAX_FILE_BYTES` of it, UTF-8.
+:data:`MAX_FILE_BYTES` of it, UTF-8 with or without a byte-order mark (UTF-16 is
+refused by its mark).
 :func:`parse` parses TOML text, refusing text nested deeper than the parser's
 recursion can go (or an integer longer than ``int()`` converts) as invalid TOML;
 :func:`check_depth` refuses a parsed value (or an API dict) of more than
@@ -32,11 +33,14 @@ __all__ = ["MAX_DEPTH", "MAX_FILE_BYTES", "check_depth", "parse", "parse_value",
 MAX_FILE_BYTES = 16 * 2**20
 #: most levels of tables and arrays in a scenario (a matrix of a loop in a sweep needs 5)
 MAX_DEPTH = 32
+_UTF8_BOM = b"\xef\xbb\xbf"
+_UTF16_BOMS = (b"\xff\xfe", b"\xfe\xff")
 
 
 def read_file(path: str | os.PathLike[str]) -> str:
     """The text of scenario file ``path``: a regular file of at most :data:`MAX_FILE_BYTES`
-    bytes, UTF-8, or ScenarioError naming ``path``.
+    bytes, UTF-8 (a leading byte-order mark is dropped, as editors on Windows write one),
+    or ScenarioError naming ``path``.
 
     It is opened without blocking (a FIFO is refused, not waited on) and at most
     MAX_FILE_BYTES + 1 bytes are read (a file whose size the system does not tell, as
@@ -61,8 +65,10 @@ def read_file(path: str | os.PathLike[str]) -> str:
     if len(data) > MAX_FILE_BYTES:
         raise ScenarioError(f"{path}: more than {MAX_FILE_BYTES // 2**20} MiB, too large for "
                             "a scenario file")
+    if data.startswith(_UTF16_BOMS):
+        raise ScenarioError(f"{path}: UTF-16 text (by its byte-order mark), not UTF-8")
     try:
-        return data.decode("utf-8")
+        return data.removeprefix(_UTF8_BOM).decode("utf-8")
     except UnicodeDecodeError:
         raise ScenarioError(f"{path}: not a UTF-8 text file") from None
 

@@ -505,3 +505,30 @@ def test_a_scenario_file_above_16_mib_is_refused_and_16_mib_is_read(tmp_path):
         fh.write(b"\n")
     assert_refused(["bounds", str(path)], str(path), "more than 16 MiB, too large for a "
                    "scenario file")
+
+
+# --- encodings ---------------------------------------------------------------------------
+
+def test_a_byte_order_mark_is_read_as_utf8(tmp_path):
+    """A UTF-8 file with a byte-order mark was 'invalid TOML (Invalid statement (at line 1,
+    column 1))'; it is the same scenario as without the mark."""
+    text = Path(TABLE1).read_text(encoding="utf-8")
+    plain, marked = tmp_path / "plain.toml", tmp_path / "marked.toml"
+    plain.write_bytes(text.encode())
+    marked.write_bytes(b"\xef\xbb\xbf" + text.encode())
+    outs = []
+    for path in (plain, marked):
+        status, out, err = cli(["bounds", str(path), "--json"])
+        assert status == 0, err
+        outs.append(out)
+    assert outs[0] == outs[1]
+    assert cosim.load_scenario(marked).digest() == cosim.load_scenario(plain).digest()
+
+
+@pytest.mark.parametrize("encoding", ["utf-16", "utf-16-be"])
+def test_utf16_is_refused_by_its_mark(encoding, tmp_path):
+    path = tmp_path / "wide.toml"
+    path.write_bytes(("\ufeff" if encoding.endswith("be") else "").encode(encoding)
+                     + "[run]\nduration = 0.5\n".encode(encoding))
+    assert_refused(["bounds", str(path)], str(path), "UTF-16 text (by its byte-order mark), "
+                   "not UTF-8")
