@@ -373,18 +373,27 @@ def override_items(overrides: Overrides) -> Iterable[tuple[str, Any]]:
         yield parse_override(text_override)
 
 
+#: a link's two ways of giving its SNR: each key -> the other
+_SNR_PAIRS = {f"network.{link}.{a}": f"network.{link}.{b}" for link in ("uplink", "downlink")
+              for a, b in (("snr", "snr_db"), ("snr_db", "snr"))}
+
+
 def _apply_overrides(flat: dict[str, Any], overrides: Overrides) -> dict[str, Any]:
-    """Apply overrides; an override of snr (snr_db) replaces a given snr_db (snr)."""
+    """Apply overrides; an override of snr (snr_db) replaces the file's snr_db (snr), but
+    overrides of both are refused, as both in a file are (docs/model.md section 4.1)."""
+    given: set[str] = set()
     for key, value in override_items(overrides):
         if key.startswith("loops."):
             _set_flat(flat, key, value)
             continue
-        for link in ("uplink", "downlink"):
-            p = f"network.{link}."
-            if key == p + "snr_db":
-                flat.pop(p + "snr", None)
-            elif key == p + "snr":
-                flat.pop(p + "snr_db", None)
+        other = _SNR_PAIRS.get(key)
+        if other is not None:
+            if other in given:
+                snr, snr_db = sorted((key, other))
+                raise ScenarioError(f"{snr_db}: give snr or snr_db, not both (overrides of "
+                                    f"{snr} and {snr_db})")
+            flat.pop(other, None)
+        given.add(key)
         flat[key] = value
     return flat
 

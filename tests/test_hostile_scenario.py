@@ -124,6 +124,13 @@ SET_CASES = [
     (["plant.varsigma=0.001953125"], "plant.varsigma", "numerically singular"),
     (["control.horizon=100", "plant.varsigma=0.02"], "plant.varsigma", "1.5^100"),
     (["network.uplink.bandwidth=5e-324", OPEN], "network.uplink.bandwidth", "frame time"),
+    # snr and snr_db, never both: a --set of one replaces the file's other, two --set conflict
+    # (the last one won)
+    (["network.uplink.snr=20", "network.uplink.snr_db=13"], "network.uplink.snr_db",
+     "give snr or snr_db, not both (overrides of network.uplink.snr and "
+     "network.uplink.snr_db)"),
+    (["network.downlink.snr_db=13", "network.downlink.snr=20"], "network.downlink.snr_db",
+     "not both (overrides of network.downlink.snr and network.downlink.snr_db)"),
     # a sweep whose points are refused before anything runs
     (['sweep.parameter="network.uplink.snr"', "sweep.values=[20.0, 0.001]"],
      "sweep.values[1]", "FBL rate is zero"),
@@ -532,3 +539,18 @@ def test_utf16_is_refused_by_its_mark(encoding, tmp_path):
                      + "[run]\nduration = 0.5\n".encode(encoding))
     assert_refused(["bounds", str(path)], str(path), "UTF-16 text (by its byte-order mark), "
                    "not UTF-8")
+
+
+def test_a_set_snr_replaces_the_files_snr_db_and_two_sets_conflict(tmp_path):
+    """docs/model.md section 4.1: snr or snr_db, never both; a --set replaces the file's."""
+    path = tmp_path / "db.toml"
+    path.write_text("[network.uplink]\nsnr_db = 13\n", encoding="utf-8")
+    assert_refused(["bounds", str(path), "--set=network.uplink.snr=20",
+                    "--set=network.uplink.snr_db=10"], "network.uplink.snr_db", "not both")
+    status, out, err = cli(["bounds", str(path), "--json", "--set=network.uplink.snr=20",
+                            "--set=network.downlink.snr_db=10"])
+    assert status == 0, err
+    sc = cosim.load_scenario(path, ["network.uplink.snr=20", "network.uplink.snr=25"])
+    assert sc.get("network.uplink.snr") == 25.0 and sc.get("network.uplink.snr_db") is None
+    with pytest.raises(cosim.ScenarioError, match="network.uplink.snr_db: give snr or snr_db"):
+        cosim.load_scenario(TABLE1, {"network.uplink.snr_db": 13, "network.uplink.snr": 20})
