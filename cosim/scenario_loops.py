@@ -47,8 +47,11 @@ def raw_loops(v: Any) -> list[dict[str, Any]]:
     out = []
     for i, e in enumerate(v):
         name = e.get("name")
+        if "name" not in e:
+            raise ScenarioError(f"loops[{i}].name: missing (every [[loops]] entry needs a name: "
+                                "letters, digits, - and _)")
         if not isinstance(name, str) or not name or not set(name) <= _NAME_CHARS:
-            raise ScenarioError(f"loops[{i}].name: required, letters, digits, - and _ only, "
+            raise ScenarioError(f"loops[{i}].name: must be a name of letters, digits, - and _, "
                                 f"got {_fmt(name)}")
         body = {k: x for k, x in e.items() if k not in ("name", "count")}
         ov = {loop_key(f"loops.{name}.{k}"): x for k, x in _dotted(body).items()}

@@ -131,6 +131,9 @@ def value(key: str, v: Any, spec: Key, dims: tuple[int, int] = AGV_DIMS) -> Any:
     if k == "float":
         if spec.allow_measured and v == "measured":
             return "measured"
+        if spec.allow_measured and (isinstance(v, bool) or not isinstance(v, (int, float))):
+            raise ScenarioError(f"{key}: expected a number [{spec.unit}] or \"measured\", got "
+                                f"{_fmt(v)}")
         x = number(key, v, spec)
     elif k == "int":
         if isinstance(v, bool) or not isinstance(v, (int, float)) or (

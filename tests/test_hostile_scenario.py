@@ -65,6 +65,9 @@ SET_CASES = [
     (["network.uplink.snr=1979-05-27T07:32:00"], "network.uplink.snr", "expected a number"),
     (["sensing.ks=1979-05-27"], "sensing.ks", "expected an integer"),
     (["control.compute_delay=07:32:00"], "control.compute_delay", "expected a number"),
+    # "measured" is allowed too, so the line says so (it said "expected a number")
+    (['control.compute_delay="foo"'], "control.compute_delay",
+     'expected a number [s] or "measured", got "foo"'),
     (["sweep.label=1979-05-27"], "sweep.label", "expected a string"),
     (["run.mode=1979-05-27"], "run.mode", "must be one of"),
     (["plant.x0=[1979-05-27, 0, 0]"], "plant.x0", "expected a number"),
@@ -207,6 +210,12 @@ FILE_CASES = [
     ('[sweep]\nparameter = "sensing.sigma"\nvalues = [1.5, 1e300]\n', "sweep.values[1]",
      "overflow"),
     ('[[loops]]\nname = "a"\nsensing.sigma = 1e300\n', "loops.a.sensing.sigma", "overflow"),
+    # an entry without a name is "missing" (it said "got null"), one with a bad name says so
+    ("[[loops]]\ncount = 2\n", "loops[0].name", "missing (every [[loops]] entry needs a name"),
+    ('[[loops]]\nname = "a"\n[[loops]]\nname = 3\n', "loops[1].name",
+     "must be a name of letters, digits, - and _, got 3"),
+    ('[control]\ncompute_delay = "fast"\n', "control.compute_delay",
+     'expected a number [s] or "measured", got "fast"'),
     ('[[loops]]\nname = "a"\nplant.varsigma = 1e-300\n', "loops.a.plant.varsigma",
      "Riccati"),
     # found while fuzzing: the points of a sweep of a loop's key were not resolved at load
