@@ -399,5 +399,11 @@ def _apply_overrides(flat: dict[str, Any], overrides: Overrides) -> dict[str, An
 
 
 def from_json(text: str) -> Scenario:
-    """Inverse of :meth:`Scenario.to_json` (used by replay --verify and the store)."""
-    return resolve(_flatten_resolved(json.loads(text)))
+    """Inverse of :meth:`Scenario.to_json` (used by replay --verify and the store); a log's
+    or store's JSON nested too deeply is refused as a file's TOML is."""
+    try:
+        data = json.loads(text)
+    except RecursionError:
+        raise ScenarioError("scenario: invalid JSON (nested too deeply)") from None
+    check_depth(data)  # before anything recurses over it (an error line's literal, say)
+    return resolve(_flatten_resolved(data))

@@ -39,6 +39,11 @@ NAKAGAMI = 'network.fading="nakagami"'
 HUGE = "1" + "0" * 400  # beyond a float
 BIG = "123456789012345678901234567890"  # a float, but beyond 2^63 as an integer
 
+
+def _nested(depth: int, inner: str = "") -> str:
+    """``inner`` in ``depth`` nested TOML (or JSON) arrays."""
+    return "[" * depth + inner + "]" * depth
+
 # (--set strings, the key named, a part of the reason)
 SET_CASES = [
     # an SNR whose FBL rate is zero at the link's blocklength and error probability
@@ -329,6 +334,10 @@ LOG_CASES = [
     ("sweep-unknown", edit_scenario(lambda d: {**d, "sweep": {"parameter": "x.y",
                                                                "values": [1]}}),
      "metadata.scenario.sweep.parameter", "unknown key"),
+    # the error line's literal of the value recursed into a RecursionError (exit 1)
+    ("sweep-deep", lambda md: {**md, "scenario": '{"sweep": {"parameter": "sensing.ks", '
+                               f'"values": {_nested(900)}}}}}'},
+     lambda k: k.startswith("metadata.scenario.sweep.values[0][0]"), "nested too deeply"),
 ]
 
 
@@ -439,9 +448,6 @@ def test_a_long_key_in_a_file_is_abridged(tmp_path):
 
 
 # --- nesting beyond the parser's (or our walks') recursion --------------------------------
-
-def _nested(depth: int, inner: str = "") -> str:
-    return "[" * depth + inner + "]" * depth
 
 
 @pytest.mark.parametrize("text, key, reason", [
