@@ -5,13 +5,18 @@ and ``cosim.validate(reps=...)``, ... refuse the same values with the same line,
 naming the argument as the caller wrote it: :func:`integer` (the API, ``seed``)
 raises :class:`~cosim.errors.ScenarioError`, :func:`parse_integer` (the command
 line, ``--seed``) :class:`~cosim.errors.UsageError` (exit status 2). The ranges
-(:data:`SEED`, :data:`REPS`, :data:`POSITIVE`):
+(:data:`SEED`, :data:`REPS`, :data:`WORKERS`, :data:`POSITIVE`):
 
 - seed: 0..2^63 - 1, what ``run.seed`` accepts (a log stores it as a signed
   64-bit integer, and ``cosim replay`` refuses any other).
-- reps: 1..1e6 replications per sweep point (a validation holds the list of
+- reps: 1..1000000 replications per sweep point (a validation holds the list of
   its replications in memory: 1e8 ran out of it).
-- workers, batch size: >= 1.
+- workers: 1..1024 worker processes (``--workers 100000`` forked that many; a
+  validation starts at most one per batch it runs, :mod:`cosim.montecarlo.sweep`).
+- batch size: >= 1.
+
+A bound is written in decimal digits (``1..1000000``, not ``1..1e6``: the command
+line takes digits only), 2^63 - 1 aside, which also gives its digits.
 
 An integer is an ``int`` or a numpy integer scalar; a bool is not one, nor is a
 float (3.0 included). On the command line it is written in decimal digits.
@@ -28,16 +33,19 @@ from collections.abc import Callable
 from typing import Any, NamedTuple
 
 from cosim.errors import ScenarioError, UsageError
-from cosim.fmt import literal
+from cosim.fmt import abridged, literal
+from cosim.fmt import integer as short_integer
 from cosim.scenario_domain import MAX_INT
 
-__all__ = ["MAX_REPS", "MAX_SEED", "POSITIVE", "REPS", "SEED", "Range", "integer", "option",
-           "parse_integer"]
+__all__ = ["MAX_REPS", "MAX_SEED", "MAX_WORKERS", "POSITIVE", "REPS", "SEED", "WORKERS", "Range",
+           "integer", "option", "parse_integer"]
 
 #: the largest seed [1]: ``run.seed``'s bound
 MAX_SEED = MAX_INT
 #: the most replications per sweep point [1] of one validation
 MAX_REPS = 10**6
+#: the most worker processes [1] of one validation (each is a Python process of its own)
+MAX_WORKERS = 1024
 
 
 class Range(NamedTuple):
@@ -51,7 +59,8 @@ class Range(NamedTuple):
 
 
 SEED = Range(0, MAX_SEED, "2^63 - 1")
-REPS = Range(1, MAX_REPS, "1e6", "replications per sweep point")
+REPS = Range(1, MAX_REPS, str(MAX_REPS), "replications per sweep point")
+WORKERS = Range(1, MAX_WORKERS, str(MAX_WORKERS), "worker processes")
 POSITIVE = Range(1)
 
 _DECIMAL = re.compile(r"[+-]?[0-9]+")
@@ -79,8 +88,8 @@ def parse_integer(name: str, text: str, allowed: Range) -> int:
     digits = text.lstrip("+-").lstrip("0") or "0"
     if len(digits) > 20:  # beyond every bound (and int() refuses a very long text)
         sign = "-" if text.startswith("-") else ""
-        raise UsageError(f"{name}: {_range(allowed)}, got {sign}{digits[:6]}... "
-                         f"({len(digits)} digits)")
+        raise UsageError(f"{name}: {_range(allowed)}, got {sign}"
+                         f"{abridged(digits, 20, 6, 'digits')}")
     n = int(text)
     try:
         _check(name, n, allowed)
@@ -104,18 +113,9 @@ def _range(allowed: Range) -> str:
     return f"must be an integer in {allowed.lo}..{allowed.hi_text or allowed.hi}"
 
 
-def _short(v: int) -> str:
-    """A huge integer, short: its leading digits and its number of digits."""
-    if abs(v).bit_length() > 10_000:  # str() refuses more than 4300 digits
-        return f"{'-' if v < 0 else ''}an integer of {abs(v).bit_length()} bits"
-    text = str(abs(v))
-    return f"{'-' if v < 0 else ''}{text[:6]}... ({len(text)} digits)" if len(text) > 20 \
-        else str(v)
-
-
 def _check(name: str, n: int, allowed: Range) -> None:
     if allowed.unit and allowed.hi is not None and n > allowed.hi:
-        raise ScenarioError(f"{name}: {_short(n)} {allowed.unit}, above the cap of "
+        raise ScenarioError(f"{name}: {short_integer(n)} {allowed.unit}, above the cap of "
                             f"{allowed.hi_text}")
     if n < allowed.lo or (allowed.hi is not None and n > allowed.hi):
-        raise ScenarioError(f"{name}: {_range(allowed)}, got {_short(n)}")
+        raise ScenarioError(f"{name}: {_range(allowed)}, got {short_integer(n)}")

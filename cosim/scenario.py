@@ -6,7 +6,8 @@ so a file lists only what it changes. ``load(path, overrides)`` returns a
 serialises to JSON (``to_json``) with infinity written as the string "inf".
 Any problem raises :class:`ScenarioError` whose message starts with the
 dotted key at fault. One concept, the scenario schema and its validation
-(docs/model.md section 4); the key table (kinds, defaults, units) is in
+(docs/model.md section 4); reading the file and parsing TOML (bounded) is in
+:mod:`cosim.scenario_text`, the key table (kinds, defaults, units) in
 :mod:`cosim.scenario_keys`, the ``[[loops]]`` entries in :mod:`cosim.scenario_loops`,
 the validation of one value in :mod:`cosim.scenario_values`, the plant's
 dimensions, LTI matrices, input limits and DARE check in
@@ -20,13 +21,13 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import tomllib
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
 from cosim import scenario_domain as domain
 from cosim.errors import ScenarioError
+from cosim.fmt import abridged
 from cosim.scenario_keys import DEFAULTS as _DEFAULTS
 from cosim.scenario_keys import KEYS, SCHEMA, shown
 from cosim.scenario_keys import keys as keys
@@ -39,6 +40,7 @@ from cosim.scenario_loops import loop_names, n_loops
 from cosim.scenario_loops import raw_loops as _raw_loops
 from cosim.scenario_loops import set_flat as _set_flat
 from cosim.scenario_plant import lti_checks, plant_dims
+from cosim.scenario_text import check_depth, parse, parse_value, read_file
 from cosim.scenario_values import plain
 from cosim.scenario_values import value as _value
 
@@ -66,20 +68,13 @@ def _flatten(raw: dict, prefix: str = "") -> dict[str, Any]:
 def parse_override(text: str) -> tuple[str, Any]:
     """``dotted.key=value`` with the value parsed as TOML (bare words as strings)."""
     if "=" not in text:
-        raise ScenarioError(f"--set: expected dotted.key=value, got {text!r}")
+        raise ScenarioError(f"--set: expected dotted.key=value, got {abridged(text, quote=True)}")
     key, raw = (s.strip() for s in text.split("=", 1))
     if not key:
-        raise ScenarioError(f"--set: expected dotted.key=value, got {text!r}")
+        raise ScenarioError(f"--set: expected dotted.key=value, got {abridged(text, quote=True)}")
     if key not in KEYS and not key.startswith("loops."):
-        raise ScenarioError(f"{shown(key)}: unknown key (in --set {text!r})")
-    try:
-        value = tomllib.loads(f"v = {raw}")["v"]
-    except tomllib.TOMLDecodeError:
-        if raw and all(c.isalnum() or c in "-_." for c in raw):
-            value = raw
-        else:
-            raise ScenarioError(f"{key}: cannot parse value {raw!r} (use TOML syntax)") from None
-    return key, value
+        raise ScenarioError(f"{shown(key)}: unknown key (in --set {abridged(text, quote=True)})")
+    return key, parse_value(raw, key)
 
 
 class Scenario:
@@ -351,23 +346,14 @@ Overrides = Iterable[str] | Mapping[str, Any]
 
 def load(path: str | Path, overrides: Overrides = ()) -> Scenario:
     """Read a TOML scenario and apply overrides (``--set`` strings or a mapping)."""
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ScenarioError(f"{path}: cannot read scenario ({exc.strerror or exc})") from None
-    except UnicodeDecodeError:
-        raise ScenarioError(f"{path}: not a UTF-8 text file") from None
-    try:
-        raw = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{path}: invalid TOML ({exc})") from None
-    return resolve(_apply_overrides(_flatten(raw), overrides), str(p))
+    raw = parse(read_file(path), path)
+    return resolve(_apply_overrides(_flatten(raw), overrides), str(Path(path)))
 
 
 def from_dict(raw: dict[str, Any], overrides: Overrides = ()) -> Scenario:
     """A scenario from a nested dict (as TOML would give, numpy values too: :func:`plain`),
     for tests and the API."""
+    check_depth(raw)  # before anything recurses over it
     return resolve(_apply_overrides(_flatten(plain(raw)), overrides))
 
 
@@ -377,6 +363,7 @@ def override_items(overrides: Overrides) -> Iterable[tuple[str, Any]]:
         for key, value in overrides.items():
             if key not in KEYS and not key.startswith("loops."):
                 raise ScenarioError(f"{shown(key)}: unknown key (in overrides)")
+            check_depth(value, key)
             yield key, plain(value)
         return
     if isinstance(overrides, str):
@@ -386,22 +373,37 @@ def override_items(overrides: Overrides) -> Iterable[tuple[str, Any]]:
         yield parse_override(text_override)
 
 
+#: a link's two ways of giving its SNR: each key -> the other
+_SNR_PAIRS = {f"network.{link}.{a}": f"network.{link}.{b}" for link in ("uplink", "downlink")
+              for a, b in (("snr", "snr_db"), ("snr_db", "snr"))}
+
+
 def _apply_overrides(flat: dict[str, Any], overrides: Overrides) -> dict[str, Any]:
-    """Apply overrides; an override of snr (snr_db) replaces a given snr_db (snr)."""
+    """Apply overrides; an override of snr (snr_db) replaces the file's snr_db (snr), but
+    overrides of both are refused, as both in a file are (docs/model.md section 4.1)."""
+    given: set[str] = set()
     for key, value in override_items(overrides):
         if key.startswith("loops."):
             _set_flat(flat, key, value)
             continue
-        for link in ("uplink", "downlink"):
-            p = f"network.{link}."
-            if key == p + "snr_db":
-                flat.pop(p + "snr", None)
-            elif key == p + "snr":
-                flat.pop(p + "snr_db", None)
+        other = _SNR_PAIRS.get(key)
+        if other is not None:
+            if other in given:
+                snr, snr_db = sorted((key, other))
+                raise ScenarioError(f"{snr_db}: give snr or snr_db, not both (overrides of "
+                                    f"{snr} and {snr_db})")
+            flat.pop(other, None)
+        given.add(key)
         flat[key] = value
     return flat
 
 
 def from_json(text: str) -> Scenario:
-    """Inverse of :meth:`Scenario.to_json` (used by replay --verify and the store)."""
-    return resolve(_flatten_resolved(json.loads(text)))
+    """Inverse of :meth:`Scenario.to_json` (used by replay --verify and the store); a log's
+    or store's JSON nested too deeply is refused as a file's TOML is."""
+    try:
+        data = json.loads(text)
+    except RecursionError:
+        raise ScenarioError("scenario: invalid JSON (nested too deeply)") from None
+    check_depth(data)  # before anything recurses over it (an error line's literal, say)
+    return resolve(_flatten_resolved(data))

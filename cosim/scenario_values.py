@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from cosim.errors import ScenarioError
+from cosim.fmt import integer as _big
 from cosim.fmt import literal as _fmt
 from cosim.scenario_domain import MAX_INT
 from cosim.scenario_plant import AGV_DIMS, finite_float, input_bound, real_matrix, weight_r
@@ -90,13 +91,6 @@ def number(key: str, v: Any, spec: Key) -> float:
     return x
 
 
-def _big(v: int) -> str:
-    """A huge integer, short: its leading digits and its number of digits."""
-    text = str(abs(v))
-    return f"{'-' if v < 0 else ''}{text[:6]}... ({len(text)} digits)" if len(text) > 20 else \
-        str(v)
-
-
 def matrix(key: str, v: Any, size: int = 3) -> list[list[float]]:
     """A symmetric positive semidefinite ``size`` x ``size`` matrix (or its diagonal)."""
     def num(x):
@@ -137,6 +131,9 @@ def value(key: str, v: Any, spec: Key, dims: tuple[int, int] = AGV_DIMS) -> Any:
     if k == "float":
         if spec.allow_measured and v == "measured":
             return "measured"
+        if spec.allow_measured and (isinstance(v, bool) or not isinstance(v, (int, float))):
+            raise ScenarioError(f"{key}: expected a number [{spec.unit}] or \"measured\", got "
+                                f"{_fmt(v)}")
         x = number(key, v, spec)
     elif k == "int":
         if isinstance(v, bool) or not isinstance(v, (int, float)) or (

@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hostile_support import error_key
 
 from cosim.cli import build_parser, main
 from cosim.cli.boundary import guarded, one_line
@@ -114,6 +115,25 @@ CASES = {
     "nul-free-bell": lambda t: (["bounds", TABLE1, "--set", "sensing.\x07ks=3"], 2, "\\x07"),
     "unknown-command": lambda t: (["frobnicate"], 2, "frobnicate"),
     "unknown-flag": lambda t: (["bounds", TABLE1, "--frobnicate"], 2, "--frobnicate"),
+    # argparse's own lines name the argument first and the subcommand (it said "cosim: error:
+    # cosim: unrecognized arguments: --bogus")
+    "unrecognized-of-replay": lambda t: (["replay", str(t / "x.mcap"), "--bogus"], 2,
+                                         "cosim: error: --bogus: unrecognized argument of "
+                                         "cosim replay"),
+    "unrecognized-of-keys": lambda t: (["keys", "extra", "more"], 2,
+                                       "cosim: error: extra: unrecognized argument of cosim "
+                                       "keys (and 1 more: more)"),
+    "unrecognized-with-space": lambda t: (["keys", "a b"], 2,
+                                          "cosim: error: 'a b': unrecognized argument of "),
+    "required-scenario": lambda t: (["bounds"], 2,
+                                    "cosim: error: scenario: required by cosim bounds"),
+    "required-reps": lambda t: (["validate", TABLE1], 2,
+                                "cosim: error: --reps: required by cosim validate"),
+    "required-command": lambda t: ([], 2, "cosim: error: command: required by cosim, one of "
+                                   "bounds, run, replay"),
+    "ambiguous-option": lambda t: (["validate", TABLE1, "--rep", "1"], 2,
+                                   "cosim: error: --rep: ambiguous option of cosim validate, "
+                                   "could match --reps, --report"),
     "reps-zero": lambda t: (["validate", TABLE1, "--reps", "0"], 2, "--reps"),
     "workers-zero": lambda t: (["validate", TABLE1, "--reps", "1", "--workers", "0"], 2,
                                "--workers"),
@@ -125,11 +145,18 @@ CASES = {
     "reps-above-cap": lambda t: (["validate", TABLE1, "--reps", "100000000", "--set",
                                   "sensing.ks=0", "--store", str(t / "s.sqlite")], 2,
                                  "--reps: 100000000 replications per sweep point, above the "
-                                 "cap of 1e6"),
+                                 "cap of 1000000"),
     "reps-digits": lambda t: (["validate", TABLE1, "--reps", "9" * 5000, "--store",
-                               str(t / "s.sqlite")], 2, "--reps: must be an integer in 1..1e6"),
+                               str(t / "s.sqlite")], 2, "--reps: must be an integer in 1..1000000"),
     "workers-text": lambda t: (["validate", TABLE1, "--reps", "1", "--workers", "two"], 2,
                                "--workers: expected an integer"),
+    # --workers 100000 forked 100000 processes; refused before the scenario is read
+    "workers-above-cap": lambda t: (["validate", TABLE1, "--reps", "1", "--workers", "100000",
+                                     "--set", "sensing.ks=0", "--store", str(t / "s.sqlite")],
+                                    2, "--workers: 100000 worker processes, above the cap of "
+                                    "1024"),
+    "workers-1025": lambda t: (["validate", TABLE1, "--reps", "1", "--workers", "1025",
+                                "--store", str(t / "s.sqlite")], 2, "above the cap of 1024"),
     # --seed of cosim run: run.seed's range, 0..2^63 - 1 (a log with another cannot replay)
     "seed-beyond-2^63": lambda t: (["run", TABLE1, *SHORT, "--seed", "9" * 23, "--out",
                                     str(t / "big.mcap")], 2,
@@ -222,7 +249,38 @@ def test_bad_input_in_process(case, tmp_path, capsys):
     out, err = capsys.readouterr()
     assert out == ""
     assert_one_line(err, needle)
+    error_key(err)  # "cosim: error: <argument>: <reason>"
     assert listing(tmp_path) == before  # nothing written, nothing changed (a foreign DB too)
+
+
+def test_workers_beyond_the_batches_are_not_started(tmp_path, capsys, monkeypatch):
+    """--workers 64 for two batches starts a pool of two processes, and says so; run again,
+    everything is reused and no pool starts at all."""
+    from cosim.montecarlo import sweep
+
+    pools: list[int] = []
+    real = sweep.make_executor
+
+    def spy(kind, workers=None, scheduler=None):
+        ex = real(kind, workers, scheduler)
+        pools.append(ex.pool._max_workers)  # the processes the pool forks
+        return ex
+
+    monkeypatch.setattr(sweep, "make_executor", spy)
+    argv = ["validate", FIG3A, "--reps", "1", "--workers", "64", "--engine", "vector",
+            "--store", str(tmp_path / "s.sqlite"), *SWEEP]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert pools == [2]
+    assert "on local x2 (64 asked, 2 batches; vector engine)" in out
+    assert main([*argv, "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert pools == [2]  # nothing to run: no pool
+    assert (res["workers"], res["workers_asked"], res["batches"]) == (0, 64, 0)
+    assert main(["validate", FIG3A, "--reps", "2", "--workers", "1", "--engine", "vector",
+                 "--store", str(tmp_path / "s.sqlite"), *SWEEP]) == 0
+    assert pools == [2, 1]
+    assert "on local x1 (vector engine)" in capsys.readouterr().out  # as asked: no note
 
 
 def test_empty_out_is_refused_not_the_default_path(tmp_path, monkeypatch, capsys):
@@ -258,9 +316,23 @@ def test_help_texts_give_ranges_and_no_stale_extra(capsys):
             build_parser().parse_args([command, "--help"])
     text = " ".join(capsys.readouterr().out.split())
     assert "extra" not in text  # foxglove-sdk is a core dependency
-    assert "--seed N root seed, an integer in 0..2^63 - 1" in text
-    assert "--reps N replications per sweep point, 1..1e6" in text
+    assert "--reps N replications per sweep point, 1..1000000" in text
+    assert "--seed N root seed, an integer in 0..2^63 - 1 = 9223372036854775807" in text
+    assert "--workers K worker processes, 1..1024" in text
+    assert "..1e" not in text  # an integer bound the command line would refuse as written
+    # the bounds as the help writes them are taken
+    assert build_parser().parse_args(["validate", TABLE1, "--reps", "1000000", "--workers",
+                                      "1024"]).reps == 10**6
+    assert build_parser().parse_args(["run", TABLE1, "--seed",
+                                      "9223372036854775807"]).seed == 2**63 - 1
     assert "--port PORT TCP port of --live, 0..65535" in text
+    assert ("(1: real time, 0.5: half speed), finite and > 0, with run.duration / FACTOR at "
+            "most 1000000 s of wall time (default: off," in text)
+    for command in ("bounds", "run", "validate"):
+        with pytest.raises(SystemExit):
+            build_parser().parse_args([command, "--help"])
+        text = " ".join(capsys.readouterr().out.split())
+        assert "repeatable (cosim keys lists the keys)" in text, command
 
 
 REPLAY_CASES = {
@@ -302,6 +374,15 @@ REPORT_CASES = {
                                          str(t / "r")], 2, "not an SQLite database"),
     "report-unknown-hash": lambda t, st: (["report", st, "--out", str(t / "r"), "--scenario",
                                            "ffffffff"], 2, "--scenario"),
+    # it said "STORE: /tmp: no such file"
+    "report-store-is-directory": lambda t, st: (["report", str(_dir(t, "d")), "--out",
+                                                 str(t / "r")], 2,
+                                                "a directory, not a cosim validation store (a "
+                                                "store is the SQLite file that cosim validate "
+                                                "--store writes"),
+    "report-store-missing": lambda t, st: (["report", str(t / "none.sqlite"), "--out",
+                                            str(t / "r")], 2, "none.sqlite: no such file (a "
+                                           "store is the SQLite file"),
 }
 
 
@@ -365,6 +446,44 @@ def test_stdout_to_a_full_device():
                            stderr=subprocess.PIPE, text=True, cwd=ROOT, timeout=60)
     assert r.returncode == 1
     assert_one_line(r.stderr, "stdout")
+
+
+def _limited_memory() -> None:
+    """In the child: at most 2 GiB of address space, so that an unbounded read fails fast
+    (MemoryError) instead of filling the machine."""
+    resource.setrlimit(resource.RLIMIT_AS, (2 << 30, 2 << 30))
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/dev/zero, mkfifo")
+@pytest.mark.parametrize("command", ["bounds", "run", "validate"])
+def test_endless_and_blocking_scenario_files_are_refused(command, tmp_path):
+    """``cosim run /dev/zero`` read until it ran out of memory; a FIFO blocked the open."""
+    fifo = tmp_path / "scenario.fifo"
+    os.mkfifo(fifo)
+    extra = {"bounds": [], "run": ["--no-log"],
+             "validate": ["--reps", "1", "--store", str(tmp_path / "s.sqlite")]}[command]
+    for path, kind in (("/dev/zero", "a character device"), (str(fifo), "a FIFO"),
+                       (str(tmp_path), "a directory")):
+        r = cosim(command, path, *extra, preexec_fn=_limited_memory)
+        assert r.returncode == 2, (path, r.stderr)
+        assert_one_line(r.stderr, f"cosim: error: {path}: {kind}")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["scenario.fifo"]
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="mkfifo, /dev/zero")
+def test_a_store_that_is_no_regular_file_is_refused(tmp_path):
+    """A FIFO as --store (or STORE) blocked the read of its header until killed."""
+    fifo = tmp_path / "store.fifo"
+    os.mkfifo(fifo)
+    for path, kind in ((str(fifo), "a FIFO"), ("/dev/zero", "a character device")):
+        r = cosim("validate", FIG3A, "--reps", "1", "--engine", "vector", *SWEEP, "--store",
+                  path)
+        assert r.returncode == 2, r.stderr
+        assert_one_line(r.stderr, f"--store: {path}: {kind}")
+        r = cosim("report", path, "--out", str(tmp_path / "rep"))
+        assert r.returncode == 2, r.stderr
+        assert_one_line(r.stderr, f"STORE: {path}: {kind}")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["store.fifo"]
 
 
 def test_broken_pipe_exits_quietly():

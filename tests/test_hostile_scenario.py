@@ -30,6 +30,7 @@ from hostile_support import (
     small_log,
 )
 
+import cosim
 from cosim.scenario import KEYS
 from cosim.theory.capacity import _zero_rate_snr
 
@@ -37,6 +38,11 @@ OPEN = 'run.mode="open-loop"'
 NAKAGAMI = 'network.fading="nakagami"'
 HUGE = "1" + "0" * 400  # beyond a float
 BIG = "123456789012345678901234567890"  # a float, but beyond 2^63 as an integer
+
+
+def _nested(depth: int, inner: str = "") -> str:
+    """``inner`` in ``depth`` nested TOML (or JSON) arrays."""
+    return "[" * depth + inner + "]" * depth
 
 # (--set strings, the key named, a part of the reason)
 SET_CASES = [
@@ -64,6 +70,9 @@ SET_CASES = [
     (["network.uplink.snr=1979-05-27T07:32:00"], "network.uplink.snr", "expected a number"),
     (["sensing.ks=1979-05-27"], "sensing.ks", "expected an integer"),
     (["control.compute_delay=07:32:00"], "control.compute_delay", "expected a number"),
+    # "measured" is allowed too, so the line says so (it said "expected a number")
+    (['control.compute_delay="foo"'], "control.compute_delay",
+     'expected a number [s] or "measured", got "foo"'),
     (["sweep.label=1979-05-27"], "sweep.label", "expected a string"),
     (["run.mode=1979-05-27"], "run.mode", "must be one of"),
     (["plant.x0=[1979-05-27, 0, 0]"], "plant.x0", "expected a number"),
@@ -123,6 +132,13 @@ SET_CASES = [
     (["plant.varsigma=0.001953125"], "plant.varsigma", "numerically singular"),
     (["control.horizon=100", "plant.varsigma=0.02"], "plant.varsigma", "1.5^100"),
     (["network.uplink.bandwidth=5e-324", OPEN], "network.uplink.bandwidth", "frame time"),
+    # snr and snr_db, never both: a --set of one replaces the file's other, two --set conflict
+    # (the last one won)
+    (["network.uplink.snr=20", "network.uplink.snr_db=13"], "network.uplink.snr_db",
+     "give snr or snr_db, not both (overrides of network.uplink.snr and "
+     "network.uplink.snr_db)"),
+    (["network.downlink.snr_db=13", "network.downlink.snr=20"], "network.downlink.snr_db",
+     "not both (overrides of network.downlink.snr and network.downlink.snr_db)"),
     # a sweep whose points are refused before anything runs
     (['sweep.parameter="network.uplink.snr"', "sweep.values=[20.0, 0.001]"],
      "sweep.values[1]", "FBL rate is zero"),
@@ -199,6 +215,12 @@ FILE_CASES = [
     ('[sweep]\nparameter = "sensing.sigma"\nvalues = [1.5, 1e300]\n', "sweep.values[1]",
      "overflow"),
     ('[[loops]]\nname = "a"\nsensing.sigma = 1e300\n', "loops.a.sensing.sigma", "overflow"),
+    # an entry without a name is "missing" (it said "got null"), one with a bad name says so
+    ("[[loops]]\ncount = 2\n", "loops[0].name", "missing (every [[loops]] entry needs a name"),
+    ('[[loops]]\nname = "a"\n[[loops]]\nname = 3\n', "loops[1].name",
+     "must be a name of letters, digits, - and _, got 3"),
+    ('[control]\ncompute_delay = "fast"\n', "control.compute_delay",
+     'expected a number [s] or "measured", got "fast"'),
     ('[[loops]]\nname = "a"\nplant.varsigma = 1e-300\n', "loops.a.plant.varsigma",
      "Riccati"),
     # found while fuzzing: the points of a sweep of a loop's key were not resolved at load
@@ -312,6 +334,10 @@ LOG_CASES = [
     ("sweep-unknown", edit_scenario(lambda d: {**d, "sweep": {"parameter": "x.y",
                                                                "values": [1]}}),
      "metadata.scenario.sweep.parameter", "unknown key"),
+    # the error line's literal of the value recursed into a RecursionError (exit 1)
+    ("sweep-deep", lambda md: {**md, "scenario": '{"sweep": {"parameter": "sensing.ks", '
+                               f'"values": {_nested(900)}}}}}'},
+     lambda k: k.startswith("metadata.scenario.sweep.values[0][0]"), "nested too deeply"),
 ]
 
 
@@ -391,3 +417,155 @@ def test_every_numeric_key_takes_hostile_values_by_the_contract(key, tmp_path, m
             assert status == 0 and "Traceback" not in err, (value, status, err)
     assert refused >= 6  # nan, -inf, a huge integer, a date, a string, a list at least
     assert files_under(tmp_path) == []
+
+
+# --- long keys and values: the line stays short ------------------------------------------
+
+LONG = "a" * 100_000
+
+
+@pytest.mark.parametrize("text, key, reason", [
+    (f"network.{LONG}=1", "network." + "a" * 40 + "...", "(100010 characters)"),
+    (f"loops.{LONG}.count=2", "loops." + "a" * 42 + "...", "no such loop"),
+    (f"loops.x.network.{LONG}=1", "loops.x.network." + "a" * 32 + "...", "unknown key"),
+    (f"run.mode={LONG}", "run.mode", "... (100002 characters)"),
+    (f'run.mode="{LONG}"', "run.mode", "... (100002 characters)"),
+    (f"plant.x0=[{LONG}", "plant.x0", "cannot parse value '[aaa"),
+    (LONG, "--set", "'... (100000 characters)"),
+    (f"run.duration=[1{'0' * 3000}]", "run.duration", "expected a number, got [100000..."),
+])
+def test_a_long_key_or_value_is_abridged_in_the_line(text, key, reason):
+    """A 100 kB --set key made a 200 kB error line (the key, then the --set string)."""
+    line = assert_refused(["bounds", TABLE1, f"--set={text}"], key, reason)
+    assert len(line) < 300, len(line)
+
+
+def test_a_long_key_in_a_file_is_abridged(tmp_path):
+    path = tmp_path / "long.toml"
+    path.write_text(f"[run]\n{LONG} = 1\n", encoding="utf-8")
+    line = assert_refused(["bounds", str(path)], "run." + "a" * 44 + "...", "unknown key")
+    assert len(line) < 300, len(line)
+
+
+# --- nesting beyond the parser's (or our walks') recursion --------------------------------
+
+
+@pytest.mark.parametrize("text, key, reason", [
+    # the parser recursed into a RecursionError: exit 1, "unexpected RecursionError"
+    (f"control.P={_nested(5000)}", "control.P", "invalid TOML (nested too deeply)"),
+    (f"control.P={'{a=' * 2000}1{'}' * 2000}", "control.P", "invalid TOML (nested too deeply)"),
+    # parsed, but deeper than a scenario goes: refused before anything recurses over it
+    (f"control.P={_nested(40, '1')}", "control.P[0][0][0][0][0][0][0][0][0][0][0][0][0]...",
+     "nested too deeply (more than 32 levels"),
+    (f"loops.x.count={_nested(33)}", ("loops.x.count" + "[0]" * 12)[:48] + "...",
+     "nested too deeply"),
+    # an integer beyond int(): ValueError, exit 1
+    (f"sensing.ks=1{'0' * 5000}", "sensing.ks", "invalid TOML (an integer of more than 4300 "
+     "digits)"),
+])
+def test_set_values_beyond_the_parser_are_invalid_toml(text, key, reason):
+    assert_refused(["bounds", TABLE1, f"--set={text}"], key, reason)
+
+
+DEEP_FILES = [
+    (f"[control]\nP = {_nested(600)}\n", None, "invalid TOML (nested too deeply)"),
+    (f"[control]\nP = {_nested(5000)}\n", None, "invalid TOML (nested too deeply)"),
+    (f"[control]\nP = {'{a=' * 600}1{'}' * 600}\n", None, "invalid TOML (nested too deeply)"),
+    (f"[run]\nduration = 1{'0' * 5000}\n", None, "invalid TOML (an integer of more than 4300"),
+    (f"[control]\nP = {_nested(100, '1')}\n", "control.P[0][0]", "nested too deeply (more "
+     "than 32 levels of tables and arrays)"),
+    (f'[[loops]]\nname = "a"\nplant.x0 = {_nested(40)}\n', "loops[0].plant.x0[0]",
+     "nested too deeply"),
+]
+
+
+@pytest.mark.parametrize("command", ["bounds", "run", "validate"])
+@pytest.mark.parametrize("text, key, reason", DEEP_FILES,
+                         ids=[f"{i}" for i in range(len(DEEP_FILES))])
+def test_deep_files_are_refused_naming_the_file_or_the_key(command, text, key, reason,
+                                                           tmp_path, monkeypatch):
+    work = tmp_path / "work"
+    work.mkdir()
+    path = tmp_path / "deep.toml"
+    path.write_text(text, encoding="utf-8")
+    monkeypatch.chdir(work)
+    extra = {"bounds": [], "run": ["--out", str(work / "r.mcap")],
+             "validate": ["--reps", "1", "--store", str(work / "s.sqlite")]}[command]
+    assert_refused([command, str(path), *extra],
+                   str(path) if key is None else (lambda k: k.startswith(key)), reason)
+    assert files_under(work) == []
+
+
+def test_the_api_refuses_deep_and_cyclic_values():
+    deep: list = [1.0]
+    for _ in range(5000):
+        deep = [deep]
+    cyclic: list = []
+    cyclic.append(cyclic)
+    for make in (lambda: cosim.load_scenario({"control": {"P": deep}}),
+                 lambda: cosim.load_scenario(TABLE1, {"control.P": deep}),
+                 lambda: cosim.load_scenario({"run": {"duration": cyclic}})):
+        with pytest.raises(cosim.ScenarioError, match="nested too deeply"):
+            make()
+
+
+# --- scenario files too large ------------------------------------------------------------
+
+def test_a_scenario_file_above_16_mib_is_refused_and_16_mib_is_read(tmp_path):
+    from cosim.scenario_text import MAX_FILE_BYTES
+
+    path = tmp_path / "big.toml"
+    filler = b"# " + b"x" * 1021 + b"\n"  # 1 KiB comment lines
+    body = b"[run]\nduration = 0.5\n"
+    with open(path, "wb") as fh:
+        fh.write(body + filler * ((MAX_FILE_BYTES - len(body)) // len(filler)))
+        fh.write(b"#" * (MAX_FILE_BYTES - fh.tell() - 1) + b"\n")
+    assert path.stat().st_size == MAX_FILE_BYTES
+    status, out, err = cli(["bounds", str(path), "--json"])
+    assert status == 0, err
+    with open(path, "ab") as fh:
+        fh.write(b"\n")
+    assert_refused(["bounds", str(path)], str(path), "more than 16 MiB, too large for a "
+                   "scenario file")
+
+
+# --- encodings ---------------------------------------------------------------------------
+
+def test_a_byte_order_mark_is_read_as_utf8(tmp_path):
+    """A UTF-8 file with a byte-order mark was 'invalid TOML (Invalid statement (at line 1,
+    column 1))'; it is the same scenario as without the mark."""
+    text = Path(TABLE1).read_text(encoding="utf-8")
+    plain, marked = tmp_path / "plain.toml", tmp_path / "marked.toml"
+    plain.write_bytes(text.encode())
+    marked.write_bytes(b"\xef\xbb\xbf" + text.encode())
+    outs = []
+    for path in (plain, marked):
+        status, out, err = cli(["bounds", str(path), "--json"])
+        assert status == 0, err
+        outs.append(out)
+    assert outs[0] == outs[1]
+    assert cosim.load_scenario(marked).digest() == cosim.load_scenario(plain).digest()
+
+
+@pytest.mark.parametrize("encoding", ["utf-16", "utf-16-be"])
+def test_utf16_is_refused_by_its_mark(encoding, tmp_path):
+    path = tmp_path / "wide.toml"
+    path.write_bytes(("\ufeff" if encoding.endswith("be") else "").encode(encoding)
+                     + "[run]\nduration = 0.5\n".encode(encoding))
+    assert_refused(["bounds", str(path)], str(path), "UTF-16 text (by its byte-order mark), "
+                   "not UTF-8")
+
+
+def test_a_set_snr_replaces_the_files_snr_db_and_two_sets_conflict(tmp_path):
+    """docs/model.md section 4.1: snr or snr_db, never both; a --set replaces the file's."""
+    path = tmp_path / "db.toml"
+    path.write_text("[network.uplink]\nsnr_db = 13\n", encoding="utf-8")
+    assert_refused(["bounds", str(path), "--set=network.uplink.snr=20",
+                    "--set=network.uplink.snr_db=10"], "network.uplink.snr_db", "not both")
+    status, out, err = cli(["bounds", str(path), "--json", "--set=network.uplink.snr=20",
+                            "--set=network.downlink.snr_db=10"])
+    assert status == 0, err
+    sc = cosim.load_scenario(path, ["network.uplink.snr=20", "network.uplink.snr=25"])
+    assert sc.get("network.uplink.snr") == 25.0 and sc.get("network.uplink.snr_db") is None
+    with pytest.raises(cosim.ScenarioError, match="network.uplink.snr_db: give snr or snr_db"):
+        cosim.load_scenario(TABLE1, {"network.uplink.snr_db": 13, "network.uplink.snr": 20})

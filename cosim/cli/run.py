@@ -9,7 +9,7 @@ import sys
 from contextlib import nullcontext
 from typing import Any
 
-from cosim.arguments import SEED, option
+from cosim.arguments import MAX_SEED, SEED, option
 from cosim.cli.output import loops_header, note, print_json
 from cosim.cli.paths import check_file_target, writing
 from cosim.errors import EngineError, LogPathError, OutputError, UsageError
@@ -25,7 +25,8 @@ def _scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="KEY=VALUE",
                    help="override a scenario key, value in TOML syntax "
-                        "(e.g. network.bandwidth_total=1e6 for 1 MHz); repeatable")
+                        "(e.g. network.bandwidth_total=1e6 for 1 MHz); repeatable "
+                        "(cosim keys lists the keys)")
 
 
 def add_bounds_parser(sub: Any) -> argparse.ArgumentParser:
@@ -47,7 +48,7 @@ def add_run_parser(sub: Any) -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="simulate a scenario at packet level and log it to MCAP")
     _scenario_args(r)
     r.add_argument("--seed", type=option("--seed", SEED), default=None, metavar="N",
-                   help="root seed, an integer in 0..2^63 - 1 (default: run.seed)")
+                   help=f"root seed, an integer in 0..2^63 - 1 = {MAX_SEED} (default: run.seed)")
     r.add_argument("--out", default=None, metavar="RUN.mcap",
                    help="MCAP log to write (default: runs/<scenario>-seed<N>.mcap)")
     r.add_argument("--no-log", action="store_true", help="write no log (not with --out)")
@@ -62,7 +63,9 @@ def add_run_parser(sub: Any) -> argparse.ArgumentParser:
                    help="TCP port of --live, 0..65535 (default: 8765; 0: a free one)")
     r.add_argument("--realtime", type=float, default=None, metavar="FACTOR",
                    help="pace simulated time to wall time: FACTOR simulated s per wall s "
-                        "(1: real time, 0.5: half speed); results are unchanged")
+                        "(1: real time, 0.5: half speed), finite and > 0, with "
+                        f"run.duration / FACTOR at most {MAX_PACED_WALL:.0f} s of wall time "
+                        "(default: off, as fast as it runs); results are unchanged")
     r.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     r.set_defaults(func=cmd_run)
     return r

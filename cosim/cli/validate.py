@@ -14,17 +14,16 @@ import argparse
 import os
 import signal
 import sqlite3
-from pathlib import Path
 from typing import Any
 
-from cosim.arguments import POSITIVE, REPS, option
+from cosim.arguments import MAX_REPS, MAX_WORKERS, POSITIVE, REPS, WORKERS, option
 from cosim.cli.output import note, print_json
 from cosim.cli.paths import check_dir_target, check_file_target, writing
 from cosim.errors import EngineError, StoreError, UsageError
 from cosim.fmt import num, si
 from cosim.montecarlo.address import check_address
 from cosim.montecarlo.stats import value_unit
-from cosim.montecarlo.store import DEFAULT_STORE
+from cosim.montecarlo.store import DEFAULT_STORE, STORE_IS, check_store_file
 from cosim.names import ENGINES
 
 
@@ -35,14 +34,15 @@ def add_validate_parser(subparsers: Any) -> argparse.ArgumentParser:
         "stored in SQLite, bound-by-bound verdicts at 95 %%")
     v.add_argument("scenario", help="scenario TOML file (its [sweep] table gives the points)")
     v.add_argument("--reps", type=option("--reps", REPS), required=True, metavar="N",
-                   help="replications per sweep point, 1..1e6")
+                   help=f"replications per sweep point, 1..{MAX_REPS}")
     v.add_argument("--executor", choices=("local", "dask"), default=None,
                    help="local process pool (default) or Dask")
     v.add_argument("--engine", choices=ENGINES, default="simpy",
                    help="simulation engine of the replications: simpy (default) or vector "
                         "(numpy, open-loop scenarios only; the same records, much faster)")
-    v.add_argument("--workers", type=option("--workers", POSITIVE), default=None, metavar="K",
-                   help="worker processes, >= 1 (default: os.cpu_count())")
+    v.add_argument("--workers", type=option("--workers", WORKERS), default=None, metavar="K",
+                   help=f"worker processes, 1..{MAX_WORKERS} (default: os.cpu_count()); at "
+                        "most one per batch is started")
     v.add_argument("--scheduler", default=None, metavar="ADDR",
                    help="address of an existing Dask scheduler (implies --executor dask; "
                         "default: a LocalCluster started and stopped by cosim)")
@@ -55,7 +55,8 @@ def add_validate_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="replications per batch, >= 1 (default: about 8 batches per worker, "
                         "<= 8)")
     v.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a scenario key, value in TOML syntax; repeatable")
+                   help="override a scenario key, value in TOML syntax; repeatable "
+                        "(cosim keys lists the keys)")
     v.add_argument("--json", action="store_true",
                    help="print replications, reused, failed and per-point verdicts as JSON")
     v.set_defaults(func=cmd_validate)
@@ -152,8 +153,12 @@ def cmd_report(args: argparse.Namespace) -> int:
     """``cosim report``: write the report of every scenario in a store."""
     from cosim.report.html import write_report
 
-    if not Path(args.store).is_file():
-        raise UsageError(f"STORE: {args.store}: no such file")
+    if not os.path.lexists(args.store):
+        raise UsageError(f"STORE: {args.store}: no such file ({STORE_IS})")
+    try:
+        check_store_file(args.store)  # a directory, a FIFO, another program's database
+    except StoreError as exc:
+        raise UsageError(f"STORE: {exc}") from None
     check_dir_target("--out", args.out)
     try:
         with writing("--out", args.out):
@@ -173,7 +178,7 @@ def print_validation(res: dict[str, Any]) -> None:
           f"{n_points} point{'s' if n_points != 1 else ''} x {res['reps']} replications")
     print(f"  replications {res['replications']} (reused {res['reused']}, failed "
           f"{res['failed']}, retried {res['retried']}) on {res['executor']} x{res['workers']} "
-          f"({res.get('engine', 'simpy')} engine) "
+          f"({_capped(res)}{res.get('engine', 'simpy')} engine) "
           f"in {res['wall_seconds']:.1f} s; store {res['store']}")
     for i, pt in enumerate(res["points"]):
         ov = ", ".join(f"{k} = {v}" for k, v in pt["overrides"].items()) or "base scenario"
@@ -195,6 +200,16 @@ def print_validation(res: dict[str, Any]) -> None:
                   f"{_value(v['predicted'], u):>11}  measured {_value(v['measured'], u):>11}  "
                   f"[{_value(v['ci_low'], u)}, {_value(v['ci_high'], u)}]"
                   f"  {v['verdict']}")
+
+
+def _capped(res: dict[str, Any]) -> str:
+    """``64 asked, 1 batch; `` when fewer workers than asked were started (one per batch at
+    most), else ""."""
+    asked, batches = res.get("workers_asked"), res.get("batches")
+    if asked is None or batches is None or res["workers"] >= asked:
+        return ""
+    what = f"{batches} batch{'es' if batches != 1 else ''}" if batches else "nothing to run"
+    return f"{asked} asked, {what}; "
 
 
 #: Where a verdict is taken, by bound: ``d`` a delay [ms], ``theta`` the decay rate [1/bit],
