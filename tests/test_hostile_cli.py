@@ -94,6 +94,11 @@ def _file(t: Path, name: str = "file", text: str = "not a folder\n") -> Path:
     return t / name
 
 
+def _fifo(p: Path) -> str:
+    os.mkfifo(p)  # opening it for reading would wait for a writer forever
+    return str(p)
+
+
 def _dir(t: Path, name: str) -> Path:
     (t / name).mkdir()
     return t / name
@@ -347,6 +352,10 @@ REPLAY_CASES = {
     "replay-not-mcap": lambda t, log: (["replay", str(_file(t, "x.mcap", "junk" * 10))], 2,
                                        "x.mcap"),
     "replay-newline-path": lambda t, log: (["replay", str(t / "r\nun.mcap")], 2, "un.mcap"),
+    "replay-fifo": lambda t, log: (["replay", _fifo(t / "pipe.mcap")], 2,
+                                   "pipe.mcap: a FIFO (named pipe), not an MCAP log"),
+    "replay-device": lambda t, log: (["replay", "/dev/zero"], 2,
+                                     "/dev/zero: a character device, not an MCAP log"),
 }
 
 

@@ -17,6 +17,7 @@ import io
 import json
 import math
 import os
+import stat
 import struct
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -29,6 +30,7 @@ from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
 from mcap.stream_reader import breakup_chunk
 
 from cosim.errors import LogError
+from cosim.files import file_kind
 from cosim.log.outfile import find_part
 
 __all__ = ["INTERRUPTED", "Interruption", "LogError", "LogReader", "iter_messages",
@@ -198,6 +200,9 @@ class LogReader:
 
     def _open(self) -> IO[bytes]:
         try:
+            mode = os.stat(self.path).st_mode  # a FIFO would block the open, a device not end
+            if not stat.S_ISREG(mode):
+                raise _one_line(self.path, f"{file_kind(mode)}, not an MCAP log")
             return open(self.path, "rb")
         except FileNotFoundError:
             part = find_part(self.path)
