@@ -1,8 +1,9 @@
 """MCAP log writer: JSON messages with ``jsonschema`` schemas, one per topic.
 
-docs/model.md section 4.6. Messages are encoded with orjson and written by
-foxglove-sdk's MCAP writer (Rust, about 1 µs per message), which buffers the
-chunk in progress in memory and writes only whole chunks. The log is written
+docs/model.md section 4.6. Messages are kept as they are written and, :data:`BATCH`
+at a time, encoded with orjson and written by foxglove-sdk's MCAP writer (Rust, about
+1 µs per message), which buffers the chunk in progress in memory and writes only whole
+chunks. The log is written
 to a unique ``RUN.mcap.<pid>.<random>.part`` under a lock
 (:class:`cosim.log.outfile.OutFile`) and renamed to ``RUN.mcap`` by
 :meth:`LogWriter.close`, so a file under the final name is always complete.
@@ -33,12 +34,19 @@ from .outfile import PART_SUFFIX, LogWriteError, OutFile
 from .reader import INTERRUPTED
 from .schemas import schema_bytes, schema_name
 
-__all__ = ["LogWriter", "PART_SUFFIX", "encode_message", "package_versions"]
+__all__ = ["BATCH", "LogWriter", "PART_SUFFIX", "encode_message", "package_versions"]
 
 _PACKAGES = ("numpy", "scipy", "simpy", "casadi", "mcap", "foxglove-sdk")
 _MODULES = {"foxglove-sdk": "foxglove"}  # import name where it differs from the distribution's
 
 _COMPRESSION = {"zstd": "Zstd", "lz4": "Lz4", "none": None, "": None}
+
+#: Messages encoded and written to the MCAP writer together (:meth:`LogWriter.write` keeps
+#: them until then). In one tight loop, away from the simulation's own code and data, they
+#: cost about 1 us less per message in the closed loop at Table I than one by one (CPU,
+#: the logged ``cosim run`` path of ``tools/bench_loop.py``, batch sizes interleaved in one
+#: process); 256 to 512 cost least, 2048 and more cost more again (the batch leaves the cache).
+BATCH = 512
 
 #: zstd level of the chunks. On cosim's JSON messages level 1 writes smaller chunks than
 #: the default level 3 (2.96 against 3.10 MB for the Table I closed loop, 100 s) with about
@@ -222,6 +230,8 @@ class LogWriter:
         self._fg = foxglove
         #: topic -> the foxglove channel's ``log(data, log_time)``; emptied when closed.
         self._logs: dict[str, Callable[[bytes, int], None]] = {}
+        #: messages written but not yet encoded: (the channel's log, log time [ns], message)
+        self._pending: list[tuple[Callable[[bytes, int], None], int, Mapping[str, Any]]] = []
         self._channels: list[Any] = []
         self._closed = False
         self._out = OutFile(self.path)
@@ -285,18 +295,37 @@ class LogWriter:
         contain ``t`` itself (the schema requires it). NaN and +-inf become
         null; numpy arrays/scalars are converted to plain JSON. Sequence
         numbers count each channel's messages from 1.
+
+        ``msg`` is kept and encoded later, with the next :data:`BATCH` - 1 messages
+        (or at :meth:`flush`, :meth:`mark_interrupted` or :meth:`close`): it must not
+        be changed after this call, and a value that is not JSON data raises
+        TypeError there. A closed log, a topic without schema and a negative time
+        are refused here.
         """
         log = self._logs.get(topic)
         if log is None:
             log = self._channel(topic)
-        try:
-            data = _dumps(msg, _default, _ORJSON_OPTIONS)  # positional: no keyword parsing
-        except TypeError:  # orjson refused a value: the cleaner and json
-            data = _encode_slow(msg)
         ns = round(t * 1e9)
         if ns < 0:
             raise ValueError(f"log time must be >= 0 s, got t = {t!r} on {topic}")
-        log(data, ns)
+        pending = self._pending
+        pending.append((log, ns, msg))
+        if len(pending) >= BATCH:
+            self._write_pending()
+
+    def _write_pending(self) -> None:
+        """Encode the pending messages and hand them to the MCAP writer, in write order."""
+        pending, self._pending = self._pending, []
+        for log, ns, msg in pending:
+            try:
+                data = _dumps(msg, _default, _ORJSON_OPTIONS)  # positional: no keyword parsing
+            except TypeError:  # orjson refused a value: the cleaner and json
+                try:
+                    data = _encode_slow(msg)
+                except TypeError as exc:
+                    raise TypeError(f"{exc} (a message logged at t = {ns / 1e9:.9g} s)") \
+                        from None
+            log(data, ns)
 
     def mark_interrupted(self, signal_name: str, exit_status: int, t: float) -> None:
         """Write the metadata record ``interrupted`` (docs/model.md section 4.6): the run
@@ -305,6 +334,7 @@ class LogWriter:
         Call it once, before :meth:`close`; the messages already written are unchanged."""
         if self._closed:
             raise ValueError(f"log {self.path} is closed")
+        self._write_pending()  # the record follows every message written
         self._mcap.write_metadata(INTERRUPTED, {"signal": str(signal_name),
                                                 "exit_status": str(int(exit_status)),
                                                 "t": repr(float(t))})
@@ -319,6 +349,7 @@ class LogWriter:
         """
         if self._closed:
             return
+        self._write_pending()
         self._mcap.flush()
         self._check()
         try:
@@ -350,6 +381,7 @@ class LogWriter:
         if self._closed:
             return
         try:
+            self._write_pending()
             self._mcap.close()
         except BaseException:
             self._abandon()
@@ -366,6 +398,7 @@ class LogWriter:
     def _abandon(self) -> None:
         self._closed = True
         self._logs = {}
+        self._pending = []
         self._sink.error = self._sink.error or OSError("aborted")  # drop what follows
         mcap = getattr(self, "_mcap", None)
         if mcap is not None:
