@@ -426,6 +426,33 @@ def test_flush_makes_part_file_readable(tmp_path: Path) -> None:
     assert [msg["round"] for _, _, msg in LogReader(snapshot).messages()] == [0, 1, 2]
 
 
+def test_messages_written_in_batches_reach_the_file_whole_and_in_order(tmp_path: Path) -> None:
+    """Writes are encoded BATCH at a time: a run of 2.5 batches across topics reads back,
+    with the official reader, as written (order, log times, values); a value that is not
+    JSON data is refused at the flush, naming its time."""
+    from mcap.reader import make_reader
+
+    from cosim.log.writer import BATCH
+
+    path = tmp_path / "run.mcap"
+    written = []
+    with LogWriter(path, scenario=SCENARIO, seed=3, cosim_version="0.1.0") as log:
+        for j in range(BATCH * 5 // 2):
+            topic = ("/loop/cycle", "/plant/state")[j % 2]
+            msg = {"t": 0.001 * j, "round": j, "x": [0.5 * j, -j / 3]}
+            log.write(topic, 0.001 * j, msg)
+            written.append((topic, round(0.001 * j * 1e9), json.loads(json.dumps(msg))))
+    with open(path, "rb") as f:
+        got = [(c.topic, m.log_time, json.loads(m.data))
+               for _, c, m in make_reader(f).iter_messages(log_time_order=False)]
+    assert got == written
+    bad = LogWriter(tmp_path / "bad.mcap", scenario=SCENARIO, seed=3, cosim_version="0.1.0")
+    bad.write("/loop/cycle", 0.25, {"t": 0.25, "x": object()})
+    with pytest.raises(TypeError, match="cannot log a value of type object .*t = 0.25 s"):
+        bad.flush()
+    bad.abort()
+
+
 def test_truncated_file_with_backwards_chunks(tmp_path: Path) -> None:
     """A chunk that uses a channel defined in a later-starting chunk is still read."""
     path = tmp_path / "run.mcap"
