@@ -369,10 +369,11 @@ def verify_log(path: str) -> tuple[int, str]:
                          "re-run cannot reproduce it")
     lag = max(1e-9 * float(lsc["plant"]["dt"]) for _, lsc in sc.loop_scenarios())
     # how far to re-run: to the interrupt, or past the last intact message of a truncated
-    # log (it is compared as a prefix: the re-run's later messages are not looked at; 1 us
-    # more than its log time, which is rounded to the ns)
+    # log (it is compared as a prefix: the re-run's later messages are not looked at; by
+    # the lag a message may be written after its stamp, and 1 us for the ns rounding)
     stop = cut.t if cut is not None else \
-        max(ns for _, ns, _ in reader.messages()) / 1e9 + 1e-6 if reader.truncated else None
+        max(ns for _, ns, _ in reader.messages()) / 1e9 + lag + 1e-6 if reader.truncated \
+        else None
     with tempfile.TemporaryDirectory(prefix="cosim-verify-") as tmp:
         out = os.path.join(tmp, "rerun.mcap")
         total = float(sc["run"]["duration"]) if stop is None else min(

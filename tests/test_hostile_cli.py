@@ -354,6 +354,8 @@ REPLAY_CASES = {
     "replay-newline-path": lambda t, log: (["replay", str(t / "r\nun.mcap")], 2, "un.mcap"),
     "replay-fifo": lambda t, log: (["replay", _fifo(t / "pipe.mcap")], 2,
                                    "pipe.mcap: a FIFO (named pipe), not an MCAP log"),
+    "replay-loop-of-one-loop": lambda t, log: (["replay", log, "--loop", ""], 2,
+                                               "--loop: "),
     "replay-device": lambda t, log: (["replay", "/dev/zero"], 2,
                                      "/dev/zero: a character device, not an MCAP log"),
 }

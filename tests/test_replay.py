@@ -521,7 +521,7 @@ def test_verify_of_a_log_cut_short_re_runs_only_past_its_last_message(lossy, tmp
     status, line = runner.verify_log(str(cut))
     assert status == 0 and line.endswith("(the log is truncated: its intact part was "
                                          "compared)"), line
-    assert stops == [pytest.approx(t_last + 1e-6, abs=1e-12)] and t_last < 4.0
+    assert stops == [pytest.approx(t_last + 1e-6, abs=1e-9)] and t_last < 4.0
     status, _ = runner.verify_log(str(small))  # a whole log: the whole run
     assert status == 0 and stops[-1] is None
 

@@ -186,7 +186,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     path, fallback = resolve_path(args.log)
     if fallback:
         note(f"cosim: {args.log} does not exist; reading the partial log {path}")
-    if args.verify and not args.json and args.plot is None:  # the re-run is all that is asked
+    if args.verify and not args.json and args.plot is None and args.loop is None:
+        # the re-run is all that is asked (with --loop, the name is checked first, below)
         truncated = LogReader(path).truncated
         status, line = verify_log(path)  # a bad log: one error line, no warning before it
         if truncated:
@@ -195,6 +196,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print(line)
         return status
     summary, rps = replay_log(path, series=args.plot is not None)
+    if args.loop is not None and "loops" not in summary:
+        raise UsageError(f"--loop: {path} is a log of one loop (--loop picks one of several)")
     if args.loop is not None and args.loop not in rps:
         raise UsageError(f"--loop: no loop {args.loop!r} in {path} (loops: "
                          f"{', '.join(n for n in rps if n) or 'none: a single loop'})")
@@ -220,7 +223,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print_json(summary)
     elif not args.verify:
         if "loops" in summary:
-            top = {k: summary[k] for k in _LOG_FIELDS}
+            top = {k: summary[k] for k in _LOG_FIELDS if k != "interrupted"}  # said once
             print(f"cosim replay: {summary['log']}: " + loops_header(summary))
             if summary["interrupted"]:
                 print(f"interrupted {_interrupted(summary['interrupted'])}")
