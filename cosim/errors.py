@@ -20,8 +20,9 @@ class UsageError(Exception):
 
 class InputError(ValueError):
     """Bad input to the Python API or the command line: the base of :class:`ScenarioError`,
-    :class:`LogError`, :class:`EngineError` and :class:`LogPathError` (one ``except``
-    catches every refusal); ``str(err)`` is one line."""
+    :class:`LogError`, :class:`StoreError`, :class:`EngineError` and :class:`LogPathError`,
+    so that one ``except`` catches every refusal of an input; ``str(err)`` is one line.
+    An output that cannot be written is an :class:`OutputError` instead."""
 
 
 class ScenarioError(InputError):
@@ -35,7 +36,7 @@ class LogError(InputError):
     """
 
 
-class StoreError(Exception):
+class StoreError(InputError):
     """The store file cannot be opened or is not a cosim validation store."""
 
 

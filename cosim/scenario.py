@@ -118,17 +118,9 @@ class Scenario:
         return hashlib.sha256(self.to_json().encode()).hexdigest()
 
     def with_overrides(self, overrides: dict[str, Any]) -> Scenario:
-        """A new scenario with dotted overrides applied and validated."""
-        flat = _flatten_resolved(self.data)
-        for link in ("uplink", "downlink"):
-            p = f"network.{link}."
-            if p + "snr" in overrides:
-                flat.pop(p + "snr_db", None)
-            if p + "snr_db" in overrides:
-                flat.pop(p + "snr", None)
-        for key, value in overrides.items():
-            _set_flat(flat, key, value)
-        return resolve(flat, self.source)
+        """A new scenario with dotted overrides applied and validated (an override of a
+        link's snr replaces its snr_db, and the reverse, as ``--set`` does)."""
+        return resolve(_apply_overrides(_flatten_resolved(self.data), overrides), self.source)
 
     @property
     def n_loops(self) -> int:

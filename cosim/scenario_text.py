@@ -123,7 +123,7 @@ def check_depth(tree: Any, name: str = "") -> None:
         node, depth, path = stack.pop()
         if isinstance(node, dict):
             children = [(v, f"{path}.{k}" if path else str(k)) for k, v in node.items()]
-        elif isinstance(node, list):
+        elif isinstance(node, list | tuple):  # an API value may hold tuples
             children = [(v, f"{path}[{i}]") for i, v in enumerate(node)]
         else:
             continue

@@ -166,10 +166,16 @@ def test_every_refusal_of_the_api_is_an_input_error(tmp_path):
     """One ``except cosim.InputError`` catches a bad scenario, a bad log and a bad engine."""
     not_a_log = tmp_path / "bad.mcap"
     not_a_log.write_text("not MCAP")
+    from cosim.errors import StoreError
+
     cases = [(lambda: cosim.load_scenario(TABLE1, {"sensing.ks": 0}), cosim.ScenarioError),
              (lambda: cosim.replay(not_a_log), cosim.LogError),
-             (lambda: cosim.simulate(TABLE1, engine="vector"), cosim.EngineError)]
+             (lambda: cosim.simulate(TABLE1, engine="vector"), cosim.EngineError),
+             (lambda: cosim.validate(TABLE1, reps=1, store=tmp_path), StoreError),
+             (lambda: cosim.validate(TABLE1, reps=1, store=tmp_path / "s.sqlite",
+                                     executor="bogus"), cosim.InputError)]
     for call, kind in cases:
         with pytest.raises(cosim.InputError) as exc:
             call()
-        assert type(exc.value) is kind and "\n" not in str(exc.value)
+        assert type(exc.value) is kind and "\n" not in str(exc.value), exc.value
+    assert not (tmp_path / "s.sqlite").exists()  # refused before the store is made

@@ -130,6 +130,10 @@ CASES = {
                                        "keys (and 1 more: more)"),
     "unrecognized-with-space": lambda t: (["keys", "a b"], 2,
                                           "cosim: error: 'a b': unrecognized argument of "),
+    "unrecognized-long": lambda t: (["keys", "x" * 100_000, "y" * 100_000], 2,
+                                    f"cosim: error: {'x' * 48}...: "
+                                    f"unrecognized argument of cosim keys (and 1 more: "
+                                    f"{'y' * 48}... (100000 characters))"),
     "required-scenario": lambda t: (["bounds"], 2,
                                     "cosim: error: scenario: required by cosim bounds"),
     "required-reps": lambda t: (["validate", TABLE1], 2,
@@ -277,7 +281,7 @@ def test_workers_beyond_the_batches_are_not_started(tmp_path, capsys, monkeypatc
     assert main(argv) == 0
     out = capsys.readouterr().out
     assert pools == [2]
-    assert "on local x2 (64 asked, 2 batches; vector engine)" in out
+    assert "on local x2 (2 batches, of 64 workers; vector engine)" in out
     assert main([*argv, "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert pools == [2]  # nothing to run: no pool

@@ -502,7 +502,11 @@ def test_the_api_refuses_deep_and_cyclic_values():
         deep = [deep]
     cyclic: list = []
     cyclic.append(cyclic)
+    tuples: tuple = (1.0,)
+    for _ in range(5000):
+        tuples = (tuples,)
     for make in (lambda: cosim.load_scenario({"control": {"P": deep}}),
+                 lambda: cosim.load_scenario({"sensing": {"ks": tuples}}),
                  lambda: cosim.load_scenario(TABLE1, {"control.P": deep}),
                  lambda: cosim.load_scenario({"run": {"duration": cyclic}})):
         with pytest.raises(cosim.ScenarioError, match="nested too deeply"):

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+from mcap.stream_reader import StreamReader
 from support import copy_log, without_wall
 
 import cosim
@@ -107,9 +108,15 @@ def test_a_log_of_several_loops_cut_short_is_read_up_to_its_last_intact_chunk(tm
     assert r.returncode == 0, r.stderr
     rep = json.loads(r.stdout)
     assert rep["truncated"] is True and rep["interrupted"] is None
-    assert 0 < rep["t_last"] < whole["t_last"] == max(
-        ls["t_last"] for ls in whole["loops"].values())
-    assert rep["t_last"] == max(ls["t_last"] for ls in rep["loops"].values())
+    assert 0 < rep["t_last"] < whole["t_last"]
+    last = 0  # the last message time of the intact chunks, by the official stream reader
+    with open(cut, "rb") as f:
+        try:
+            for rec in StreamReader(f, skip_magic=False).records:
+                last = max(last, getattr(rec, "log_time", 0))
+        except Exception:  # noqa: BLE001 - the cut record at the end
+            pass
+    assert rep["t_last"] == last / 1e9
     assert 0 < rep["rounds"] < whole["rounds"]
     assert r.stderr.splitlines()[-1] == (f"cosim: warning: {cut} is truncated (no summary/footer:"
                                          f" the run did not finish); read up to t = "

@@ -24,6 +24,7 @@ from typing import Any, NoReturn
 
 from cosim.cli.boundary import early_handlers, guarded
 from cosim.errors import UsageError
+from cosim.fmt import abridged
 from cosim.version import __version__
 
 __all__ = ["UsageError", "build_parser", "main", "print_json"]
@@ -31,7 +32,11 @@ __all__ = ["UsageError", "build_parser", "main", "print_json"]
 
 def _arg(text: str) -> str:
     """A command-line word as an error line names it: as is, or quoted (``repr``) if it is
-    empty or holds a space, so that the line still starts with one word."""
+    empty or holds a space, so that the line still starts with one word; beyond 80
+    characters by its first 48 and ``...``, as :func:`cosim.scenario_keys.shown` names a
+    key."""
+    if len(text) > 80:
+        return _arg(text[:48]) + "..."
     return text if text and not any(c.isspace() for c in text) else repr(text)
 
 
@@ -44,7 +49,7 @@ class _Parser(argparse.ArgumentParser):
         if extras:
             command = getattr(ns, "command", None)
             where = f"{self.prog} {command}" if command else self.prog
-            more = f" (and {len(extras) - 1} more: {' '.join(extras[1:])})" \
+            more = f" (and {len(extras) - 1} more: {abridged(' '.join(extras[1:]))})" \
                 if len(extras) > 1 else ""
             raise UsageError(f"{_arg(extras[0])}: unrecognized argument of {where}{more}")
         return ns

@@ -203,13 +203,13 @@ def print_validation(res: dict[str, Any]) -> None:
 
 
 def _capped(res: dict[str, Any]) -> str:
-    """``64 asked, 1 batch; `` when fewer workers than asked were started (one per batch at
-    most), else ""."""
+    """``1 batch, of 64 workers; `` when fewer workers were started (one per batch) than
+    ``workers_asked`` (``--workers``, or the cores), else ""."""
     asked, batches = res.get("workers_asked"), res.get("batches")
     if asked is None or batches is None or res["workers"] >= asked:
         return ""
     what = f"{batches} batch{'es' if batches != 1 else ''}" if batches else "nothing to run"
-    return f"{asked} asked, {what}; "
+    return f"{what}, of {asked} workers; "
 
 
 #: Where a verdict is taken, by bound: ``d`` a delay [ms], ``theta`` the decay rate [1/bit],

@@ -37,6 +37,7 @@ import threading
 import time
 from typing import Any
 
+from cosim.errors import InputError
 from cosim.montecarlo.address import HANDSHAKE_TIMEOUT, probe
 from cosim.montecarlo.worker import run_batch, warm_up
 
@@ -280,4 +281,4 @@ def make_executor(kind: str, workers: int | None = None,
         return LocalExecutor(workers)
     if kind == "dask":
         return DaskExecutor(workers, scheduler)
-    raise ValueError(f"unknown executor {kind!r}")
+    raise InputError(f"executor: must be 'local' or 'dask', got {kind!r}")
