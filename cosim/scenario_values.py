@@ -96,8 +96,7 @@ def matrix(key: str, v: Any, size: int = 3) -> list[list[float]]:
     def num(x):
         f = finite_float(x)
         if f is None:
-            raise ScenarioError(f"{key}: entries must be finite numbers, got "
-                                f"{_big(x) if isinstance(x, int) else _fmt(x)}")
+            raise ScenarioError(f"{key}: entries must be finite numbers, got {_fmt(x)}")
         return f
 
     if isinstance(v, (int, float)) and not isinstance(v, bool) and size == 1:

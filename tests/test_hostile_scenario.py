@@ -122,6 +122,7 @@ SET_CASES = [
     (["control.compute_delay=1.7976931348623157e308"], "control.compute_delay", "cap of 1e15"),
     ([f"control.R={HUGE}"], "control.R", "finite numbers"),
     ([f"control.P=[{HUGE}, 1, 1]"], "control.P", "finite numbers"),
+    (["control.P=[true, 1, 1]"], "control.P", "finite numbers, got true"),  # it said "got 1"
     ([f"control.u_max={HUGE}"], "control.u_max", "expected a number"),
     (["control.u_max=-inf"], "control.u_max", "cannot be -inf"),
     (["sensing.period=1.7976931348623157e308"], "sensing.period", "T_s / T_d"),
