@@ -239,9 +239,14 @@ FILE_CASES = [
                          ids=[f"{i:02d}-{c[1]}" for i, c in enumerate(FILE_CASES)])
 def test_hostile_files_are_refused_by_every_command(command, text, key, reason, tmp_path,
                                                     monkeypatch):
-    work = tmp_path / "work"
+    refuse_file(command, tmp_path / "hostile.toml", text, key, reason, monkeypatch)
+
+
+def refuse_file(command: str, path: Path, text: str, key, reason: str, monkeypatch) -> None:
+    """``cosim COMMAND path`` (``text`` in it) is refused naming ``key`` (a key, or a test
+    of it) with ``reason``, run from an empty folder that it leaves empty."""
+    work = path.parent / "work"
     work.mkdir()
-    path = tmp_path / "hostile.toml"
     path.write_text(text, encoding="utf-8")
     monkeypatch.chdir(work)
     extra = {"bounds": [], "run": ["--out", str(work / "r.mcap")],
@@ -485,16 +490,9 @@ DEEP_FILES = [
                          ids=[f"{i}" for i in range(len(DEEP_FILES))])
 def test_deep_files_are_refused_naming_the_file_or_the_key(command, text, key, reason,
                                                            tmp_path, monkeypatch):
-    work = tmp_path / "work"
-    work.mkdir()
     path = tmp_path / "deep.toml"
-    path.write_text(text, encoding="utf-8")
-    monkeypatch.chdir(work)
-    extra = {"bounds": [], "run": ["--out", str(work / "r.mcap")],
-             "validate": ["--reps", "1", "--store", str(work / "s.sqlite")]}[command]
-    assert_refused([command, str(path), *extra],
-                   str(path) if key is None else (lambda k: k.startswith(key)), reason)
-    assert files_under(work) == []
+    refuse_file(command, path, text, str(path) if key is None else (lambda k: k.startswith(key)),
+                reason, monkeypatch)
 
 
 def test_the_api_refuses_deep_and_cyclic_values():
