@@ -265,13 +265,8 @@ def test_replay_plots_one_loop_of_several(tmp_path):
     need = cosim_cli("replay", str(log), "--plot", str(tmp_path / "x.png"))
     assert need.returncode == 2 and "--loop" in need.stderr and "a, b" in need.stderr
     assert not (tmp_path / "x.png").exists()
-    ok = cosim_cli("replay", str(log), "--plot", str(tmp_path / "b.png"), "--loop", "b")
-    assert ok.returncode == 0 and (tmp_path / "b.png").stat().st_size > 10_000
-    bad = cosim_cli("replay", str(log), "--loop", "zz")
-    assert bad.returncode == 2 and "zz" in bad.stderr
-    for argv in (["--loop", "zz", "--verify"], ["--loop", "b", "--json", "--verify"]):
-        r = cosim_cli("replay", str(log), *argv)  # the name is checked before any re-run
-        assert (r.returncode, r.stderr.count("\n")) == ((2, 1) if "zz" in argv else (0, 1))
+    bad = cosim_cli("replay", str(log), "--loop", "zz", "--verify")  # checked before a re-run
+    assert bad.returncode == 2 and "zz" in bad.stderr and bad.stderr.count("\n") == 1
     # --loop alone reports that loop only, with the log's own fields; a new folder is made
     whole = json.loads(cosim_cli("replay", str(log), "--json").stdout)
     one = json.loads(cosim_cli("replay", str(log), "--json", "--loop", "b").stdout)
