@@ -62,9 +62,10 @@ def test_a_starved_band_reads_without_nan():
     assert b.returncode == 0, b.stderr
     assert "nan" not in b.stdout and "-0.00" not in b.stdout
     assert "theta*_u        none: lambda_u >= the mean service rate" in b.stdout
-    r = cosim("run", TABLE1, "--no-log", "--json", "--set", "network.bandwidth_total=1",
-              "--set", "run.duration=0.5")
-    up = json.loads(r.stdout)["links"]["uplink"]
+    import cosim as api
+
+    up = api.simulate(api.load_scenario(TABLE1, {"network.bandwidth_total": 1.0,
+                                                 "run.duration": 0.5})).summary["links"]["uplink"]
     assert up["queued"] > 0 and up["arrived"] == up["delivered"] + up["dropped"] + up["queued"]
     t = cosim("run", TABLE1, "--no-log", "--set", "network.bandwidth_total=1",
               "--set", "run.duration=0.5")

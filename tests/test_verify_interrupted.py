@@ -125,16 +125,17 @@ def test_an_interrupted_log_says_so_and_verifies(stopped):
 
 def test_replay_of_an_interrupted_log_says_where_the_run_was_stopped(stopped):
     """Text and JSON name the signal, the exit status and the simulated time reached."""
+    from cosim.cli.replay import format_summary
+    from cosim.log.replay import replay_log
+
     path, sig, status = stopped
     t_cut = float(read(path)[0]["interrupted"]["t"])
-    r = cosim("replay", str(path), "--json")
-    assert r.returncode == 0 and r.stderr == "", r.stderr
-    rep = json.loads(r.stdout)
+    rep, _ = replay_log(str(path))  # what replay --json prints (one read: the log is long)
     assert rep["interrupted"] == {"signal": signal.Signals(sig).name, "exit_status": status,
                                   "t": t_cut}
     assert rep["truncated"] is False and rep["t_last"] <= t_cut + 1e-9 < rep["duration"]  # ns
-    text = cosim("replay", str(path)).stdout.splitlines()
-    line = next(x for x in text if x.lstrip().startswith("interrupted"))
+    line = next(x for x in format_summary(rep).splitlines()
+                if x.lstrip().startswith("interrupted"))
     assert f"by {signal.Signals(sig).name} at t = " in line and f"exit status {status}" in line
 
 
