@@ -371,9 +371,11 @@ def verify_log(path: str) -> tuple[int, str]:
     # how far to re-run: to the interrupt, or past the last intact message of a truncated
     # log (it is compared as a prefix: the re-run's later messages are not looked at; by
     # the lag a message may be written after its stamp, and 1 us for the ns rounding)
-    stop = cut.t if cut is not None else \
-        max(ns for _, ns, _ in reader.messages()) / 1e9 + lag + 1e-6 if reader.truncated \
-        else None
+    stop: float | None = None
+    if cut is not None:
+        stop = cut.t
+    elif reader.truncated:
+        stop = max(ns for _, ns, _ in reader.messages()) / 1e9 + lag + 1e-6
     with tempfile.TemporaryDirectory(prefix="cosim-verify-") as tmp:
         out = os.path.join(tmp, "rerun.mcap")
         total = float(sc["run"]["duration"]) if stop is None else min(

@@ -43,7 +43,7 @@ _COMPRESSION = {"zstd": "Zstd", "lz4": "Lz4", "none": None, "": None}
 
 #: Messages encoded and written to the MCAP writer together (:meth:`LogWriter.write` keeps
 #: them until then). In one tight loop, away from the simulation's own code and data, they
-#: cost about 1 us less per message in the closed loop at Table I than one by one (CPU,
+#: cost 0.7 to 1 us less per message in the closed loop at Table I than one by one (CPU,
 #: the logged ``cosim run`` path of ``tools/bench_loop.py``, batch sizes interleaved in one
 #: process); 256 to 512 cost least, 2048 and more cost more again (the batch leaves the cache).
 BATCH = 512
