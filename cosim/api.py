@@ -30,7 +30,7 @@ import numpy as np
 from cosim.arguments import REPS, SEED, WORKERS, integer
 from cosim.errors import ScenarioError
 from cosim.jsonsafe import clean
-from cosim.scenario import Overrides, Scenario, from_dict, load, override_items
+from cosim.scenario import Overrides, Scenario, from_dict, load
 
 __all__ = ["LoopRun", "Simulation", "bounds", "load_scenario", "replay", "simulate", "validate"]
 
@@ -46,7 +46,7 @@ def load_scenario(source: ScenarioLike, overrides: Overrides = ()) -> Scenario:
     if isinstance(source, Scenario):
         if not overrides:
             return source
-        return source.with_overrides(dict(override_items(overrides)))
+        return source.with_overrides(overrides)
     if isinstance(source, Mapping):
         return from_dict(dict(source), overrides)
     return load(Path(source), overrides)

@@ -117,9 +117,9 @@ class Scenario:
         """SHA-256 of the canonical JSON (identifies the scenario in stores)."""
         return hashlib.sha256(self.to_json().encode()).hexdigest()
 
-    def with_overrides(self, overrides: dict[str, Any]) -> Scenario:
-        """A new scenario with dotted overrides applied and validated (an override of a
-        link's snr replaces its snr_db, and the reverse, as ``--set`` does)."""
+    def with_overrides(self, overrides: Overrides) -> Scenario:
+        """A new scenario with dotted overrides (a mapping or ``--set`` strings) applied and
+        validated (an override of a link's snr replaces its snr_db, and the reverse)."""
         return resolve(_apply_overrides(_flatten_resolved(self.data), overrides), self.source)
 
     @property

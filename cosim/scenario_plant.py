@@ -35,7 +35,8 @@ def finite_float(x: Any) -> float | None:
     return f if math.isfinite(f) else None
 
 
-def _entry(key: str, x: Any) -> float:
+def entry(key: str, x: Any) -> float:
+    """A matrix entry: a finite number, or ScenarioError naming ``key`` and the entry."""
     f = finite_float(x)
     if f is None:
         raise ScenarioError(f"{key}: entries must be finite numbers, got {_fmt(x)}")
@@ -47,10 +48,10 @@ def real_matrix(key: str, v: Any) -> list[list[float]]:
     if not isinstance(v, list) or not v:
         raise ScenarioError(f"{key}: expected a non-empty list of lists (one list per row)")
     if all(not isinstance(r, list) for r in v):
-        return [[_entry(key, x)] for x in v]
+        return [[entry(key, x)] for x in v]
     if not all(isinstance(r, list) and r for r in v) or len({len(r) for r in v}) != 1:
         raise ScenarioError(f"{key}: every row must be a non-empty list of the same length")
-    return [[_entry(key, x) for x in r] for r in v]
+    return [[entry(key, x) for x in r] for r in v]
 
 
 def plant_dims(flat: dict[str, Any]) -> tuple[int, int]:
@@ -111,14 +112,14 @@ def weight_r(key: str, v: Any, m: int) -> Any:
         if len(v) != m or any(len(r) != m for r in v):
             raise ScenarioError(f"{key}: expected an {m}x{m} matrix, a flat list of its "
                                 f"{m} diagonal entries or a number")
-        mat = [[_entry(key, x) for x in r] for r in v]
+        mat = [[entry(key, x) for x in r] for r in v]
     elif isinstance(v, list) and v:
         if len(v) != m:
             raise ScenarioError(f"{key}: a flat list must give the {m} diagonal entries, "
                                 f"got {len(v)}")
-        mat = [[_entry(key, v[i]) if i == j else 0.0 for j in range(m)] for i in range(m)]
+        mat = [[entry(key, v[i]) if i == j else 0.0 for j in range(m)] for i in range(m)]
     elif isinstance(v, (int, float)) and not isinstance(v, bool):
-        r = _entry(key, v)
+        r = entry(key, v)
         mat = [[r if i == j else 0.0 for j in range(m)] for i in range(m)]
     else:
         raise ScenarioError(f"{key}: expected a number or an {m}x{m} matrix")

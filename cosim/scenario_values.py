@@ -18,7 +18,7 @@ from cosim.errors import ScenarioError
 from cosim.fmt import integer as _big
 from cosim.fmt import literal as _fmt
 from cosim.scenario_domain import MAX_INT
-from cosim.scenario_plant import AGV_DIMS, finite_float, input_bound, real_matrix, weight_r
+from cosim.scenario_plant import AGV_DIMS, entry, input_bound, real_matrix, weight_r
 
 MATRIX_DOC = "a 3x3 list of lists or a flat list of the diagonal"
 
@@ -93,22 +93,16 @@ def number(key: str, v: Any, spec: Key) -> float:
 
 def matrix(key: str, v: Any, size: int = 3) -> list[list[float]]:
     """A symmetric positive semidefinite ``size`` x ``size`` matrix (or its diagonal)."""
-    def num(x):
-        f = finite_float(x)
-        if f is None:
-            raise ScenarioError(f"{key}: entries must be finite numbers, got {_fmt(x)}")
-        return f
-
     if isinstance(v, (int, float)) and not isinstance(v, bool) and size == 1:
-        m = [[num(v)]]
+        m = [[entry(key, v)]]
     elif isinstance(v, list) and v and all(not isinstance(r, list) for r in v):
         if len(v) != size:
             raise ScenarioError(f"{key}: a flat list must give the {size} diagonal entries, "
                                 f"got {len(v)}")
-        m = [[num(v[i]) if i == j else 0.0 for j in range(size)] for i in range(size)]
+        m = [[entry(key, v[i]) if i == j else 0.0 for j in range(size)] for i in range(size)]
     elif isinstance(v, list) and len(v) == size and all(
             isinstance(r, list) and len(r) == size for r in v):
-        m = [[num(x) for x in r] for r in v]
+        m = [[entry(key, x) for x in r] for r in v]
     else:
         raise ScenarioError(f"{key}: expected " + (
             MATRIX_DOC if size == 3 else "a number" if size == 1 else
