@@ -117,17 +117,30 @@ def check_depth(tree: Any, name: str = "") -> None:
     naming the dotted key (``name`` and the path below it) where it does.
 
     Iterative: it holds for a value nested deeper than Python's recursion limit (or one
-    that contains itself), which the recursive walks of scenario values could not."""
-    stack: list[tuple[Any, int, str]] = [(tree, 0, name)]
+    that contains itself), which the recursive walks of scenario values could not. Only
+    tables and arrays are visited, and the path is written out only for the error line."""
+    # (container, its depth, (the parent's entry, key or index) or None for the top)
+    stack: list[tuple[Any, int, Any]] = [(tree, 0, None)]
     while stack:
-        node, depth, path = stack.pop()
+        node, depth, where = stack.pop()
         if isinstance(node, dict):
-            children = [(v, f"{path}.{k}" if path else str(k)) for k, v in node.items()]
+            items: Any = node.items()
         elif isinstance(node, list | tuple):  # an API value may hold tuples
-            children = [(v, f"{path}[{i}]") for i, v in enumerate(node)]
+            items = enumerate(node)
         else:
             continue
         if depth >= MAX_DEPTH:
-            raise ScenarioError(f"{shown(path)}: nested too deeply (more than {MAX_DEPTH} "
-                                "levels of tables and arrays)")
-        stack += [(v, depth + 1, p) for v, p in children]
+            raise ScenarioError(f"{shown(_path(name, where))}: nested too deeply (more than "
+                                f"{MAX_DEPTH} levels of tables and arrays)")
+        stack += [(v, depth + 1, (where, k)) for k, v in items
+                  if isinstance(v, dict | list | tuple)]
+
+
+def _path(name: str, where: Any) -> str:
+    """The dotted key of a :func:`check_depth` entry (``name`` below which it lies)."""
+    parts = []
+    while where is not None:
+        where, k = where
+        parts.append(f"[{k}]" if isinstance(k, int) else f".{k}")
+    path = name + "".join(reversed(parts))
+    return path.removeprefix(".")
