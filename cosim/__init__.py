@@ -6,9 +6,10 @@ the network stage of P1) lives in :mod:`cosim.theory`; scenarios in
 :mod:`cosim.scenario`; the packet engines in :mod:`cosim.engine`; the command
 line in :mod:`cosim.cli`. The Python API (:mod:`cosim.api`):
 :func:`load_scenario`, :func:`simulate`, :func:`bounds`, :func:`replay` and
-:func:`validate`; bad input raises an :class:`InputError`: :class:`ScenarioError` (the
-scenario), :class:`LogError` (a log file) or :class:`EngineError` (an engine that cannot
-run the scenario).
+:func:`validate`; bad input raises an :class:`InputError` (:mod:`cosim.errors`):
+:class:`ScenarioError` (the scenario and the arguments), :class:`LogError` (a log file),
+``StoreError`` (a validation store) or :class:`EngineError` (an engine that cannot run
+the scenario).
 
 The API names are imported on first use, so that ``import cosim`` (and the
 command line's start, which installs its signal handlers first) stays light.

@@ -226,7 +226,7 @@ def cmd_bounds(args: argparse.Namespace) -> int:
          + (f"  (breaks {', '.join(rep['allocation_violates'])})"
             if rep["allocation_violates"] else "")),
         ("loss eps_u, eps_d", f"{rep['eps_u']:.3g}, {rep['eps_d']:.3g}"),
-        ("loop loss eps_c", f"{rep['eps_c']:.3g} (log10 = {rep['log10_eps_c'] + 0.0:.2f})"
+        ("loop loss eps_c", f"{rep['eps_c']:.3g} (log10 = {rep['log10_eps_c']:.2f})"
          if rep["log10_eps_c"] < -0.005 else f"{rep['eps_c']:.3g}"),
         ("delay bounds D_u, D_d", f"{si(rep['D_u_max'], 's')}, {si(rep['D_d_max'], 's')}"),
         ("cycle time bound D_c,max", f"{si(rep['D_c_max'], 's')} (D_0 = "

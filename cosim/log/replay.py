@@ -9,6 +9,7 @@ predicts. Times in s.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -90,9 +91,7 @@ def _interruption(reader: LogReader) -> dict[str, Any] | None:
     """The log's ``interrupted`` record (docs/model.md section 4.6) as JSON data: the signal,
     the exit status and the simulated time ``t`` [s] the run reached; None if it finished."""
     rec = reader.interrupted
-    if rec is None:
-        return None
-    return {"signal": rec.signal, "exit_status": rec.exit_status, "t": rec.t}
+    return None if rec is None else dataclasses.asdict(rec)
 
 
 def _allocation(sc: Any) -> tuple[dict[str, Any] | None, str]:

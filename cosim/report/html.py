@@ -110,7 +110,7 @@ def _rows(verdicts: list[dict[str, Any]]) -> list[list[str]]:
 
 def _per_point(counts: list[int]) -> str:
     """A count per sweep point in words: ``2`` if all are equal, else ``2, 3, 5``."""
-    return str(counts[0]) if len(set(counts)) == 1 else ", ".join(map(str, counts))
+    return str(counts[0]) if len(set(counts)) == 1 else ", ".join(map(str, counts)) or "none"
 
 
 _HEAD = ["bound", "link", "at", "theta", "predicted", "measured", "95 % CI", "ratio",
