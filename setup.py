@@ -1,15 +1,41 @@
-"""Build of cosim's one optional compiled part (everything else is in pyproject.toml).
+"""Build of cosim's optional compiled parts (everything else is in pyproject.toml).
 
-``_cosim_philox`` (source ``cosim/network/_philox.c``) evaluates Philox4x64-10 at
-arbitrary stream indices (docs/model.md section 3.4). It is optional: where no C
-compiler is found the install goes on without it and cosim draws the very same
-words in numpy, only slower. It is a top-level module, not one inside ``cosim``: run
-from a clone (``python -m pytest``, ``python -m cosim``), the clone's own ``cosim``
-package comes first on ``sys.path`` and holds no compiled file, and the installed
-module is still found.
+* ``_cosim_philox`` (source ``cosim/network/_philox.c``) evaluates Philox4x64-10 at
+  arbitrary stream indices (docs/model.md section 3.4).
+* ``_cosim_frames`` (source ``cosim/network/_frames.c``) is the vector engine's frame
+  queue with the frame bits drawn as they are needed (docs/model.md section 3.9).
+
+Both are optional: where no C compiler is found the install goes on without them and
+cosim computes the very same numbers in numpy, only slower. They are top-level
+modules, not ones inside ``cosim``: run from a clone (``python -m pytest``, ``python -m
+cosim``), the clone's own ``cosim`` package comes first on ``sys.path`` and holds no
+compiled file, and the installed modules are still found. Floating-point contraction
+(fused multiply-add) is turned off, so that frame bits are computed operation by
+operation as numpy computes them.
 """
 
 from setuptools import Extension, setup
+from setuptools.command.build_ext import build_ext
 
-setup(ext_modules=[Extension("_cosim_philox", ["cosim/network/_philox.c"],
-                             optional=True)])
+
+class BuildExt(build_ext):
+    """``build_ext`` with ``-ffp-contract=off`` (no fused multiply-add) and ``-fno-math-errno``
+    (``sqrt`` vectorises; no value changes) for GCC and Clang, nothing elsewhere."""
+
+    def build_extensions(self) -> None:
+        if self.compiler.compiler_type == "unix":
+            for ext in self.extensions:
+                ext.extra_compile_args = [*ext.extra_compile_args, "-ffp-contract=off",
+                                          "-fno-math-errno"]
+        super().build_extensions()
+
+
+setup(
+    cmdclass={"build_ext": BuildExt},
+    ext_modules=[
+        Extension("_cosim_philox", ["cosim/network/_philox.c"],
+                  depends=["cosim/network/_philox.h"], optional=True),
+        Extension("_cosim_frames", ["cosim/network/_frames.c"],
+                  depends=["cosim/network/_philox.h"], libraries=["m"], optional=True),
+    ],
+)

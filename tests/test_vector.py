@@ -7,6 +7,10 @@ the float: both are ``k * T_f``), same drop flag, and the same summary. The
 exponential verification server agrees to rounding (its times are sums taken
 in another order, about 1e-14 s apart), so there the times are compared to
 1e-9 s and the summary to a relative 1e-9; its drop decisions are exact.
+
+Every test runs with each frame queue in turn: the compiled one
+(:mod:`cosim.network.frame_kernel`, where the install built it) and the numpy
+one (:class:`~cosim.network.lindley.FrameQueue`'s windows, clusters and scan).
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ import simpy
 from cosim import scenario
 from cosim.engine import vector
 from cosim.engine.loop import Loop
-from cosim.network import lindley
+from cosim.network import frame_kernel, lindley
 from cosim.network.frame_bits import FrameBits
 from cosim.network.frame_grid import drop_frames, first_frames, last_boundary
 from cosim.network.lindley import FrameQueue
@@ -32,6 +36,16 @@ from cosim.network.server import ServerLink
 from cosim.network.server_queue import ServerQueue
 from cosim.network.service import FrameService
 from cosim.spec import loop_spec
+
+
+@pytest.fixture(params=["compiled", "numpy"], autouse=True)
+def frame_queue_kind(request, monkeypatch):
+    """The compiled frame queue (where built), then the numpy one, for every test."""
+    if request.param == "numpy":
+        monkeypatch.setattr(lindley, "frame_kernel", lambda *a: None)
+    elif not frame_kernel.built():
+        pytest.skip("_cosim_frames is not built (no C compiler at install)")
+    return request.param
 
 
 def run_vector(sc: scenario.Scenario, **kw) -> dict:
@@ -323,7 +337,7 @@ def test_frame_grid_is_the_links_grid():
     assert k * tf <= t_end < (k + 1) * tf
 
 
-def test_frame_queue_against_frame_link_with_tiny_windows():
+def test_frame_queue_against_frame_link_with_tiny_windows(frame_queue_kind):
     svc = FrameService(10.0, 100, 0.1, fading="rayleigh", fading_seed=3, error_seed=4,
                        block_size=64)
     w, d = 1e4, 0.06
@@ -350,6 +364,7 @@ def test_frame_queue_against_frame_link_with_tiny_windows():
     sizes = sizes[:times.size]
     q = FrameQueue(svc, w, d, t_end=t_end, gap=3, margin=2,
                    window_packets=11, window_span=40)
+    assert (q.kernel is not None) == (frame_queue_kind == "compiled")
     half = times.size // 2
     out = [q.run(times[:half], sizes[:half]), q.run(times[half:], sizes[half:])]
     t_out = np.concatenate([o[0] for o in out])

@@ -11,6 +11,12 @@ frame-level recursion (:class:`FrameQueue`); it rests on the link's frame grid
 (:mod:`cosim.network.frame_grid`), the frame bits drawn where needed
 (:mod:`cosim.network.frame_bits`) and the clamp scan (:mod:`cosim.network.scan`).
 
+Where the install built it, :class:`FrameQueue` hands the packets to the compiled
+queue instead (:mod:`cosim.network.frame_kernel`: the link's rules packet by packet
+in C, frame bits computed as they are needed), which gives the same outcome for every
+packet; the algorithm below is the numpy queue, run where the compiled one is not
+built or would not give these very frame bits (``compiled=False`` forces it).
+
 Frame link: the algorithm
 -------------------------
 Frame ``k`` starts at ``k T_f`` and serves ``S_k`` bits. Write ``F(k) =
@@ -81,6 +87,7 @@ import numpy as np
 
 from cosim.network.frame_bits import FrameBits
 from cosim.network.frame_grid import drop_frames, first_frames, last_boundary
+from cosim.network.frame_kernel import frame_kernel
 from cosim.network.scan import clamp_scan
 from cosim.network.service import BIT_TOL, FrameService, check_deadline
 
@@ -132,7 +139,9 @@ class FrameQueue:
     evaluated past a cluster's last arrival; default about 1.5 packets' worth
     at the SNR without fading; left unset, each cluster is also evaluated on
     at least 1.25 times the mean frames its bits take), ``window_packets`` and ``window_span``
-    (frames) bound one window.
+    (frames) bound one window, ``compiled`` (default True) uses the compiled queue where
+    :func:`~cosim.network.frame_kernel.frame_kernel` gives one (:attr:`kernel`; the numpy
+    queue otherwise).
 
     Call :meth:`run` with packets in arrival order (times never decreasing
     across calls); events after ``t_end`` (s) do not happen, so packets not
@@ -150,6 +159,7 @@ class FrameQueue:
         margin: int | None = None,
         window_packets: int = 1 << 16,
         window_span: int = 1 << 20,
+        compiled: bool = True,
     ) -> None:
         if not (bandwidth > 0 and math.isfinite(bandwidth)):
             raise ValueError(f"bandwidth must be a finite bandwidth > 0 Hz, got {bandwidth!r}")
@@ -170,6 +180,10 @@ class FrameQueue:
         self.left = 0.0  # ... and its unused bits
         self.censored = False  # a packet stayed queued past t_end: so do all later ones
         self.frames_evaluated = 0
+        # the compiled queue, where it gives these very frame bits (frame_kernel); not for a
+        # service that never serves a bit (_never_serves drops packets without a search)
+        self.kernel = frame_kernel(frames, self.bandwidth) if compiled and self.bits.serves \
+            else None
 
     # -- public -----------------------------------------------------------------------------
 
@@ -184,7 +198,12 @@ class FrameQueue:
         n = t_enq.size
         kres = np.full(n, -1, dtype=np.int64)
         drop = np.zeros(n, dtype=bool)
-        if n and not self.censored:
+        if n and not self.censored and self.kernel is not None:
+            kres, drop, done, self.kc, self.left, drawn = self.kernel.queue(
+                t_enq, bits, self.tf, self.deadline, self.kc, self.left, self.last)
+            self.frames_evaluated += drawn
+            self.censored = done < n
+        elif n and not self.censored:
             last = self.last
             ka = first_frames(t_enq, self.tf)
             if math.isfinite(self.deadline):

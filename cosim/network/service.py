@@ -22,7 +22,9 @@ This module is the one implementation of frame bits: the SimPy link reads
 the frames a packet needs, in short windows from its first frame on
 (:meth:`FrameService.finish_frame`), the vector queues read chosen frames
 (:meth:`FrameService.bits_at`), and a frame's bits depend only on its index,
-never on how it was read. See ``docs/model.md`` section 3.4.
+never on how it was read. See ``docs/model.md`` section 3.4. (The vector engine's
+compiled queue, :mod:`cosim.network.frame_kernel`, computes them again in C, operation
+for operation, and is used only where its bits are these, float for float.)
 """
 
 from __future__ import annotations
@@ -167,6 +169,13 @@ class FrameService:
         self._wcum: memoryview | list[float] = []
         self._wbw: float | None = None
         self._mean: float | None = None  # mean_bits, for the window estimate
+
+    @property
+    def stream_keys(self) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """Philox keys (two uint64 words each) of the fading and the decoding-error streams,
+        None for a stream the service does not draw (awgn; no errors unless ``"fbl"``)."""
+        return (None if self._gain is None else self._gain.key,
+                None if self._err is None else self._err.key)
 
     # -- per-frame quantities ---------------------------------------------------------------
 
