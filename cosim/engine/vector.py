@@ -112,7 +112,10 @@ class _Tally:
         self.ok_drop: list[np.ndarray] = []
         self.cycle: list[np.ndarray] = []
 
-    def link(self, name: str, t_in, t_out, dropped, rnd) -> None:
+    def link(self, name: str, t_in, t_out, dropped, j: np.ndarray,
+             count: np.ndarray | None = None) -> None:
+        """Count one link's packets of a chunk: rounds ``j``, ``count[i]`` packets of round
+        ``j[i]`` (None: one each), repeated per packet only where packets are kept."""
         done = ~np.isnan(t_out)
         ok = done & ~dropped
         self.arrived[name] += t_in.size
@@ -125,7 +128,7 @@ class _Tally:
             p["t_enqueue"].append(t_in)
             p["t_depart"].append(t_out)
             p["dropped"].append(dropped & done)
-            p["round"].append(rnd)
+            p["round"].append(j if count is None else np.repeat(j, count))
 
 
 def _simulate(spec: LoopSpec, tally: _Tally, chunk_packets: int) -> None:
@@ -136,16 +139,23 @@ def _simulate(spec: LoopSpec, tally: _Tally, chunk_packets: int) -> None:
             continue
         tally.sensed = max(tally.sensed, int(ch.j.max()) + 1)
         t_out, drop = up.run(ch.t_put, np.full(ch.t_put.size, spec.beta))
-        tally.link("uplink", ch.t_put, t_out, drop, np.repeat(ch.j, ch.count))
+        tally.link("uplink", ch.t_put, t_out, drop, ch.j, ch.count)
         done = ~np.isnan(t_out)
-        first = ch.first
-        n_done = np.add.reduceat(done.astype(np.int64), first)
-        ready = ch.complete & (n_done == ch.count)
-        t_ready = np.maximum.reduceat(np.where(done, t_out, -INF), first)
-        samples = np.add.reduceat((done & ~drop).astype(np.int64), first)
-        up_drop = np.add.reduceat((done & drop).astype(np.int64), first) > 0
-        send = ready & (samples > 0)
-        no_samples = ready & (samples == 0)
+        if ch.t_put.size == ch.j.size:  # one packet per round (k_s = 1): the packets are it
+            ready = ch.complete & done
+            t_ready = t_out
+            up_drop = done & drop
+            send = ready & ~drop
+            no_samples = ready & drop
+        else:
+            first = ch.first
+            n_done = np.add.reduceat(done.astype(np.int64), first)
+            ready = ch.complete & (n_done == ch.count)
+            t_ready = np.maximum.reduceat(np.where(done, t_out, -INF), first)
+            samples = np.add.reduceat((done & ~drop).astype(np.int64), first)
+            up_drop = np.add.reduceat((done & drop).astype(np.int64), first) > 0
+            send = ready & (samples > 0)
+            no_samples = ready & (samples == 0)
         d_in = t_ready[send]
         d_out, d_drop = dn.run(d_in, np.full(d_in.size, spec.command_bits))
         j_send = ch.j[send]
