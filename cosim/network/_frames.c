@@ -8,17 +8,18 @@
  *   operations of cosim.network.service.FrameService._bits_of in numpy's
  *   order (so the same floats where the C library's log1p and log2 are
  *   numpy's; cosim.network.frame_kernel checks that before it uses this).
- * queue(ka, kd, need, kres, drop, keys, par, kc, left, last): the link's own
- *   rules (cosim.network.link.FrameLink) packet by packet, FIFO:
- *   a packet queued at the start of frame kc (ka <= kc) first takes the bits
- *   of that frame still unused (left); otherwise it is served from frame
- *   max(kc + 1, ka) on; it is delivered at the end of the first frame by
- *   which its bits are served (within BIT_TOL), if that frame ends before its
- *   drop frame kd starts, else dropped at the start of kd.  Only events at or
- *   before frame boundary `last` happen: the first packet not resolved by
- *   then, and every later one, stays queued.  kres[i] is the frame boundary
- *   of packet i's departure or drop (drop[i] = 1 for a drop); returns
- *   (packets resolved, kc, left, frames drawn).
+ * queue(t, need, tout, drop, keys, par, tf, deadline, kc, left, last): the link's own
+ *   rules (cosim.network.link.FrameLink) packet by packet, FIFO, for packets put at
+ *   times t[i] (s, non-decreasing) with need[i] bits, frames of tf s, relative deadline
+ *   `deadline` (s, inf: none): a packet queued at the start of frame kc (first frame
+ *   ka <= kc) first takes the bits of that frame still unused (left); otherwise it is
+ *   served from frame max(kc + 1, ka) on; it is delivered at the end of the first frame
+ *   by which its bits are served (within BIT_TOL), if that frame ends before its drop
+ *   frame kd starts, else dropped at the start of kd.  Only events at or before frame
+ *   boundary `last` happen: the first packet not resolved by then, and every later one,
+ *   stays queued.  tout[i] is the time of packet i's departure or drop, k tf for frame
+ *   boundary k (NaN: still queued), drop[i] 1 for a drop; returns (packets resolved,
+ *   kc, left, frames drawn).
  *
  * keys: the Philox keys (two uint64 words each) of the fading stream (if
  * par[GAIN] is 1) and then of the decoding-error stream (if par[ERR] is 1).
@@ -125,12 +126,14 @@ static void refill(Service *s, int64_t k, Py_ssize_t m)
     s->bn = m;
 }
 
-/* The link's frame grid (cosim.network.frame_grid, the same float expressions): the first
- * frame start at or after t, and the drop frame of deadline dl for a packet first queued at
- * frame ka (frames past `beyond` and infinite deadlines give `beyond`). */
-static inline int64_t first_frame(double t, double tf)
+/* The link's frame grid (cosim.network.frame_grid): the first frame start at or after t, and
+ * the drop frame of deadline dl for a packet first queued at frame ka (frames past `beyond`
+ * and infinite deadlines give `beyond`). Each is the one k meeting conditions on k * tf, as
+ * there (k * tf is non-decreasing in k), so the starting guess, from t times inv = 1 / tf
+ * here, changes nothing. */
+static inline int64_t first_frame(double t, double tf, double inv)
 {
-    int64_t k = t > 0.0 ? (int64_t)ceil(t / tf) : 0;
+    int64_t k = t > 0.0 ? (int64_t)ceil(t * inv) : 0;
     while (k > 0 && (double)(k - 1) * tf >= t)
         k--;
     while ((double)k * tf < t)
@@ -138,11 +141,11 @@ static inline int64_t first_frame(double t, double tf)
     return k;
 }
 
-static inline int64_t drop_frame(double dl, int64_t ka, double tf, int64_t beyond)
+static inline int64_t drop_frame(double dl, int64_t ka, double tf, double inv, int64_t beyond)
 {
     if (!(dl < ((double)beyond + 2.0) * tf))
         return beyond;
-    int64_t k = (int64_t)(dl / tf);  /* truncation, as numpy.trunc then astype */
+    int64_t k = (int64_t)(dl * inv);
     while ((double)(k + 1) * tf <= dl)
         k++;
     while (k >= 0 && (double)k * tf > dl)
@@ -266,9 +269,9 @@ static PyObject *queue(PyObject *self, PyObject *args)
 {
     PyObject *o[6];
     Py_buffer b[6];
-    static const char *what[6] = {"t", "need", "kres", "drop", "keys", "par"};
+    static const char *what[6] = {"t", "need", "tout", "drop", "keys", "par"};
     static const int writable[6] = {0, 0, 1, 1, 0, 0};
-    static const char *fmts[6] = {F_F64, F_F64, F_I64, F_U8, F_U64, F_F64};
+    static const char *fmts[6] = {F_F64, F_F64, F_F64, F_U8, F_U64, F_F64};
     static const Py_ssize_t size[6] = {8, 8, 8, 1, 8, 8};
     long long kc, last;
     double tf, deadline, left;
@@ -285,7 +288,7 @@ static PyObject *queue(PyObject *self, PyObject *args)
         goto done;
     Py_ssize_t n = b[0].len / 8;
     if (b[1].len != 8 * n || b[2].len != 8 * n || b[3].len != n) {
-        PyErr_SetString(PyExc_ValueError, "t, need, kres and drop must be equally long");
+        PyErr_SetString(PyExc_ValueError, "t, need, tout and drop must be equally long");
         goto done;
     }
     if (kc < -1 || last < 0 || !(tf > 0.0) || !(deadline >= 0.0)) {
@@ -293,7 +296,7 @@ static PyObject *queue(PyObject *self, PyObject *args)
         goto done;
     }
     const double *t = (const double *)b[0].buf, *need = (const double *)b[1].buf;
-    int64_t *kres = (int64_t *)b[2].buf;
+    double *tout = (double *)b[2].buf;
     uint8_t *drop = (uint8_t *)b[3].buf;
     const double horizon = ((double)last + 1.0) * tf;
     for (Py_ssize_t j = 0; j < n; j++) {
@@ -302,24 +305,41 @@ static PyObject *queue(PyObject *self, PyObject *args)
             goto done;
         }
     }
+    int64_t *ka = PyMem_Malloc(n > 0 ? (size_t)n * sizeof(int64_t) : 1);
+    if (ka == NULL) {
+        PyErr_NoMemory();
+        goto done;
+    }
     const int64_t beyond = last + 1;
     Py_ssize_t i, jq = 0;  /* packets [0, jq) have arrived by the frame searched */
     double queued = 0.0, served = 0.0;  /* the bits of packets [0, jq), of packets [0, i) */
     if (!(s.mean > 0.0))
         s.mean = s.n;  /* a batch size guess only */
     Py_BEGIN_ALLOW_THREADS
-    for (Py_ssize_t j = 0; j < n; j++)  /* kres holds the first frames until it is written */
-        kres[j] = t[j] > horizon ? beyond : first_frame(t[j], tf);
+    const double inv = 1.0 / tf;
+    for (Py_ssize_t j = 0; j < n; j++) {  /* first frames */
+        if (j > 0 && t[j] == t[j - 1])  /* a batch of packets put at one instant */
+            ka[j] = ka[j - 1];
+        else
+            ka[j] = t[j] > horizon ? beyond : first_frame(t[j], tf, inv);
+    }
+    double t_prev = -1.0;  /* the put time and first frame of the last drop frame computed */
+    int64_t a_prev = -1, d_prev = 0;
     for (i = 0; i < n; served += need[i++]) {
-        int64_t a = kres[i], ks, k, lim, d;
+        int64_t a = ka[i], ks, k, lim, d;
         double bi = need[i], rem, acc, hl;
         if (a > last)
             break;  /* it arrives after the end: it, and every later one, stay queued */
-        d = drop_frame(t[i] + deadline, a, tf, beyond);
+        if (t[i] != t_prev || a != a_prev) {
+            d_prev = drop_frame(t[i] + deadline, a, tf, inv, beyond);
+            t_prev = t[i];
+            a_prev = a;
+        }
+        d = d_prev;
         if (a <= kc && left > 0.0) {  /* queued at the start of frame kc: its leftover first */
             if (bi <= left + BIT_TOL) {
                 hl = left - bi;
-                kres[i] = kc + 1;
+                tout[i] = (double)(kc + 1) * tf;
                 drop[i] = 0;
                 left = hl > 0.0 ? hl : 0.0;
                 continue;
@@ -342,11 +362,11 @@ static PyObject *queue(PyObject *self, PyObject *args)
                     queued = served;
                     jq = i;
                 }
-                while (jq < n && kres[jq] <= k)
+                while (jq < n && ka[jq] <= k)
                     queued += need[jq++];
                 double end = (double)k + (queued - served - (bi - rem) - acc) / s.mean;
-                while (jq < n && (double)kres[jq] < end + JOIN && end < (double)k + BATCH_MAX) {
-                    double st = (double)kres[jq];
+                while (jq < n && (double)ka[jq] < end + JOIN && end < (double)k + BATCH_MAX) {
+                    double st = (double)ka[jq];
                     end = (st > end ? st : end) + need[jq] / s.mean;
                     queued += need[jq++];
                 }
@@ -365,12 +385,12 @@ static PyObject *queue(PyObject *self, PyObject *args)
         }
         if (k < lim) {
             hl = acc - rem;
-            kres[i] = k + 1;
+            tout[i] = (double)(k + 1) * tf;
             drop[i] = 0;
             kc = k;
             left = hl > 0.0 ? hl : 0.0;
         } else if (d <= last) {
-            kres[i] = d;
+            tout[i] = (double)d * tf;
             drop[i] = 1;
             kc = d - 1;
             left = 0.0;
@@ -379,8 +399,9 @@ static PyObject *queue(PyObject *self, PyObject *args)
         }
     }
     for (Py_ssize_t j = i; j < n; j++)
-        kres[j] = -1;
+        tout[j] = NAN;
     Py_END_ALLOW_THREADS
+    PyMem_Free(ka);
     result = Py_BuildValue("nLdL", i, kc, left, s.drawn);
 done:
     for (int j = 0; j < got; j++)
@@ -392,7 +413,7 @@ static PyMethodDef methods[] = {
     {"bits", bits, METH_VARARGS,
      "bits(frames, keys, par, out): bits served by the given frames (int64 indices >= 0)."},
     {"queue", queue, METH_VARARGS,
-     "queue(t, need, kres, drop, keys, par, tf, deadline, kc, left, last) -> (resolved, kc, "
+     "queue(t, need, tout, drop, keys, par, tf, deadline, kc, left, last) -> (resolved, kc, "
      "left, frames drawn): the FIFO frame queue, packet by packet."},
     {NULL, NULL, 0, NULL},
 };

@@ -77,20 +77,20 @@ class FrameKernel:
         Frame grid as :mod:`cosim.network.frame_grid` has it. The link's state
         before them is frame ``kc`` (the frame that served the last resolved
         packet, -1 for none) with ``left`` bits unused; events past frame
-        boundary ``last`` do not happen. Returns ``(kres, dropped, resolved, kc,
-        left, drawn)``: per packet the frame boundary of its departure or drop
-        (-1: still queued) and whether it was dropped; how many packets were
-        resolved (the rest stay queued); the state after them; and the frames
-        whose bits were computed.
+        boundary ``last`` do not happen. Returns ``(t_out, dropped, resolved,
+        kc, left, drawn)``: per packet the time [s] of its departure or drop,
+        ``k * tf`` at frame boundary ``k`` (NaN: still queued), and whether it
+        was dropped; how many packets were resolved (the rest stay queued); the
+        state after them; and the frames whose bits were computed.
         """
         t_enq = np.ascontiguousarray(t_enq, dtype=float)
         need = np.ascontiguousarray(need, dtype=float)
-        kres = np.empty(t_enq.size, dtype=np.int64)
-        drop = np.zeros(t_enq.size, dtype=np.uint8)
-        done, kc, left, drawn = _c.queue(t_enq, need, kres, drop, self._keys, self._par,
+        t_out = np.empty(t_enq.size)
+        drop = np.zeros(t_enq.size, dtype=bool)
+        done, kc, left, drawn = _c.queue(t_enq, need, t_out, drop, self._keys, self._par,
                                          float(tf), float(deadline), int(kc), float(left),
                                          int(last))
-        return kres, drop.view(bool), done, kc, left, drawn
+        return t_out, drop, done, kc, left, drawn
 
 
 def frame_kernel(frames: FrameService, bandwidth: float) -> FrameKernel | None:

@@ -196,14 +196,15 @@ class FrameQueue:
         t_enq = np.asarray(t_enq, dtype=float)
         bits = np.asarray(bits, dtype=float)
         n = t_enq.size
-        kres = np.full(n, -1, dtype=np.int64)
-        drop = np.zeros(n, dtype=bool)
         if n and not self.censored and self.kernel is not None:
-            kres, drop, done, self.kc, self.left, drawn = self.kernel.queue(
+            t_out, drop, done, self.kc, self.left, drawn = self.kernel.queue(
                 t_enq, bits, self.tf, self.deadline, self.kc, self.left, self.last)
             self.frames_evaluated += drawn
             self.censored = done < n
-        elif n and not self.censored:
+            return t_out, drop
+        kres = np.full(n, -1, dtype=np.int64)
+        drop = np.zeros(n, dtype=bool)
+        if n and not self.censored:
             last = self.last
             ka = first_frames(t_enq, self.tf)
             if math.isfinite(self.deadline):
