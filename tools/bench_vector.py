@@ -17,7 +17,9 @@ rate) and a wide, nearly idle downlink. With ``--load`` the uplink carries that
 share of its mean service rate instead: ``W_u = k_s beta / T_s / (load E[S] / n)``;
 ``--downlink-bandwidth`` fixes W_d. Both engines draw only the frames that serve bits (random-access
 counter-based draws, :mod:`cosim.network.counter`), so a wide, nearly idle
-downlink costs neither of them its idle frames. ``--ks 1 --period 0.005
+downlink costs neither of them its idle frames. Where the install built the
+compiled frame queue (:mod:`cosim.network.frame_kernel`) the vector engine runs
+it, and a third row times the vector engine with the numpy queue instead. ``--ks 1 --period 0.005
 --load 0.85 --downlink-bandwidth 6e4`` is the heavy uplink case. Then, unless
 ``--rare-packets 0``, one long run of at least that many packets prints the
 uplink and downlink delay CCDFs (delivered packets) down to 1e-6 and its wall
@@ -40,6 +42,7 @@ import numpy as np
 from cosim import scenario
 from cosim.engine.loop import Loop
 from cosim.engine.vector import run_vector as _run_vector
+from cosim.network import frame_kernel, lindley
 from cosim.network.service import FrameService
 from cosim.spec import loop_spec
 
@@ -92,12 +95,20 @@ def main(argv: list[str] | None = None) -> None:
 
     sc_s = build(args, args.simpy_duration)
     sc_v = build(args, args.vector_duration)
-    best_s = best_v = 0.0
+    best_s = best_v = best_n = 0.0
+    compiled = frame_kernel.built()
     for _ in range(args.repeat):
         s = Loop(loop_spec(sc_s)).run().summary()
         best_s = max(best_s, packets(s) / s["wall_seconds"])
         v = _run_vector(loop_spec(sc_v)).summary()
         best_v = max(best_v, packets(v) / v["wall_seconds"])
+        if compiled:  # the same with the numpy frame queue
+            kernel, lindley.frame_kernel = lindley.frame_kernel, lambda *a: None
+            try:
+                n = _run_vector(loop_spec(sc_v)).summary()
+            finally:
+                lindley.frame_kernel = kernel
+            best_n = max(best_n, packets(n) / n["wall_seconds"])
     w_u, w_d = v["predicted"]["W_u"], v["predicted"]["W_d"]
     print(f"scenario: open-loop, ks={args.ks} {args.phase}, T_s={args.period:g} s, "
           f"uplink {'at the network stage' if args.load is None else f'load {args.load:g}'} "
@@ -109,7 +120,13 @@ def main(argv: list[str] | None = None) -> None:
           f"mean delay {v['links']['uplink']['delay_mean'] * 1e3:.3f} ms")
     print(f"{'engine':8s} {'sim s':>8s} {'packets':>10s} {'packets/s':>12s}")
     print(f"{'simpy':8s} {args.simpy_duration:8g} {packets(s):10d} {best_s:12.0f}")
-    print(f"{'vector':8s} {args.vector_duration:8g} {packets(v):10d} {best_v:12.0f}")
+    if compiled:
+        print(f"{'numpy':8s} {args.vector_duration:8g} {packets(n):10d} {best_n:12.0f}"
+              "   (the vector engine with the numpy frame queue)")
+    print(f"{'vector':8s} {args.vector_duration:8g} {packets(v):10d} {best_v:12.0f}"
+          f"   (frame queue: {'compiled' if compiled else 'numpy, _cosim_frames not built'})")
+    if compiled:
+        print(f"ratio compiled queue/numpy queue: {best_v / best_n:.2f}x")
     print(f"ratio vector/simpy: {best_v / best_s:.1f}x (best of {args.repeat})")
 
     if args.rare_packets > 0:
