@@ -10,20 +10,29 @@ cosim computes the very same numbers in numpy, only slower. They are top-level
 modules, not ones inside ``cosim``: run from a clone (``python -m pytest``, ``python -m
 cosim``), the clone's own ``cosim`` package comes first on ``sys.path`` and holds no
 compiled file, and the installed modules are still found. Floating-point contraction
-(fused multiply-add) is turned off, so that frame bits are computed operation by
-operation as numpy computes them.
+(fused multiply-add) is turned off and fast-math flags are removed, so that frame bits are
+computed operation by operation as numpy computes them.
 """
 
 from setuptools import Extension, setup
 from setuptools.command.build_ext import build_ext
 
+_FAST_MATH = {"-ffast-math": None, "-funsafe-math-optimizations": None, "-Ofast": "-O3"}
+"""Flags that change float results (and link crtfastmath.o, which flushes subnormals to zero
+in the whole process on import): removed from the compiler's and linker's commands."""
+
 
 class BuildExt(build_ext):
-    """``build_ext`` with ``-ffp-contract=off`` (no fused multiply-add) and ``-fno-math-errno``
-    (``sqrt`` vectorises; no value changes) for GCC and Clang, nothing elsewhere."""
+    """``build_ext`` for GCC and Clang (nothing changes elsewhere): without fast-math flags
+    from ``CFLAGS`` or ``LDFLAGS``, with ``-ffp-contract=off`` (no fused multiply-add) and
+    ``-fno-math-errno`` (``sqrt`` vectorises; no value changes)."""
 
     def build_extensions(self) -> None:
         if self.compiler.compiler_type == "unix":
+            for attr in ("compiler_so", "linker_so"):
+                cmd = getattr(self.compiler, attr, None)
+                if isinstance(cmd, list):
+                    cmd[:] = [_FAST_MATH.get(a, a) for a in cmd if _FAST_MATH.get(a, a)]
             for ext in self.extensions:
                 ext.extra_compile_args = [*ext.extra_compile_args, "-ffp-contract=off",
                                           "-fno-math-errno"]

@@ -191,8 +191,15 @@ def test_bad_arguments_are_refused():
         kernel.queue(t, b, 0.0, 0.1, -1, 0.0, 100)
     with pytest.raises(ValueError, match="deadline >= 0"):
         kernel.queue(t, b, 0.01, -0.1, -1, 0.0, 100)
-    with pytest.raises(ValueError, match="kc >= -1"):
+    with pytest.raises(ValueError, match="-1 <= kc"):
         kernel.queue(t, b, 0.01, 0.1, -2, 0.0, 100)
+    with pytest.raises(ValueError, match="last <= 2"):  # frame indices far from int64's end
+        kernel.queue(t, b, 0.01, 0.1, -1, 0.0, 2**63 - 1)
+    with pytest.raises(ValueError, match="1 / tf finite"):  # a subnormal frame duration
+        kernel.queue(t, b, 5e-324, 0.1, -1, 0.0, 100)
+    for bad in (0.0, -1.0, math.inf, -math.inf, math.nan):
+        with pytest.raises(ValueError, match="finite and > 0 bit"):
+            kernel.queue(t, np.array([100.0, bad]), 0.01, 0.1, -1, 0.0, 100)
     with pytest.raises(ValueError, match="equally long"):
         kernel.queue(t, b[:1], 0.01, 0.1, -1, 0.0, 100)
     with pytest.raises(ValueError, match=">= 0"):

@@ -34,7 +34,12 @@
 
 #include "_philox.h"
 
+#ifdef __FAST_MATH__
+#error "_frames.c computes numpy's floats operation by operation: build it without -ffast-math"
+#endif
+
 #define BIT_TOL 1e-6 /* cosim.network.service.BIT_TOL */
+#define LAST_MAX ((int64_t)1 << 62) /* frame indices above it are refused (no overflow) */
 
 /* par: the service, as cosim.network.frame_kernel lays it out */
 enum { P_GAIN, P_RATE, P_ERR, P_SNR, P_N, P_QINV, P_EPS, P_CONST, P_LOG2E_SQ, P_MEAN,
@@ -291,8 +296,11 @@ static PyObject *queue(PyObject *self, PyObject *args)
         PyErr_SetString(PyExc_ValueError, "t, need, tout and drop must be equally long");
         goto done;
     }
-    if (kc < -1 || last < 0 || !(tf > 0.0) || !(deadline >= 0.0)) {
-        PyErr_SetString(PyExc_ValueError, "need kc >= -1, last >= 0, tf > 0 and deadline >= 0");
+    /* frame indices stay far from int64's end, and tf is no subnormal (1 / tf finite) */
+    if (kc < -1 || kc > LAST_MAX || last < 0 || last > LAST_MAX || !(tf > 0.0)
+        || !isfinite(1.0 / tf) || !(deadline >= 0.0)) {
+        PyErr_SetString(PyExc_ValueError, "need -1 <= kc <= 2**62, 0 <= last <= 2**62, tf > 0 "
+                        "(1 / tf finite) and deadline >= 0");
         goto done;
     }
     const double *t = (const double *)b[0].buf, *need = (const double *)b[1].buf;
@@ -302,6 +310,10 @@ static PyObject *queue(PyObject *self, PyObject *args)
     for (Py_ssize_t j = 0; j < n; j++) {
         if (!(t[j] >= 0.0 && isfinite(t[j]))) {
             PyErr_SetString(PyExc_ValueError, "enqueueing times must be finite and >= 0 s");
+            goto done;
+        }
+        if (!(need[j] > 0.0 && isfinite(need[j]))) {
+            PyErr_SetString(PyExc_ValueError, "packet sizes must be finite and > 0 bit");
             goto done;
         }
     }
