@@ -95,8 +95,10 @@ async def _receive_plant_state(port: int, deadline: float,
 
 def test_live_serves_plant_state_over_the_foxglove_websocket_protocol():
     port = _free_port()
-    proc = _cosim("run", TABLE1, "--live", "--port", str(port), "--realtime", "2", "--no-log",
-                  "--set", "run.duration=3")
+    # 5 s of wall time to connect and subscribe in (1.5 s was too short on a loaded machine:
+    # the run ended, and the server closed, before the first message)
+    proc = _cosim("run", TABLE1, "--live", "--port", str(port), "--realtime", "1", "--no-log",
+                  "--set", "run.duration=5")
     try:
         info, ns, msg = asyncio.run(_receive_plant_state(port, time.monotonic() + 60, proc))
         out, err = proc.communicate(timeout=60)
