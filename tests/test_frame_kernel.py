@@ -94,6 +94,26 @@ def test_no_kernel_where_its_bits_differ_from_numpys(monkeypatch):
     assert FrameQueue(svc, 1e4, 0.1, t_end=1.0).kernel is None
 
 
+@needs_kernel
+def test_mostly_lost_frames_are_checked_on_more_rates(monkeypatch):
+    """With e = 0.97 few of the 4096 check frames serve bits: 65536 more are compared."""
+    svc = FrameService(10.0, 100, 0.97, fading_seed=3, error_seed=4)
+    assert frame_kernel.frame_kernel(svc, 1e4) is not None
+    bits_at = FrameService.bits_at
+
+    def off_far_out(self, frames, bandwidth=None):
+        b = bits_at(self, frames, bandwidth)
+        far = np.flatnonzero((np.asarray(frames) >= 1 << 41) & (b > 0))
+        if far.size:
+            b[far[0]] = np.nextafter(b[far[0]], np.inf)
+        return b
+
+    monkeypatch.setattr(FrameService, "bits_at", off_far_out)
+    assert frame_kernel.frame_kernel(svc, 1e4) is None
+    ok = FrameService(10.0, 100, 1e-3, fading_seed=3, error_seed=4)  # not checked out there
+    assert frame_kernel.frame_kernel(ok, 1e4) is not None
+
+
 def _outcomes(q: FrameQueue, t: np.ndarray, b: np.ndarray, cuts: list[int]):
     parts = [q.run(t[a:e], b[a:e]) for a, e in zip([0, *cuts], [*cuts, t.size], strict=True)]
     return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])

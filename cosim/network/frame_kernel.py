@@ -15,9 +15,10 @@ only where that gives the very same frame bits:
 * the service is one it computes: awgn or Rayleigh fading, with ``"fbl"`` or
   ``"shannon"`` rates, or ``"paper"`` (constant bits); not Nakagami fading;
 * its bits equal :meth:`FrameService.bits_at`'s, float for float, on a check
-  sample of frames (the C library's ``log1p`` and ``log2`` are the ones numpy
-  calls on this machine; a numpy built with its own vectorised versions would
-  differ in the last bit somewhere, and the numpy queue is used instead).
+  sample of 4096 frames (65536 more where most of them are decoding errors): the
+  C library's ``log1p`` and ``log2`` are the ones numpy calls on this machine; a
+  numpy built with its own vectorised versions would differ in the last bit
+  somewhere, and the numpy queue is used instead.
 """
 
 from __future__ import annotations
@@ -99,6 +100,11 @@ def frame_kernel(frames: FrameService, bandwidth: float) -> FrameKernel | None:
     if _c is None or frames.fading == "nakagami":
         return None
     kernel = FrameKernel(frames, bandwidth)
-    if not np.array_equal(kernel.bits(_CHECK), frames.bits_at(_CHECK, bandwidth)):
+    ref = frames.bits_at(_CHECK, bandwidth)
+    if not np.array_equal(kernel.bits(_CHECK), ref):
         return None  # pragma: no cover - a numpy whose log1p or log2 is not the C library's
+    if np.count_nonzero(ref) < _CHECK.size // 4:  # mostly decoding errors: check more rates
+        more = np.arange(1 << 16, dtype=np.int64) + (1 << 41)
+        if not np.array_equal(kernel.bits(more), frames.bits_at(more, bandwidth)):
+            return None  # pragma: no cover
     return kernel
