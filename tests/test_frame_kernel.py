@@ -90,6 +90,7 @@ def test_no_kernel_where_its_bits_differ_from_numpys(monkeypatch):
         return b
 
     monkeypatch.setattr(FrameService, "bits_at", off_by_an_ulp)
+    monkeypatch.setattr(frame_kernel, "_CHECKED", {})  # not the outcome kept from above
     assert frame_kernel.frame_kernel(svc, 1e4) is None
     assert FrameQueue(svc, 1e4, 0.1, t_end=1.0).kernel is None
 
@@ -109,9 +110,16 @@ def test_mostly_lost_frames_are_checked_on_more_rates(monkeypatch):
         return b
 
     monkeypatch.setattr(FrameService, "bits_at", off_far_out)
+    monkeypatch.setattr(frame_kernel, "_CHECKED", {})
     assert frame_kernel.frame_kernel(svc, 1e4) is None
     ok = FrameService(10.0, 100, 1e-3, fading_seed=3, error_seed=4)  # not checked out there
     assert frame_kernel.frame_kernel(ok, 1e4) is not None
+    # the outcome is kept by the service's parameters: a check is made once per process
+    calls = []
+    monkeypatch.setattr(FrameService, "bits_at",
+                        lambda self, fr, bw=None: calls.append(1) or bits_at(self, fr, bw))
+    other_seed = FrameService(10.0, 100, 1e-3, fading_seed=5, error_seed=6)
+    assert frame_kernel.frame_kernel(other_seed, 1e4) is not None and not calls
 
 
 def _outcomes(q: FrameQueue, t: np.ndarray, b: np.ndarray, cuts: list[int]):

@@ -100,11 +100,30 @@ def frame_kernel(frames: FrameService, bandwidth: float) -> FrameKernel | None:
     if _c is None or frames.fading == "nakagami":
         return None
     kernel = FrameKernel(frames, bandwidth)
+    key = (frames.fading, frames.rate_model, frames.snr, frames.blocklength,
+           frames.error_prob, frames.stream_keys[0] is not None, bandwidth
+           if frames.bandwidth_dependent else None)
+    same = _CHECKED.get(key)
+    if same is None:
+        same = _same_bits(kernel, frames, bandwidth)
+        if len(_CHECKED) >= 1024:
+            _CHECKED.clear()
+        _CHECKED[key] = same
+    return kernel if same else None
+
+
+_CHECKED: dict[tuple, bool] = {}
+"""Check outcomes of this process by the service's parameters (the seeds aside: the
+check is of the C library's functions against numpy's on that service's range of rates),
+so each replication of a Monte Carlo worker does not pay it again (about 1 ms)."""
+
+
+def _same_bits(kernel: FrameKernel, frames: FrameService, bandwidth: float) -> bool:
+    """Whether ``kernel`` computes ``frames``' bits float for float on the check sample."""
     ref = frames.bits_at(_CHECK, bandwidth)
     if not np.array_equal(kernel.bits(_CHECK), ref):
-        return None  # pragma: no cover - a numpy whose log1p or log2 is not the C library's
+        return False  # pragma: no cover - a numpy whose log1p or log2 is not the C library's
     if np.count_nonzero(ref) < _CHECK.size // 4:  # mostly decoding errors: check more rates
         more = np.arange(1 << 16, dtype=np.int64) + (1 << 41)
-        if not np.array_equal(kernel.bits(more), frames.bits_at(more, bandwidth)):
-            return None  # pragma: no cover
-    return kernel
+        return bool(np.array_equal(kernel.bits(more), frames.bits_at(more, bandwidth)))
+    return True
