@@ -94,6 +94,12 @@ class FrameKernel:
         return t_out, drop, done, kc, left, drawn
 
 
+_CHECKED: dict[tuple, bool] = {}
+"""Check outcomes of this process by the service's parameters (the seeds aside: the
+check is of the C library's functions against numpy's on that service's range of rates),
+so each replication of a Monte Carlo worker does not pay it again (about 1 ms)."""
+
+
 def frame_kernel(frames: FrameService, bandwidth: float) -> FrameKernel | None:
     """The compiled queue for ``frames`` at ``bandwidth`` Hz, or None where it would not
     give :meth:`FrameService.bits_at`'s frame bits (see the module docstring)."""
@@ -101,8 +107,7 @@ def frame_kernel(frames: FrameService, bandwidth: float) -> FrameKernel | None:
         return None
     kernel = FrameKernel(frames, bandwidth)
     key = (frames.fading, frames.rate_model, frames.snr, frames.blocklength,
-           frames.error_prob, frames.stream_keys[0] is not None, bandwidth
-           if frames.bandwidth_dependent else None)
+           frames.error_prob, bandwidth if frames.bandwidth_dependent else None)
     same = _CHECKED.get(key)
     if same is None:
         same = _same_bits(kernel, frames, bandwidth)
@@ -110,12 +115,6 @@ def frame_kernel(frames: FrameService, bandwidth: float) -> FrameKernel | None:
             _CHECKED.clear()
         _CHECKED[key] = same
     return kernel if same else None
-
-
-_CHECKED: dict[tuple, bool] = {}
-"""Check outcomes of this process by the service's parameters (the seeds aside: the
-check is of the C library's functions against numpy's on that service's range of rates),
-so each replication of a Monte Carlo worker does not pay it again (about 1 ms)."""
 
 
 def _same_bits(kernel: FrameKernel, frames: FrameService, bandwidth: float) -> bool:
