@@ -382,10 +382,8 @@ static PyObject *queue(PyObject *self, PyObject *args)
                     end = (st > end ? st : end) + need[jq] / s.mean;
                     queued += need[jq++];
                 }
-                double f = end - (double)k;
-                Py_ssize_t m = f < BATCH_MAX ? (Py_ssize_t)f + 1 : BATCH_MAX;
-                if (m < 1)
-                    m = 1;
+                double f = end - (double)k;  /* NaN or below 0 (rounding): one frame */
+                Py_ssize_t m = !(f > 0.0) ? 1 : f < BATCH_MAX ? (Py_ssize_t)f + 1 : BATCH_MAX;
                 if (m > last - k)
                     m = (Py_ssize_t)(last - k);
                 refill(&s, k, m);
