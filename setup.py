@@ -17,7 +17,9 @@ computed operation by operation as numpy computes them.
 from setuptools import Extension, setup
 from setuptools.command.build_ext import build_ext
 
-_FAST_MATH = {"-ffast-math": None, "-funsafe-math-optimizations": None, "-Ofast": "-O3"}
+_FAST_MATH = {"-ffast-math": None, "-funsafe-math-optimizations": None, "-Ofast": "-O3",
+              "-ffinite-math-only": None, "-freciprocal-math": None,
+              "-fassociative-math": None, "-fno-signed-zeros": None}
 """Flags that change float results (and link crtfastmath.o, which flushes subnormals to zero
 in the whole process on import): removed from the compiler's and linker's commands."""
 

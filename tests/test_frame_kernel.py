@@ -24,9 +24,6 @@ from cosim.network.frame_kernel import FrameKernel
 from cosim.network.lindley import FrameQueue
 from cosim.network.service import FrameService
 
-needs_kernel = pytest.mark.skipif(not frame_kernel.built(),
-                                  reason="_cosim_frames is not built (no C compiler at install)")
-
 SERVICES = {
     "rayleigh-fbl": dict(snr=10.0, blocklength=100, error_prob=0.1, fading="rayleigh"),
     "rayleigh-shannon": dict(snr=3.0, blocklength=100, fading="rayleigh", rate_model="shannon"),
@@ -40,6 +37,12 @@ SERVICES = {
 
 def service(kind: str) -> FrameService:
     return FrameService(**SERVICES[kind], fading_seed=3, error_seed=4)
+
+
+needs_kernel = pytest.mark.skipif(
+    frame_kernel.frame_kernel(service("rayleigh-fbl"), 1e4) is None,
+    reason="no compiled frame queue here: _cosim_frames is not built (no C compiler at "
+           "install), or numpy's log1p and log2 are not the C library's")
 
 
 def test_built_where_a_compiler_is():
@@ -64,7 +67,9 @@ def test_frame_bits_are_the_services_float_for_float(kind):
         assert np.array_equal(kernel.bits(fr), svc.bits_at(fr, w)), kind
     if kind == "rayleigh-fbl":  # the cases that matter are there: errors, and rates cut to 0
         b = kernel.bits(np.arange(100_000))
-        assert (b == 0).mean() > 0.1 and b.max() > 2 * b.mean()
+        lost = svc.uniforms(0, 100_000) < svc.error_prob
+        assert lost.mean() > 0.09 and (b[lost] == 0).all()
+        assert ((b == 0) & ~lost).sum() > 100 and b.max() > 2 * b.mean()
 
 
 def test_no_kernel_for_nakagami_fading():
@@ -199,6 +204,7 @@ def test_idle_frames_are_not_drawn():
     t = np.arange(2000) * 10_000.5 * tf
     b = np.full(t.size, 800.0)
     q = FrameQueue(svc, w, math.inf, t_end=float(t[-1] + 1.0))
+    assert q.kernel is not None
     t_out, dropped = q.run(t, b)
     ref = FrameQueue(svc, w, math.inf, t_end=float(t[-1] + 1.0), compiled=False).run(t, b)
     assert np.array_equal(t_out, ref[0], equal_nan=True) and np.array_equal(dropped, ref[1])
@@ -232,6 +238,8 @@ def test_bad_arguments_are_refused():
         kernel.queue(t, b[:1], 0.01, 0.1, -1, 0.0, 100)
     with pytest.raises(ValueError, match=">= 0"):
         kernel.bits(np.array([3, -1]))
+    with pytest.raises(ValueError, match="<= 2"):
+        kernel.bits(np.array([3, 2**63 - 1]))
     import _cosim_frames as c
     with pytest.raises(TypeError, match="frames"):
         c.bits(np.zeros(2), kernel._keys, kernel._par, np.empty(2))

@@ -43,8 +43,10 @@ def frame_queue_kind(request, monkeypatch):
     """The compiled frame queue (where built), then the numpy one, for every test."""
     if request.param == "numpy":
         monkeypatch.setattr(lindley, "frame_kernel", lambda *a: None)
-    elif not frame_kernel.built():
-        pytest.skip("_cosim_frames is not built (no C compiler at install)")
+    elif frame_kernel.frame_kernel(FrameService(10.0, 100, 0.1, fading_seed=3, error_seed=4),
+                                   1e4) is None:
+        pytest.skip("no compiled frame queue here (_cosim_frames not built, or numpy's log1p "
+                    "and log2 are not the C library's)")
     return request.param
 
 

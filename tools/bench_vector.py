@@ -29,6 +29,7 @@ time.
     PYTHONPATH=. python tools/bench_vector.py --load 0.85  # the same, a busy uplink
     PYTHONPATH=. python tools/bench_vector.py --ks 1 --period 0.005 --load 0.85 \
         --downlink-bandwidth 6e4                           # a heavy uplink
+    PYTHONPATH=. python tools/bench_vector.py --rare-packets 0 --split  # where the time goes
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ import numpy as np
 
 from cosim import scenario
 from cosim.engine.loop import Loop
+from cosim.engine.vector import _queue
 from cosim.engine.vector import run_vector as _run_vector
 from cosim.network import frame_kernel, lindley
 from cosim.network.service import FrameService
@@ -72,6 +74,47 @@ def packets(summary: dict) -> int:
     return int(summary["packets"]["uplink"] + summary["packets"]["downlink"])
 
 
+def split(spec, repeat: int) -> None:
+    """Print where the compiled queue's time goes in ``spec``'s vector run (best of ``repeat``)."""
+    spent = {"queue": 0.0, "frames": 0}
+    queue = frame_kernel.FrameKernel.queue
+
+    def timed(self, *a):
+        t0 = time.perf_counter()
+        out = queue(self, *a)
+        spent["queue"] += time.perf_counter() - t0
+        spent["frames"] += out[5]
+        return out
+
+    best = None
+    frame_kernel.FrameKernel.queue = timed
+    try:
+        for _ in range(repeat):
+            spent.update(queue=0.0, frames=0)
+            res = _run_vector(spec)
+            row = (res.wall_seconds, spent["queue"], spent["frames"])
+            best = row if best is None or row < best else best
+    finally:
+        frame_kernel.FrameKernel.queue = queue
+    n = packets(res.summary())
+    wall, q, fr = best
+    print(f"split: {wall / n * 1e9:.0f} ns per packet, {q / n * 1e9:.0f} of them in the compiled "
+          f"queue ({fr / n:.2f} frames computed per packet), {(wall - q) / n * 1e9:.0f} around it")
+    kernel = _queue(spec.uplink, 1.0).kernel
+    costs = []
+    for m in (1, 16, 256):  # runs of m consecutive frames, far apart (fresh Philox blocks)
+        fr = (np.arange(2**20 // m)[:, None] * 1000 + np.arange(m)[None, :]).ravel()
+        t = min(_cpu(kernel.bits, fr) for _ in range(repeat))
+        costs.append(f"{t / fr.size * 1e9:.1f} ns at {m}")
+    print("  uplink frame bits per frame, in batches of m frames: " + ", ".join(costs))
+
+
+def _cpu(fn, *a) -> float:
+    t0 = time.process_time()
+    fn(*a)
+    return time.process_time() - t0
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--ks", type=int, default=10, help="sensors per round")
@@ -91,12 +134,16 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--rare-packets", type=float, default=1e7,
                     help="packets of the rare-event run (0: skip it)")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--split", action="store_true",
+                    help="also: where the compiled queue's time goes (ns per packet in the "
+                         "queue and around it, frames computed per packet, ns per frame in "
+                         "batches of 1, 16 and 256)")
     args = ap.parse_args(argv)
 
     sc_s = build(args, args.simpy_duration)
     sc_v = build(args, args.vector_duration)
     best_s = best_v = best_n = 0.0
-    compiled = frame_kernel.built()
+    compiled = _queue(loop_spec(sc_v).uplink, 1.0).kernel is not None  # built and checked
     for _ in range(args.repeat):
         s = Loop(loop_spec(sc_s)).run().summary()
         best_s = max(best_s, packets(s) / s["wall_seconds"])
@@ -123,11 +170,15 @@ def main(argv: list[str] | None = None) -> None:
     if compiled:
         print(f"{'numpy':8s} {args.vector_duration:8g} {packets(n):10d} {best_n:12.0f}"
               "   (the vector engine with the numpy frame queue)")
+    kind = "compiled" if compiled else "numpy: _cosim_frames not built, or its bits not numpy's"
     print(f"{'vector':8s} {args.vector_duration:8g} {packets(v):10d} {best_v:12.0f}"
-          f"   (frame queue: {'compiled' if compiled else 'numpy, _cosim_frames not built'})")
+          f"   (frame queue: {kind})")
     if compiled:
         print(f"ratio compiled queue/numpy queue: {best_v / best_n:.2f}x")
     print(f"ratio vector/simpy: {best_v / best_s:.1f}x (best of {args.repeat})")
+
+    if args.split and compiled:
+        split(loop_spec(sc_v), args.repeat)
 
     if args.rare_packets > 0:
         per_second = packets(v) / args.vector_duration

@@ -53,7 +53,7 @@ def add_run_parser(sub: Any) -> argparse.ArgumentParser:
                    help="MCAP log to write (default: runs/<scenario>-seed<N>.mcap)")
     r.add_argument("--no-log", action="store_true", help="write no log (not with --out)")
     r.add_argument("--engine", choices=ENGINES, default="simpy",
-                   help="simulation engine: simpy (events, MCAP log) or vector (numpy, "
+                   help="simulation engine: simpy (events, MCAP log) or vector (arrays, "
                         "open-loop only, no log; default: simpy)")
     r.add_argument("--live", action="store_true",
                    help="serve the run's topics over the Foxglove WebSocket protocol on "

@@ -1,4 +1,4 @@
-"""The vector engine (``--engine vector``): open-loop scenarios with numpy.
+"""The vector engine (``--engine vector``): open-loop scenarios as arrays (numpy, C).
 
 Units: time in s, data in bit, bandwidth in Hz.
 
@@ -6,8 +6,10 @@ It computes, for an open-loop loop spec (``run.mode = "open-loop"``), the same
 per-packet outcomes as the SimPy engine (:class:`cosim.engine.loop.Loop`):
 which packets of the uplink and of the downlink are delivered or dropped, and
 when, and from them the same :class:`~cosim.engine.result.RunResult`. The
-frame queues are solved by :mod:`cosim.network.lindley` (the frame-level
-Lindley recursion with deadlines as a clamp scan; see its docstring), the
+frame queues are solved by :class:`cosim.network.lindley.FrameQueue` (the
+compiled queue of :mod:`cosim.network.frame_kernel` where the install built it,
+else the frame-level Lindley recursion with deadlines as a clamp scan; see its
+docstring), the
 verification servers by :mod:`cosim.network.server_queue`, the arrivals by
 :mod:`cosim.engine.arrivals`; the wiring is the loop's:
 

@@ -34,8 +34,8 @@
 
 #include "_philox.h"
 
-#ifdef __FAST_MATH__
-#error "_frames.c computes numpy's floats operation by operation: build it without -ffast-math"
+#if defined(__FAST_MATH__) || (defined(__FINITE_MATH_ONLY__) && __FINITE_MATH_ONLY__)
+#error "_frames.c computes numpy's floats operation by operation: build it without fast math"
 #endif
 
 #define BIT_TOL 1e-6 /* cosim.network.service.BIT_TOL */
@@ -248,8 +248,8 @@ static PyObject *bits(PyObject *self, PyObject *args)
     const int64_t *fr = (const int64_t *)b[0].buf;
     double *out = (double *)b[3].buf;
     for (Py_ssize_t j = 0; j < n; j++) {
-        if (fr[j] < 0) {
-            PyErr_SetString(PyExc_ValueError, "frame indices must be >= 0");
+        if (fr[j] < 0 || fr[j] > LAST_MAX) {
+            PyErr_SetString(PyExc_ValueError, "frame indices must be >= 0 and <= 2**62");
             goto done;
         }
     }

@@ -3,7 +3,7 @@
 Units: data in bit, bandwidth in Hz, frame indices are integers (int64).
 :class:`FrameBits` reads :meth:`cosim.network.service.FrameService.bits_at` (frame
 ``k``'s bits are a pure function of ``k``: counter-based draws, docs/model.md
-section 3.4, "Frame draws"), so the vector engine evaluates busy frames only:
+section 3.4, "Frame draws"), so the numpy frame queue evaluates busy frames only:
 single frames by index, or ranges of frames laid end to end on one compressed
 axis (:meth:`FrameBits.ranges`), as :class:`cosim.network.lindley.FrameQueue`
 needs them.

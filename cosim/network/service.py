@@ -98,7 +98,8 @@ class FrameService:
     numpy draw costs about 11 us of calls plus about 4 ns per frame, so 4096
     frames per fresh window is the SimPy link's cheapest setting at light and
     heavy load (``tools/bench_link.py --lookahead``); the vector engine draws
-    busy frames only, whatever it is.
+    the frames of busy periods only (its compiled queue also a few idle frames
+    inside a batch), whatever it is.
 
     Frame bits do not depend on the bandwidth except for ``"paper"``
     (:attr:`bandwidth_dependent`); methods take ``bandwidth`` (Hz) for it and
