@@ -45,6 +45,16 @@ def fig3a_report(store, tmp_path_factory):
     return out
 
 
+@pytest.fixture(scope="module")
+def whole_report(store, fig3a_report, tmp_path_factory):
+    """``cosim report STORE --out DIR`` of the whole store (through cmd_report), made once."""
+    from cosim.cli.validate import cmd_report
+
+    out = tmp_path_factory.mktemp("whole-report")
+    assert cmd_report(argparse.Namespace(store=str(store), out=str(out), scenario=None)) == 0
+    return out
+
+
 def _images(html: str) -> list[bytes]:
     return [base64.b64decode(m) for m in
             re.findall(r"src='data:image/png;base64,([A-Za-z0-9+/=]+)'", html)]
@@ -89,11 +99,8 @@ def test_validate_report_for_calibrated_fig3a(fig3a_report):
     assert f"; replications per point: {N}." in md  # a count, not a Python list
 
 
-def test_report_command_for_the_whole_store(store, fig3a_report, tmp_path):
-    from cosim.cli.validate import cmd_report
-
-    out = tmp_path / "rep"
-    assert cmd_report(argparse.Namespace(store=str(store), out=str(out), scenario=None)) == 0
+def test_report_command_for_the_whole_store(whole_report):
+    out = whole_report
     html = (out / "index.html").read_text()
     md = (out / "summary.md").read_text()
     assert len(_images(html)) == 3 + 10  # Table I: sweep, bands, one point
@@ -136,9 +143,13 @@ def test_report_missing_store_is_a_usage_error(tmp_path):
 
 
 def test_cosim_report_subprocess(store, fig3a_report, tmp_path):
+    from cosim.montecarlo.store import Store
+
+    with Store(store) as st:  # one scenario: the command's path, not the whole store again
+        h = st.scenarios()[0]["hash"]
     r = subprocess.run([sys.executable, "-m", "cosim", "report", str(store), "--out",
-                        str(tmp_path / "r")], cwd=ROOT, capture_output=True, text=True,
-                       timeout=120)
+                        str(tmp_path / "r"), "--scenario", h[:10]], cwd=ROOT,
+                       capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "r" / "index.html").is_file() and (tmp_path / "r" / "summary.md").is_file()
     bad = subprocess.run([sys.executable, "-m", "cosim", "report", str(tmp_path / "x.sqlite"),
@@ -147,17 +158,16 @@ def test_cosim_report_subprocess(store, fig3a_report, tmp_path):
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
 
 
-def test_two_reports_of_one_store_are_identical(store, fig3a_report, tmp_path):
+def test_two_reports_of_one_store_are_identical(store, whole_report, tmp_path):
     """No wall-clock value in a report: the same store gives the same pages, and its
     scenarios come in the order they were stored."""
     from cosim.cli.validate import cmd_report
     from cosim.montecarlo.store import Store
 
-    pages = []
-    for name in ("a", "b"):
-        out = tmp_path / name
-        assert cmd_report(argparse.Namespace(store=str(store), out=str(out), scenario=None)) == 0
-        pages.append([(out / f).read_bytes() for f in ("index.html", "summary.md")])
+    pages = [[(whole_report / f).read_bytes() for f in ("index.html", "summary.md")]]
+    out = tmp_path / "again"
+    assert cmd_report(argparse.Namespace(store=str(store), out=str(out), scenario=None)) == 0
+    pages.append([(out / f).read_bytes() for f in ("index.html", "summary.md")])
     assert pages[0] == pages[1]
     with Store(store, create=False) as st:
         sources = [s["source"] for s in st.scenarios()]
