@@ -180,6 +180,24 @@ static int get(PyObject *obj, Py_buffer *view, int writable, Py_ssize_t size, co
     return -1;
 }
 
+/* The buffers of one call: name, writable, item size and formats of each argument. */
+typedef struct {
+    const char *what;
+    int writable;
+    Py_ssize_t size;
+    const char *fmts;
+} Arg;
+
+/* Acquire b[i] for o[i], i < n, as spec[i] says; returns how many were acquired (n: all). */
+static int get_args(PyObject **o, Py_buffer *b, const Arg *spec, int n)
+{
+    int i = 0;
+    for (; i < n; i++)
+        if (get(o[i], &b[i], spec[i].writable, spec[i].size, spec[i].fmts, spec[i].what) < 0)
+            break;
+    return i;
+}
+
 #define F_I64 "q\0l\0"
 #define F_U64 "Q\0L\0"
 #define F_F64 "d\0"
@@ -219,6 +237,8 @@ static int service(Service *s, Py_buffer *keys, Py_buffer *par)
 
 static PyObject *bits(PyObject *self, PyObject *args)
 {
+    static const Arg spec[4] = {{"frames", 0, 8, F_I64}, {"keys", 0, 8, F_U64},
+                                {"par", 0, 8, F_F64}, {"out", 1, 8, F_F64}};
     PyObject *o[4];
     Py_buffer b[4];
     int got = 0;
@@ -226,18 +246,8 @@ static PyObject *bits(PyObject *self, PyObject *args)
     Service s;
     if (!PyArg_ParseTuple(args, "OOOO:bits", &o[0], &o[1], &o[2], &o[3]))
         return NULL;
-    if (get(o[0], &b[0], 0, 8, F_I64, "frames") < 0)
+    if ((got = get_args(o, b, spec, 4)) < 4)
         goto done;
-    got = 1;
-    if (get(o[1], &b[1], 0, 8, F_U64, "keys") < 0)
-        goto done;
-    got = 2;
-    if (get(o[2], &b[2], 0, 8, F_F64, "par") < 0)
-        goto done;
-    got = 3;
-    if (get(o[3], &b[3], 1, 8, F_F64, "out") < 0)
-        goto done;
-    got = 4;
     if (service(&s, &b[1], &b[2]) < 0)
         goto done;
     Py_ssize_t n = b[0].len / 8;
@@ -272,12 +282,11 @@ done:
 
 static PyObject *queue(PyObject *self, PyObject *args)
 {
+    static const Arg spec[6] = {{"t", 0, 8, F_F64}, {"need", 0, 8, F_F64},
+                                {"tout", 1, 8, F_F64}, {"drop", 1, 1, F_U8},
+                                {"keys", 0, 8, F_U64}, {"par", 0, 8, F_F64}};
     PyObject *o[6];
     Py_buffer b[6];
-    static const char *what[6] = {"t", "need", "tout", "drop", "keys", "par"};
-    static const int writable[6] = {0, 0, 1, 1, 0, 0};
-    static const char *fmts[6] = {F_F64, F_F64, F_F64, F_U8, F_U64, F_F64};
-    static const Py_ssize_t size[6] = {8, 8, 8, 1, 8, 8};
     long long kc, last;
     double tf, deadline, left;
     int got = 0;
@@ -286,9 +295,8 @@ static PyObject *queue(PyObject *self, PyObject *args)
     if (!PyArg_ParseTuple(args, "OOOOOOddLdL:queue", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5],
                           &tf, &deadline, &kc, &left, &last))
         return NULL;
-    for (; got < 6; got++)
-        if (get(o[got], &b[got], writable[got], size[got], fmts[got], what[got]) < 0)
-            goto done;
+    if ((got = get_args(o, b, spec, 6)) < 6)
+        goto done;
     if (service(&s, &b[4], &b[5]) < 0)
         goto done;
     Py_ssize_t n = b[0].len / 8;

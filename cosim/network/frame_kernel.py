@@ -46,11 +46,16 @@ def built() -> bool:
 
 
 class FrameKernel:
-    """The compiled frame bits and queue of one :class:`FrameService` at one bandwidth."""
+    """The compiled frame bits and queue of one :class:`FrameService` at one bandwidth.
+
+    ``mean``: about the mean bits per frame (its batch sizes; a cost choice only), by
+    default :meth:`FrameService.rough_mean_bits`.
+    """
 
     __slots__ = ("_keys", "_par")
 
-    def __init__(self, frames: FrameService, bandwidth: float) -> None:
+    def __init__(self, frames: FrameService, bandwidth: float,
+                 mean: float | None = None) -> None:
         gain_key, err_key = frames.stream_keys
         if frames.fading == "nakagami":
             raise ValueError("the compiled frame queue has no Nakagami fading")
@@ -60,7 +65,7 @@ class FrameKernel:
             gain_key is not None, frames.rate_model == "shannon", err_key is not None,
             frames.snr, float(frames.blocklength), float(qinv(frames.error_prob)),
             frames.error_prob, frames.nominal_bits(bandwidth), LOG2E**2,
-            frames.rough_mean_bits(bandwidth)],
+            frames.rough_mean_bits(bandwidth) if mean is None else mean],
             dtype=float)
 
     def bits(self, frames: np.ndarray) -> np.ndarray:
@@ -100,12 +105,14 @@ check is of the C library's functions against numpy's on that service's range of
 so each replication of a Monte Carlo worker does not pay it again (about 1 ms)."""
 
 
-def frame_kernel(frames: FrameService, bandwidth: float) -> FrameKernel | None:
-    """The compiled queue for ``frames`` at ``bandwidth`` Hz, or None where it would not
-    give :meth:`FrameService.bits_at`'s frame bits (see the module docstring)."""
+def frame_kernel(frames: FrameService, bandwidth: float,
+                 mean: float | None = None) -> FrameKernel | None:
+    """The compiled queue for ``frames`` at ``bandwidth`` Hz (``mean`` as for
+    :class:`FrameKernel`), or None where it would not give :meth:`FrameService.bits_at`'s
+    frame bits (see the module docstring)."""
     if _c is None or frames.fading == "nakagami":
         return None
-    kernel = FrameKernel(frames, bandwidth)
+    kernel = FrameKernel(frames, bandwidth, mean)
     key = (frames.fading, frames.rate_model, frames.snr, frames.blocklength,
            frames.error_prob, bandwidth if frames.bandwidth_dependent else None)
     same = _CHECKED.get(key)

@@ -182,8 +182,8 @@ class FrameQueue:
         self.frames_evaluated = 0
         # the compiled queue, where it gives these very frame bits (frame_kernel); not for a
         # service that never serves a bit (_never_serves drops packets without a search)
-        self.kernel = frame_kernel(frames, self.bandwidth) if compiled and self.bits.serves \
-            else None
+        self.kernel = frame_kernel(frames, self.bandwidth, self.bits.mean) \
+            if compiled and self.bits.serves else None
 
     # -- public -----------------------------------------------------------------------------
 
